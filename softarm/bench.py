@@ -1,0 +1,111 @@
+"""Benchmarks behind ``softarm bench``: speed figures printed, never asserted.
+
+Each benchmark returns a dict of named figures; `run` collects them. Figures are medians over
+repeats, and compile time is measured apart from run time (in fresh subprocesses, cold = empty
+numba cache, warm = populated cache).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Callable
+
+import numba as nb
+import numpy as np
+
+from .dynamics import FD_WORK, forward_dynamics
+from .parameters import Arm
+
+#: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
+BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
+
+UNITS = {
+    "forward_dynamics_us": "µs per evaluation, compiled loop",
+    "forward_dynamics_call_us": "µs per Arm.forward_dynamics Python call",
+    "import_cold_s": "s, import + compile, empty numba cache",
+    "import_warm_s": "s, import + compile, warm numba cache",
+}
+
+
+def benchmark(name: str, description: str):
+    """Register a benchmark function under `name`."""
+    def deco(fn):
+        BENCHMARKS[name] = (fn, description)
+        return fn
+    return deco
+
+
+@nb.njit(cache=True)
+def _fd_loop(p, q, qd, tau, h, f, n, qdd, work):
+    acc = 0.0
+    for i in range(n):
+        # perturb the state so that nothing can be hoisted out of the loop
+        q[0] = 0.01 + 1e-9 * (i & 1023)
+        forward_dynamics(p, q, qd, tau, h, f, qdd, work)
+        acc += qdd[0]
+    return acc
+
+
+def _median_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+@benchmark("dynamics", "forward dynamics (M, C, G and the 3x3 solve)")
+def bench_dynamics(quick: bool = False) -> dict:
+    arm = Arm.paper()
+    p = arm.vector
+    q = np.array([0.01, 0.02, 0.03])
+    qd = np.array([0.1, -0.2, 0.05])
+    tau = np.array([10.0, 12.0, 14.0])
+    h = np.array([0.1, 0.2, 0.3])
+    f = np.zeros(3)
+    qdd, work = np.empty(3), np.empty(FD_WORK)
+    n = 20_000 if quick else 200_000
+    _fd_loop(p, q, qd, tau, h, f, 10, qdd, work)
+    t = _median_time(lambda: _fd_loop(p, q, qd, tau, h, f, n, qdd, work), 5 if quick else 9)
+    q = np.array([0.01, 0.02, 0.03])
+    arm.forward_dynamics(q, qd, tau, h)
+    m = 2_000 if quick else 20_000
+    tc = _median_time(lambda: [arm.forward_dynamics(q, qd, tau, h) for _ in range(m)], 5)
+    return {"forward_dynamics_us": t / n * 1e6, "forward_dynamics_call_us": tc / m * 1e6}
+
+
+_WARMUP = "import softarm; softarm.warmup()"
+
+
+@benchmark("import", "first import softarm + compilation (fresh subprocesses)")
+def bench_import(quick: bool = False) -> dict:
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", _WARMUP], env=env, check=True)
+            times.append(time.perf_counter() - t0)
+        warm = [times[1]]
+        for _ in range(0 if quick else 2):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", _WARMUP], env=env, check=True)
+            warm.append(time.perf_counter() - t0)
+    return {"import_cold_s": times[0], "import_warm_s": float(np.median(warm))}
+
+
+def run(names=None, quick: bool = False, progress=None) -> dict:
+    """Run the named benchmarks (all if None); return one flat dict of figures."""
+    out: dict = {}
+    for name, (fn, _) in BENCHMARKS.items():
+        if names and name not in names:
+            continue
+        if progress:
+            progress(name)
+        out.update(fn(quick))
+    return out
