@@ -1,0 +1,962 @@
+"""Experiment logs: the on-disk format shared by the simulator, the rig loop and the tools.
+
+A log is two files side by side:
+
+``NAME.csv``
+    A comma-separated table, header on line 1, one row per sample, canonical columns in SI units
+    (:data:`COLUMN_GROUPS`). Blank cells are legal only in the tracker columns (the camera runs
+    at ~16 Hz while the log runs at 1 kHz) and in extra columns.
+``NAME.json``
+    A sidecar with metadata (:data:`FORMAT`, :data:`FORMAT_VERSION`, rig, sample rate, units,
+    source, seed, softarm version, creation time, a free ``extra`` dict).
+
+The reader also imports logs recorded by other software: a ``mapping`` renames their columns onto
+canonical ones and ``units`` (or ``name [unit]`` headers, or ``name_unit`` suffixes) declares
+their units, which are converted to SI and checked for plausibility. The full specification is
+``docs/log-format.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime as _dt
+import difflib
+import json
+import math
+import re
+import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from softarm._version import __version__
+from softarm.sensing import Encoder
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "COLUMN_GROUPS",
+    "CANONICAL_COLUMNS",
+    "UNITS",
+    "DEFAULT_COUNTS_TO_M",
+    "LogFormatError",
+    "ColumnGroup",
+    "ExperimentLog",
+]
+
+FORMAT = "softarm-log"
+FORMAT_VERSION = 1
+
+#: Encoder resolution [m/count] of the default :class:`softarm.sensing.Encoder`: LPD3806-600
+#: (600 pulses/rev, quadrature x4) with a 5 mm rotor, dl = 2*pi*r_e / (4 n) (paper Eq. 1,
+#: MODEL.md §4-5). It converts counts to *string* elongation; converting to actuator elongation
+#: also needs the linear-ratio compensation (:func:`softarm.sensing.encoder_elongations`).
+DEFAULT_COUNTS_TO_M = Encoder().resolution
+
+_PSI = 0.45359237 * 9.80665 / 0.0254**2  # exact definition of the pound-force per square inch
+
+#: Supported units per physical quantity, as factors to SI. Pressures are gauge pressures.
+#: ``counts`` for lengths (and ``counts/s`` for velocities) use the reader's ``counts_to_m``.
+UNITS: dict[str, dict[str, float]] = {
+    "time": {"s": 1.0, "ms": 1e-3, "us": 1e-6, "min": 60.0},
+    "pressure": {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5, "mbar": 1e2, "psi": _PSI},
+    "length": {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "counts": math.nan},
+    "velocity": {"m/s": 1.0, "cm/s": 1e-2, "mm/s": 1e-3, "counts/s": math.nan},
+    "force": {"N": 1.0, "mN": 1e-3, "kN": 1e3},
+    "count": {"counts": 1.0},
+}
+_UNIT_ALIASES = {
+    "sec": "s", "msec": "ms", "usec": "us", "µs": "us", "μs": "us",
+    "µm": "um", "μm": "um", "psig": "psi", "count": "counts", "cnt": "counts",
+    "m/sec": "m/s", "mm/sec": "mm/s", "count/s": "counts/s",
+}
+#: Units that may be read from a ``name_unit`` header suffix; velocities are left out because
+#: '/' cannot appear in such names and 'mps'-style spellings are not standard.
+_SUFFIX_UNITS = ("s", "ms", "us", "Pa", "kPa", "MPa", "bar", "psi", "m", "cm", "mm", "um", "N")
+
+
+@dataclasses.dataclass(frozen=True)
+class ColumnGroup:
+    """One row of the canonical column table.
+
+    Attributes
+    ----------
+    name : str
+        Group name used by ``require=`` and :meth:`ExperimentLog.group` (e.g. ``"q"``).
+    columns : tuple of str
+        Column names in the CSV file.
+    unit : str
+        SI unit of the stored values.
+    quantity : str
+        Physical quantity, a key of :data:`UNITS`.
+    blanks : bool
+        Whether blank cells are legal (tracker samples only exist on some rows).
+    plausible : tuple of float
+        ``(low, high)`` bounds on the largest ``|value|`` in SI for the unit-plausibility check
+        (``nan`` means no check on that side; a peak of exactly 0 is always accepted).
+    description : str
+        What the column holds.
+    """
+
+    name: str
+    columns: tuple[str, ...]
+    unit: str
+    quantity: str
+    blanks: bool
+    plausible: tuple[float, float]
+    description: str
+
+
+def _three(stem: str) -> tuple[str, str, str]:
+    return tuple(f"{stem}_{i}" for i in (1, 2, 3))  # type: ignore[return-value]
+
+
+_NAN = math.nan
+#: The canonical columns: the single table every reader, writer and document derives from.
+#: Plausibility bounds: elongations of a 15 cm arm stay far below 0.5 m; regulator pressures are
+#: 5-500 kPa (a peak above 2 MPa or below 1 kPa is a unit mistake); a tracker sees the arm within
+#: a few metres; actuator forces are A_eff * p <= ~130 N.
+COLUMN_GROUPS: tuple[ColumnGroup, ...] = (
+    ColumnGroup("t", ("t",), "s", "time", False, (_NAN, _NAN), "sample time"),
+    ColumnGroup("p_cmd", _three("p_cmd"), "Pa", "pressure", False, (1e3, 2e6),
+                "commanded gauge pressure setpoint of actuator i"),
+    ColumnGroup("p_meas", _three("p_meas"), "Pa", "pressure", False, (1e3, 2e6),
+                "gauge pressure measured by the regulator of actuator i"),
+    ColumnGroup("q", _three("q"), "m", "length", False, (1e-4, 0.5),
+                "measured elongation of actuator i (after encoder compensation)"),
+    ColumnGroup("qd", _three("qd"), "m/s", "velocity", False, (_NAN, 5.0),
+                "elongation rate of actuator i"),
+    ColumnGroup("counts", _three("counts"), "counts", "count", False, (_NAN, _NAN),
+                "raw encoder counts of string i (integers)"),
+    ColumnGroup("q_ref", _three("q_ref"), "m", "length", False, (1e-4, 0.5),
+                "reference elongation of actuator i"),
+    ColumnGroup("tau", _three("tau"), "N", "force", False, (_NAN, 2e3),
+                "commanded actuator force of actuator i"),
+    ColumnGroup("cam", ("x_cam", "y_cam", "z_cam"), "m", "length", True, (1e-3, 5.0),
+                "tracker position of the end-effector marker (blank between tracker samples)"),
+    ColumnGroup("q_true", _three("q_true"), "m", "length", False, (1e-4, 0.5),
+                "true elongation of actuator i (simulation only)"),
+)
+_GROUPS = {g.name: g for g in COLUMN_GROUPS}
+#: Column name -> its :class:`ColumnGroup`.
+CANONICAL_COLUMNS: dict[str, ColumnGroup] = {c: g for g in COLUMN_GROUPS for c in g.columns}
+
+_TIME_STEP_RANGE = (1e-5, 0.5)  # s: a rig log runs somewhere between 2 Hz and 100 kHz
+_RATE_TOLERANCE = 0.05  # relative mismatch allowed between sidecar sample_rate_hz and the data
+_SOURCES = ("simulated", "recorded")
+_NAN_TEXT = frozenset({"nan", "na", "n/a", "null"})
+_HEADER_UNIT = re.compile(r"^(?P<name>.*?)\s*\[(?P<unit>[^\[\]]*)\]$")
+
+
+class LogFormatError(ValueError):
+    """A log file, its sidecar or its declared units are malformed.
+
+    The message names the file, the column and the 1-based line (header = line 1).
+    """
+
+
+# --------------------------------------------------------------------------------------------
+# units
+
+
+def _normalise_unit(quantity: str, unit: str) -> str | None:
+    """Canonical spelling of ``unit`` for ``quantity``, or None when not supported."""
+    u = unit.strip()
+    u = _UNIT_ALIASES.get(u, u)
+    table = UNITS[quantity]
+    if u in table:
+        return u
+    # Case-insensitive match is unambiguous within one quantity (no mPa/MPa clash is supported).
+    folded = {k.lower(): k for k in table}
+    return folded.get(u.lower())
+
+
+def _unit_factor(quantity: str, unit: str, counts_to_m: float) -> float:
+    factor = UNITS[quantity][unit]
+    return counts_to_m if math.isnan(factor) else factor
+
+
+def _suggest_unit(group: ColumnGroup, peak_raw: float, counts_to_m: float) -> list[str]:
+    """Units of ``group.quantity`` under which ``peak_raw`` would be plausible."""
+    lo, hi = group.plausible
+    out = []
+    for unit in UNITS[group.quantity]:
+        if unit.startswith("counts"):
+            continue
+        peak = peak_raw * _unit_factor(group.quantity, unit, counts_to_m)
+        if (math.isnan(lo) or peak >= lo) and (math.isnan(hi) or peak <= hi):
+            out.append(unit)
+    # Prefer the units people actually use for each quantity.
+    preferred = {"pressure": ["kPa", "Pa", "bar", "psi", "MPa"], "length": ["mm", "m", "cm", "um"]}
+    order = preferred.get(group.quantity, list(UNITS[group.quantity]))
+    return sorted(out, key=lambda u: order.index(u) if u in order else len(order))
+
+
+# --------------------------------------------------------------------------------------------
+# the log object
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExperimentLog:
+    """One experiment (simulated or recorded): a sample table and its metadata.
+
+    Parameters
+    ----------
+    data : pandas.DataFrame
+        One row per sample, canonical columns (:data:`CANONICAL_COLUMNS`) in SI units, plus any
+        extra columns. Must contain a strictly increasing time column ``t`` [s].
+    meta : dict
+        Sidecar metadata (see ``docs/log-format.md``).
+
+    Notes
+    -----
+    Use :meth:`read` and :meth:`from_arrays` to build logs; both validate their input. The
+    dataclass is frozen, but the DataFrame is not copied: treat it as read-only.
+    """
+
+    data: pd.DataFrame
+    meta: dict
+
+    def __post_init__(self) -> None:
+        if "t" not in self.data.columns:
+            raise LogFormatError("log has no time column 't'")
+
+    # ---- construction ----------------------------------------------------------------------
+
+    @classmethod
+    def from_arrays(cls, t: np.ndarray, *, meta: Mapping[str, Any] | None = None,
+                    **columns: np.ndarray) -> ExperimentLog:
+        """Build a log from arrays (for producers: the simulator, the rig loop).
+
+        Parameters
+        ----------
+        t : array_like, shape (N,)
+            Sample times [s], strictly increasing.
+        meta : mapping, optional
+            Metadata merged over the defaults (``source`` "recorded" unless given; ``rig``
+            "unknown"; ``sample_rate_hz`` from the median time step; ``created`` now). Extra
+            columns' units may be given in ``meta["units"]``.
+        **columns : array_like
+            Either a group name with an ``(N, 3)`` array (``p_cmd``, ``p_meas``, ``q``, ``qd``,
+            ``counts``, ``q_ref``, ``tau``, ``cam``, ``q_true``; ``cam`` may hold NaN rows where
+            the tracker has no sample), a single canonical column with shape (N,) (``q_1``),
+            or an extra column with shape (N,). All values in SI units.
+
+        Returns
+        -------
+        ExperimentLog
+
+        Raises
+        ------
+        LogFormatError
+            If a shape does not match, time is not strictly increasing and finite, a group and
+            one of its columns are both given, or ``meta`` is malformed.
+        """
+        t = np.asarray(t, dtype=float)
+        if t.ndim != 1 or t.size == 0:
+            raise LogFormatError(f"t must have shape (N,) with N >= 1, got {t.shape}")
+        n = t.size
+        frame: dict[str, np.ndarray] = {"t": t}
+        for key, value in columns.items():
+            arr = np.asarray(value)
+            if key in _GROUPS and key != "t":
+                g = _GROUPS[key]
+                if arr.shape != (n, len(g.columns)):
+                    raise LogFormatError(
+                        f"{key} must have shape (N, {len(g.columns)}) = ({n}, {len(g.columns)}),"
+                        f" got {arr.shape}")
+                for j, name in enumerate(g.columns):
+                    if name in columns:
+                        raise LogFormatError(f"both group '{key}' and column '{name}' given")
+                    frame[name] = arr[:, j]
+            else:
+                if key == "t":
+                    raise LogFormatError("t is given twice")
+                if arr.shape != (n,):
+                    raise LogFormatError(f"column {key} must have shape (N,) = ({n},),"
+                                         f" got {arr.shape}")
+                frame[key] = arr
+        ordered = [c for c in CANONICAL_COLUMNS if c in frame]
+        ordered += [c for c in frame if c not in CANONICAL_COLUMNS]
+        data = pd.DataFrame({c: frame[c] for c in ordered})
+        for name in ordered:
+            g = CANONICAL_COLUMNS.get(name)
+            if g is None:
+                continue
+            if g.name == "counts":
+                col = data[name].to_numpy(dtype=float)
+                if not np.all(np.isfinite(col) & (col == np.round(col))):
+                    raise LogFormatError(f"column {name} must hold integer encoder counts")
+                data[name] = col.astype(np.int64)
+            else:
+                data[name] = data[name].astype(float)
+                bad = ~np.isfinite(data[name].to_numpy())
+                if g.blanks:
+                    bad &= ~np.isnan(data[name].to_numpy())
+                if bad.any():
+                    i = int(np.flatnonzero(bad)[0])
+                    raise LogFormatError(f"column {name} has a non-finite value at sample {i}")
+        _check_time(t, "log")
+        _check_tracker_rows(data, "log")
+        return cls(data, _complete_meta(dict(meta or {}), data, "log"))
+
+    @classmethod
+    def read(cls, path: str | Path, mapping: Mapping[str, str] | None = None,
+             units: Mapping[str, str] | None = None, *,
+             require: Iterable[str] = ("t",), counts_to_m: float = DEFAULT_COUNTS_TO_M,
+             drop_bad_rows: bool = False, check_units: bool = True) -> ExperimentLog:
+        """Read a softarm log, or import a log recorded by other software.
+
+        Parameters
+        ----------
+        path : str or Path
+            ``NAME.csv`` (or ``NAME``, or ``NAME.json``); the sidecar ``NAME.json`` is read when
+            it exists.
+        mapping : mapping of str to str, optional
+            Their column name -> canonical name, e.g. ``{"time_ms": "t", "P1": "p_cmd_1"}``.
+            Keys may be the full header cell or the name without its ``[unit]`` or ``_unit``.
+        units : mapping of str to str, optional
+            Unit of their columns (keys as in ``mapping``), e.g. ``{"time_ms": "ms",
+            "P1": "kPa", "enc1": "counts", "l1": "mm"}``; supported units in :data:`UNITS`.
+            Takes precedence over ``_unit`` suffixes; must agree with ``[unit]`` headers and
+            the sidecar.
+        require : iterable of str
+            Column groups the caller needs (``"t"`` is always required), e.g.
+            ``("t", "p_cmd", "q")`` for identification, ``("t", "q", "cam")`` for validation.
+        counts_to_m : float
+            Length per encoder count [m/count] for columns declared in ``counts`` (lengths) or
+            ``counts/s`` (velocities). Default: :data:`DEFAULT_COUNTS_TO_M`.
+        drop_bad_rows : bool
+            If True, rows with bad cells are skipped, counted and reported (a warning and
+            ``meta["skipped_rows"]``); otherwise the first bad row raises.
+        check_units : bool
+            Check that the values are plausible in their declared units (not applied to
+            columns whose unit comes from a softarm sidecar, which the writer made SI).
+
+        Returns
+        -------
+        ExperimentLog
+            Canonical columns converted to SI (float64; ``counts_*`` int64), extras passed
+            through (numeric where every cell is a number, else text).
+
+        Raises
+        ------
+        LogFormatError
+            On any malformed input, naming file, column and line.
+        """
+        return _Reader(Path(path), mapping or {}, units or {}, tuple(require), counts_to_m,
+                       drop_bad_rows, check_units).read()
+
+    # ---- output ----------------------------------------------------------------------------
+
+    def write(self, path: str | Path) -> tuple[Path, Path]:
+        """Write ``NAME.csv`` and its sidecar ``NAME.json``.
+
+        Parameters
+        ----------
+        path : str or Path
+            ``NAME.csv`` or ``NAME``; parent folders are created.
+
+        Returns
+        -------
+        (Path, Path)
+            The CSV and JSON paths.
+
+        Notes
+        -----
+        Floats are written at shortest round-trip precision, so :meth:`read` returns the same
+        float64 values bit for bit; NaN (no tracker sample) is written as a blank cell.
+        """
+        csv_path, json_path = _paths(Path(path))
+        csv_path.parent.mkdir(parents=True, exist_ok=True)
+        meta = _complete_meta(dict(self.meta), self.data, str(csv_path))
+        # pandas writes float64 with numpy's shortest repr, which round-trips exactly.
+        self.data.to_csv(csv_path, index=False, na_rep="", lineterminator="\n")
+        json_path.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+        return csv_path, json_path
+
+    def to_pandas(self) -> pd.DataFrame:
+        """Return a copy of the sample table (N rows, SI units)."""
+        return self.data.copy()
+
+    # ---- accessors -------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def has(self, group: str) -> bool:
+        """Whether every column of ``group`` (e.g. ``"q"``, ``"cam"``) is present."""
+        return all(c in self.data.columns for c in _group(group).columns)
+
+    def group(self, group: str) -> np.ndarray:
+        """Columns of one group as an array.
+
+        Parameters
+        ----------
+        group : str
+            A group name of :data:`COLUMN_GROUPS`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, 3) (or (N,) for ``"t"``)
+            Values in the group's SI unit (a copy).
+        """
+        g = _group(group)
+        missing = [c for c in g.columns if c not in self.data.columns]
+        if missing:
+            raise LogFormatError(f"log has no column {', '.join(map(repr, missing))}"
+                                 f" (group '{group}')")
+        if g.name == "t":
+            return self.data["t"].to_numpy(dtype=float, copy=True)
+        dtype = np.int64 if g.name == "counts" else float
+        return self.data[list(g.columns)].to_numpy(dtype=dtype, copy=True)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times [s], shape (N,)."""
+        return self.group("t")
+
+    @property
+    def q(self) -> np.ndarray:
+        """Measured elongations [m], shape (N, 3)."""
+        return self.group("q")
+
+    @property
+    def qd(self) -> np.ndarray:
+        """Elongation rates [m/s], shape (N, 3)."""
+        return self.group("qd")
+
+    @property
+    def p_cmd(self) -> np.ndarray:
+        """Commanded pressures [Pa], shape (N, 3)."""
+        return self.group("p_cmd")
+
+    @property
+    def p_meas(self) -> np.ndarray:
+        """Measured pressures [Pa], shape (N, 3)."""
+        return self.group("p_meas")
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """Nominal sample rate [Hz] from the metadata."""
+        return float(self.meta["sample_rate_hz"])
+
+    def camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tracker samples: the rows whose tracker cells are not blank.
+
+        Returns
+        -------
+        t_cam : numpy.ndarray, shape (M,)
+            Log time of each tracker sample [s].
+        xyz : numpy.ndarray, shape (M, 3)
+            Tracker positions [m] in the tracker frame.
+        """
+        xyz = self.group("cam")
+        rows = ~np.isnan(xyz).any(axis=1)
+        return self.t[rows], xyz[rows]
+
+
+# --------------------------------------------------------------------------------------------
+# helpers shared by reader and writer
+
+
+def _group(name: str) -> ColumnGroup:
+    try:
+        return _GROUPS[name]
+    except KeyError:
+        raise ValueError(f"unknown column group {name!r}; known: {', '.join(_GROUPS)}") from None
+
+
+def _paths(path: Path) -> tuple[Path, Path]:
+    if path.suffix == ".json":
+        return path.with_suffix(".csv"), path
+    if path.suffix == "":
+        path = path.with_suffix(".csv")
+    return path, path.with_suffix(".json")
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"metadata value of type {type(obj).__name__} is not JSON-serialisable")
+
+
+def _median_rate(t: np.ndarray) -> float | None:
+    if t.size < 2:
+        return None
+    # 12 significant digits hide the rounding of t = k / fs without hiding a real mismatch.
+    return float(f"{1.0 / float(np.median(np.diff(t))):.12g}")
+
+
+def _complete_meta(meta: dict, data: pd.DataFrame, where: str) -> dict:
+    """Fill defaults and check the metadata keys the format defines."""
+    out: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "rig": "unknown"}
+    out.update(meta)
+    out["format"], out["format_version"] = FORMAT, FORMAT_VERSION
+    if out.setdefault("source", "recorded") not in _SOURCES:
+        raise LogFormatError(f"{where}: meta 'source' must be one of {_SOURCES},"
+                             f" got {out['source']!r}")
+    if out["source"] == "simulated":
+        out.setdefault("seed", None)
+    out.setdefault("softarm_version", __version__)
+    if out.get("sample_rate_hz") is None:
+        out["sample_rate_hz"] = _median_rate(data["t"].to_numpy(dtype=float))
+    out.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    given_units = dict(out.get("units") or {})
+    out["units"] = {c: (CANONICAL_COLUMNS[c].unit if c in CANONICAL_COLUMNS
+                        else given_units.get(c, "")) for c in data.columns}
+    out.setdefault("extra", {})
+    if not isinstance(out["extra"], dict):
+        raise LogFormatError(f"{where}: meta 'extra' must be a dict, got"
+                             f" {type(out['extra']).__name__}")
+    return out
+
+
+def _check_time(t: np.ndarray, where: str, line_of=lambda i: i + 2) -> None:
+    if not np.all(np.isfinite(t)):
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise LogFormatError(f"column 't' in {where} line {line_of(i)} is not finite")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise LogFormatError(f"column 't' in {where} line {line_of(i)} is not strictly"
+                             f" increasing: {t[i]!r} after {t[i - 1]!r}")
+
+
+def _check_tracker_rows(data: pd.DataFrame, where: str, line_of=lambda i: i + 2) -> None:
+    cols = [c for c in _GROUPS["cam"].columns if c in data.columns]
+    if not cols:
+        return
+    blank = data[cols].isna().to_numpy()
+    partial = blank.any(axis=1) & ~blank.all(axis=1)
+    if partial.any():
+        i = int(np.flatnonzero(partial)[0])
+        given = [c for c, b in zip(cols, blank[i]) if not b]
+        raise LogFormatError(f"{where} line {line_of(i)}: tracker row is partly blank"
+                             f" ({', '.join(given)} given, the others blank)")
+
+
+# --------------------------------------------------------------------------------------------
+# the reader
+
+
+@dataclasses.dataclass
+class _Column:
+    raw: str  # header cell as written
+    name: str  # canonical or extra name after mapping
+    unit: str | None  # normalised declared unit, None = undeclared
+    unit_from: str  # "argument" | "header" | "suffix" | "sidecar" | "default"
+
+
+class _Reader:
+    """State of one :meth:`ExperimentLog.read` call (kept apart so that read() stays short)."""
+
+    def __init__(self, path, mapping, units, require, counts_to_m, drop_bad_rows, check_units):
+        self.csv_path, self.json_path = _paths(path)
+        self.where = str(self.csv_path)
+        self.mapping = dict(mapping)
+        self.units = dict(units)
+        self.require = ("t",) + tuple(g for g in require if g != "t")
+        for g in self.require:
+            _group(g)
+        if not (counts_to_m > 0 and math.isfinite(counts_to_m)):
+            raise ValueError(f"counts_to_m must be a positive length per count in m,"
+                             f" got {counts_to_m!r}")
+        self.counts_to_m = float(counts_to_m)
+        self.drop_bad_rows = drop_bad_rows
+        self.check_units = check_units
+        self.bad: dict[int, str] = {}  # row index -> first reason
+
+    # ---- steps -----------------------------------------------------------------------------
+
+    def read(self) -> ExperimentLog:
+        sidecar = self.read_sidecar()
+        header, cells = self.read_table()
+        columns = self.resolve_columns(header, sidecar)
+        self.check_required(columns)
+        data = self.convert(columns, cells)
+        t = data["t"].to_numpy()
+        self.mark_time(t)
+        keep = np.ones(len(data), dtype=bool)
+        if self.bad:
+            rows = sorted(self.bad)
+            if not self.drop_bad_rows:
+                raise LogFormatError(self.bad[rows[0]])
+            keep[rows] = False
+            data = data[keep].reset_index(drop=True)
+            lines = [r + 2 for r in rows]
+            shown = "; ".join(self.bad[r] for r in rows[:3])
+            warnings.warn(f"{self.where}: skipped {len(rows)} bad row(s) at lines"
+                          f" {_line_list(lines)} (first: {shown})", stacklevel=3)
+        if data.empty:
+            raise LogFormatError(f"{self.where} has no valid data rows")
+        self.check_tracker(data, keep)
+        if self.check_units:
+            self.check_plausible(columns, data)
+        meta = self.build_meta(sidecar, columns, data)
+        if self.bad:
+            rows = sorted(self.bad)
+            meta["skipped_rows"] = {"count": len(rows), "lines": [r + 2 for r in rows],
+                                    "reasons": [self.bad[r] for r in rows]}
+        return ExperimentLog(data, meta)
+
+    def read_sidecar(self) -> dict | None:
+        if not self.json_path.exists():
+            return None
+        where = str(self.json_path)
+        try:
+            meta = json.loads(self.json_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise LogFormatError(f"{where} line {exc.lineno}: not valid JSON"
+                                 f" ({exc.msg})") from None
+        if not isinstance(meta, dict):
+            raise LogFormatError(f"{where}: sidecar must be a JSON object")
+        if meta.get("format") != FORMAT:
+            raise LogFormatError(f"{where}: unknown format {meta.get('format')!r}"
+                                 f" (expected {FORMAT!r})")
+        version = meta.get("format_version")
+        if version != FORMAT_VERSION:
+            raise LogFormatError(f"{where}: unknown format_version {version!r}"
+                                 f" (this softarm reads version {FORMAT_VERSION})")
+        if not isinstance(meta.get("units", {}), dict):
+            raise LogFormatError(f"{where}: 'units' must map column names to unit strings")
+        return meta
+
+    def read_table(self) -> tuple[list[str], pd.DataFrame]:
+        if not self.csv_path.exists():
+            raise FileNotFoundError(f"log file {self.where} does not exist")
+        with open(self.csv_path, newline="", encoding="utf-8-sig") as fh:
+            header = next(csv.reader(fh), None)
+        if not header or all(not h.strip() for h in header):
+            raise LogFormatError(f"{self.where} is empty (expected a header of column names on"
+                                 " line 1)")
+        header = [h.strip() for h in header]
+        if len(header) == 1 and any(sep in header[0] for sep in ";\t"):
+            raise LogFormatError(f"{self.where} line 1: a single column {header[0]!r}; the format"
+                                 " is comma-separated")
+        for i, h in enumerate(header):
+            if not h:
+                raise LogFormatError(f"{self.where} line 1: column {i + 1} has no name")
+            if h in header[:i]:
+                raise LogFormatError(f"{self.where} line 1: column {h!r} appears twice")
+        try:
+            cells = pd.read_csv(self.csv_path, dtype=str, keep_default_na=False,
+                                na_filter=False, skip_blank_lines=False, encoding="utf-8-sig")
+        except pd.errors.ParserError as exc:
+            raise LogFormatError(f"{self.where}: {_parser_message(exc)}") from None
+        cells.columns = header
+        # Trailing blank lines carry no data (editors add them); interior ones are bad rows.
+        blank_row = cells.apply(lambda c: c.str.strip().eq("")).all(axis=1).to_numpy()
+        n = len(cells)
+        while n and blank_row[n - 1]:
+            n -= 1
+        cells = cells.iloc[:n]
+        if n == 0:
+            raise LogFormatError(f"{self.where} has a header but no data rows")
+        for i in np.flatnonzero(blank_row[:n]):
+            self.bad.setdefault(int(i), f"{self.where} line {i + 2} is blank")
+        return header, cells
+
+    def lookup(self, table: Mapping[str, str], raw: str, bare: str, stem: str | None):
+        for key in (raw, bare, stem):
+            if key is not None and key in table:
+                return key, table[key]
+        return None, None
+
+    def resolve_columns(self, header: list[str], sidecar: dict | None) -> list[_Column]:
+        used_map, used_units = set(), set()
+        side_units = (sidecar or {}).get("units", {})
+        out: list[_Column] = []
+        for raw in header:
+            m = _HEADER_UNIT.match(raw)
+            bare, header_unit = (m["name"], m["unit"].strip()) if m else (raw, None)
+            stem, suffix = None, None
+            if "_" in bare and bare not in CANONICAL_COLUMNS:
+                s, _, u = bare.rpartition("_")
+                if u in _SUFFIX_UNITS and s:
+                    stem, suffix = s, u
+            key, target = self.lookup(self.mapping, raw, bare, stem)
+            if key is not None:
+                used_map.add(key)
+            if target is None:
+                # 'p_cmd_1_kPa' is p_cmd_1 in kPa, but 'p_cmd_1_m' is just a name: a suffix
+                # only counts as a unit when it is one for the quantity it would qualify.
+                stem_group = CANONICAL_COLUMNS.get(stem) if header_unit is None else None
+                if stem_group and _normalise_unit(stem_group.quantity, suffix) is not None:
+                    target = stem
+                else:
+                    target = bare
+            elif target not in CANONICAL_COLUMNS:
+                close = difflib.get_close_matches(target, CANONICAL_COLUMNS, n=1, cutoff=0.8)
+                if close:
+                    raise LogFormatError(
+                        f"mapping for column {raw!r} of {self.where}: {target!r} is not a"
+                        f" canonical column; did you mean {close[0]!r}?")
+            ukey, arg_unit = self.lookup(self.units, raw, bare, stem)
+            if ukey is not None:
+                used_units.add(ukey)
+            declared = [(src, u) for src, u in (("argument", arg_unit), ("header", header_unit),
+                                                ("sidecar", side_units.get(target)))
+                        if u not in (None, "")]
+            col = self.declare(raw, target, declared, suffix)
+            out.append(col)
+        for table, used, what in ((self.mapping, used_map, "mapping"),
+                                  (self.units, used_units, "units")):
+            for key in table:
+                if key not in used:
+                    close = difflib.get_close_matches(key, header, n=1, cutoff=0.6)
+                    hint = f"; did you mean {close[0]!r}?" if close else ""
+                    raise LogFormatError(f"{what} names column {key!r}, which is not in"
+                                         f" {self.where}{hint}")
+        names = [c.name for c in out]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                others = [c.raw for c in out if c.name == name]
+                raise LogFormatError(f"{self.where}: columns {', '.join(map(repr, others))}"
+                                     f" all map to {name!r}")
+        return out
+
+    def declare(self, raw: str, target: str, declared, suffix: str | None) -> _Column:
+        g = CANONICAL_COLUMNS.get(target)
+        if g is None:  # extra column: the unit is only carried along
+            unit = declared[0][1] if declared else ""
+            return _Column(raw, target, unit, declared[0][0] if declared else "default")
+        normalised = []
+        for src, u in declared:
+            nu = _normalise_unit(g.quantity, u)
+            if nu is None:
+                raise LogFormatError(
+                    f"column {raw!r} in {self.where}: unit {u!r} ({src}) is not a {g.quantity}"
+                    f" unit; supported: {', '.join(UNITS[g.quantity])}")
+            normalised.append((src, nu))
+        if len({u for _, u in normalised}) > 1:
+            desc = ", ".join(f"{u!r} ({src})" for src, u in normalised)
+            raise LogFormatError(f"column {raw!r} in {self.where}: conflicting units {desc}")
+        if normalised:
+            return _Column(raw, target, normalised[0][1], normalised[0][0])
+        if suffix is not None:
+            nu = _normalise_unit(g.quantity, suffix)
+            if nu is not None:  # a suffix of another quantity is not a unit, just a name part
+                return _Column(raw, target, nu, "suffix")
+        return _Column(raw, target, None, "default")
+
+    def check_required(self, columns: list[_Column]) -> None:
+        present = {c.name for c in columns}
+        for gname in self.require:
+            g = _GROUPS[gname]
+            missing = [c for c in g.columns if c not in present]
+            if not missing:
+                continue
+            candidates = [c.raw for c in columns if c.name not in CANONICAL_COLUMNS]
+            close = [(m, difflib.get_close_matches(m, candidates, n=1, cutoff=0.6))
+                     for m in missing]
+            guesses = [(m, c[0]) for m, c in close if c]
+            if len(missing) == 1:
+                msg = f"column {missing[0]!r} missing in {self.where}"
+                if guesses:
+                    msg += f"; did you mean {guesses[0][1]!r}?"
+            else:
+                msg = (f"columns {', '.join(map(repr, missing))} missing in {self.where}"
+                       f" (required group {gname!r})")
+                if guesses:
+                    msg += f"; did you mean {', '.join(repr(c) for _, c in guesses)}?"
+            if guesses:
+                msg += (" (pass mapping={" + ", ".join(f"{c!r}: {m!r}" for m, c in guesses)
+                        + "})")
+            raise LogFormatError(msg)
+
+    def convert(self, columns: list[_Column], cells: pd.DataFrame) -> pd.DataFrame:
+        out: dict[str, Any] = {}
+        required = {c for g in self.require for c in _GROUPS[g].columns}
+        for j, col in enumerate(columns):
+            text = cells.iloc[:, j].str.strip().to_numpy(dtype=object)
+            g = CANONICAL_COLUMNS.get(col.name)
+            if g is None:
+                out[col.name] = _extra_values(text)
+                continue
+            values = self.parse_numbers(col, g, text, col.name in required)
+            unit = col.unit or g.unit
+            factor = _unit_factor(g.quantity, unit, self.counts_to_m)
+            if g.name == "counts":
+                ok = np.isfinite(values)
+                frac = ok & (values != np.round(values))
+                for i in np.flatnonzero(frac):
+                    self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
+                                        f" {i + 2} is not an integer count: {text[i]!r}")
+                values = np.where(ok & ~frac, values, 0).astype(np.int64)
+            elif factor != 1.0:
+                values = values * factor
+            out[col.name] = values
+        return pd.DataFrame(out)
+
+    def parse_numbers(self, col: _Column, g: ColumnGroup, text: np.ndarray,
+                      required: bool) -> np.ndarray:
+        blank = text == ""
+        nan_text = pd.Series(text).str.lower().isin(_NAN_TEXT).to_numpy()
+        missing = blank | nan_text
+        values = np.full(text.size, np.nan)
+        filled = np.flatnonzero(~missing)
+        try:
+            # Python's float() (which numpy uses for str objects) is correctly rounded, so
+            # written logs read back bit for bit.
+            values[filled] = np.asarray(text[filled], dtype=float)
+        except ValueError:
+            for i in filled:
+                try:
+                    values[i] = float(text[i])
+                except ValueError:
+                    self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
+                                        f" {i + 2} is not a number: {text[i]!r}")
+        name = _label(col)
+        for i in np.flatnonzero(np.isinf(values)):
+            self.bad.setdefault(int(i), f"column {name} in {self.where} line {i + 2} is not"
+                                f" finite: {text[i]!r}")
+        if not g.blanks:
+            what = "required" if required else "present"
+            for i in np.flatnonzero(missing):
+                kind = "blank" if blank[i] else f"NaN ({text[i]!r})"
+                self.bad.setdefault(int(i), f"column {name} in {self.where} line {i + 2} is"
+                                    f" {kind}; a {what} column must hold a number on every row")
+        return values
+
+    def mark_time(self, t: np.ndarray) -> None:
+        if not self.bad and np.all(np.diff(t) > 0):
+            return
+        ok = np.ones(t.size, dtype=bool)
+        ok[list(self.bad)] = False
+        last, last_i = -np.inf, None
+        # Running maximum over the rows kept so far: a row that goes back in time is bad.
+        for i in np.flatnonzero(ok):
+            if t[i] > last:
+                last, last_i = t[i], i
+            else:
+                self.bad[int(i)] = (f"column 't' in {self.where} line {i + 2} is not strictly"
+                                    f" increasing: {t[i]!r} after {last!r} (line {last_i + 2})")
+
+    def check_tracker(self, data: pd.DataFrame, keep: np.ndarray) -> None:
+        lines = np.flatnonzero(keep) + 2
+        _check_tracker_rows(data, self.where, line_of=lambda i: int(lines[i]))
+        if "cam" in self.require and data[list(_GROUPS["cam"].columns)].isna().all(axis=None):
+            raise LogFormatError(f"{self.where}: tracker columns x_cam, y_cam, z_cam are all blank")
+
+    def check_plausible(self, columns: list[_Column], data: pd.DataFrame) -> None:
+        for col in columns:
+            g = CANONICAL_COLUMNS.get(col.name)
+            if g is None or col.unit_from == "sidecar":
+                continue
+            unit = col.unit or g.unit
+            factor = _unit_factor(g.quantity, unit, self.counts_to_m)
+            values = data[col.name].to_numpy(dtype=float)
+            label = _label(col)
+            if g.name == "t":
+                rate_check = _median_step_check(values, factor)
+                if rate_check is not None:
+                    step_raw, suggestion = rate_check
+                    raise LogFormatError(
+                        f"column {label} in {self.where}: median time step {step_raw!r}"
+                        f" declared as {unit} looks like {suggestion}; declare the unit, e.g."
+                        f" units={{{col.raw!r}: {suggestion!r}}} or a header"
+                        f" '{col.name} [{suggestion}]'")
+                continue
+            lo, hi = g.plausible
+            finite = values[np.isfinite(values)]
+            if finite.size == 0 or unit.startswith("counts"):
+                continue
+            peak = float(np.max(np.abs(finite)))
+            peak_raw = float(f"{peak / factor:.12g}")
+            if (not math.isnan(hi) and peak > hi) or (not math.isnan(lo) and 0 < peak < lo):
+                guess = _suggest_unit(g, peak_raw, self.counts_to_m)
+                if guess:
+                    how = f"look like {guess[0]}" + (f" (or {', '.join(guess[1:])})"
+                                                     if len(guess) > 1 else "")
+                else:
+                    how = f"are implausible for {g.description}"
+                raise LogFormatError(
+                    f"column {label} in {self.where}: values up to {peak_raw!r} declared as"
+                    f" {unit} {how}; declare the unit with units= or a '[unit]' header, or"
+                    f" pass check_units=False")
+
+    def build_meta(self, sidecar: dict | None, columns: list[_Column],
+                   data: pd.DataFrame) -> dict:
+        if sidecar:
+            meta = dict(sidecar)
+        else:
+            # Without a sidecar the file's modification time is the best creation time known.
+            mtime = _dt.datetime.fromtimestamp(self.csv_path.stat().st_mtime, _dt.timezone.utc)
+            meta = {"source": "recorded", "created": mtime.isoformat(timespec="seconds")}
+        meta.pop("skipped_rows", None)
+        meta["units"] = {c.name: c.unit or "" for c in columns if c.name not in CANONICAL_COLUMNS}
+        converted = {c.name: c.unit for c in columns
+                     if c.name in CANONICAL_COLUMNS and c.unit not in (None, CANONICAL_COLUMNS[
+                         c.name].unit)}
+        meta = _complete_meta(meta, data, self.where)
+        rate = _median_rate(data["t"].to_numpy())
+        declared_rate = meta.get("sample_rate_hz")
+        if sidecar and declared_rate and rate and abs(rate / declared_rate - 1) > _RATE_TOLERANCE:
+            raise LogFormatError(f"{self.json_path}: sample_rate_hz {declared_rate!r} does not"
+                                 f" match the median time step of {self.where} ({rate!r} Hz)")
+        if self.mapping:
+            meta["imported_mapping"] = {c.raw: c.name for c in columns if c.raw != c.name}
+        if converted:
+            meta["converted_from_units"] = converted
+        return meta
+
+
+def _label(col: _Column) -> str:
+    """How error messages name a column: as the user wrote it, with its canonical name."""
+    return repr(col.raw) if col.raw == col.name else f"{col.raw!r} ({col.name})"
+
+
+def _extra_values(text: np.ndarray) -> np.ndarray:
+    """Extra columns pass through: integers, booleans or floats when every cell is one (blank
+    cells make a float column NaN there), else the text as is."""
+    filled = text != ""
+    if filled.all():
+        try:
+            return np.asarray(text, dtype=np.int64)
+        except (ValueError, OverflowError):
+            pass
+        if np.isin(text, ("True", "False")).all():
+            return text == "True"
+    values = np.full(text.size, np.nan)
+    try:
+        values[filled] = np.asarray(text[filled], dtype=float)
+    except ValueError:
+        return text
+    return values
+
+
+def _median_step_check(t_raw: np.ndarray, factor: float) -> tuple[float, str] | None:
+    """(median step in declared unit, suggested unit) if the step is implausible, else None."""
+    if t_raw.size < 2:
+        return None
+    step_raw = float(np.median(np.diff(t_raw))) / factor
+    step_raw = float(f"{step_raw:.12g}")
+    lo, hi = _TIME_STEP_RANGE
+    if lo <= step_raw * factor <= hi:
+        return None
+    for unit, f in UNITS["time"].items():
+        if lo <= step_raw * f <= hi:
+            return step_raw, unit
+    return step_raw, "another unit"
+
+
+def _parser_message(exc: Exception) -> str:
+    msg = str(exc).strip()
+    m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", msg)
+    if m:
+        return f"line {m[2]} has {m[3]} fields, the header has {m[1]}"
+    return msg
+
+
+def _line_list(lines: list[int], limit: int = 10) -> str:
+    shown = ", ".join(map(str, lines[:limit]))
+    return shown + (f", ... ({len(lines) - limit} more)" if len(lines) > limit else "")
