@@ -17,7 +17,7 @@ from typing import Callable
 import numba as nb
 import numpy as np
 
-from .dynamics import FD_WORK, forward_dynamics
+from .dynamics import forward_dynamics
 from .parameters import Arm
 
 #: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
@@ -40,12 +40,12 @@ def benchmark(name: str, description: str):
 
 
 @nb.njit(cache=True)
-def _fd_loop(p, q, qd, tau, h, f, n, qdd, work):
+def _fd_loop(p, q, qd, tau, h, f, n, qdd):
     acc = 0.0
     for i in range(n):
         # perturb the state so that nothing can be hoisted out of the loop
         q[0] = 0.01 + 1e-9 * (i & 1023)
-        forward_dynamics(p, q, qd, tau, h, f, qdd, work)
+        forward_dynamics(p, q, qd, tau, h, f, qdd)
         acc += qdd[0]
     return acc
 
@@ -68,10 +68,10 @@ def bench_dynamics(quick: bool = False) -> dict:
     tau = np.array([10.0, 12.0, 14.0])
     h = np.array([0.1, 0.2, 0.3])
     f = np.zeros(3)
-    qdd, work = np.empty(3), np.empty(FD_WORK)
+    qdd = np.empty(3)
     n = 20_000 if quick else 200_000
-    _fd_loop(p, q, qd, tau, h, f, 10, qdd, work)
-    t = _median_time(lambda: _fd_loop(p, q, qd, tau, h, f, n, qdd, work), 5 if quick else 9)
+    _fd_loop(p, q, qd, tau, h, f, 10, qdd)
+    t = _median_time(lambda: _fd_loop(p, q, qd, tau, h, f, n, qdd), 5 if quick else 9)
     q = np.array([0.01, 0.02, 0.03])
     arm.forward_dynamics(q, qd, tau, h)
     m = 2_000 if quick else 20_000

@@ -20,8 +20,8 @@ F1 = int f1, F2 = int f2. Since z = A q + b is linear, M = A^T M_z A, C = A^T C_
 G = A^T dV/dz. Christoffel symbols (paper Eq. 8) are formed from dM_z/dz in closed form.
 
 All functions are ``numba.njit(cache=True)`` kernels on float64 arrays taking ``p = Arm.vector``.
-The ``*_into`` kernels write into caller-provided arrays and allocate nothing: they are the
-ones the closed-loop simulator calls.
+`forward_dynamics` and the ``*_into`` kernels write into caller-provided arrays and take a
+scratch `workspace()`; they allocate nothing and are the ones the closed-loop simulator calls.
 """
 
 from __future__ import annotations
@@ -32,33 +32,48 @@ import numba as nb
 import numpy as np
 
 from . import _series
-from .kinematics import a_matrix, shape_functions, tip_jacobian_z, z_of_q, _COSB, _SINB
+from .kinematics import _COSB, _SINB, _SQ3, a_matrix, shape_scalars, z_of_q
 from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
            "hysteresis_rate", "forward_dynamics", "forward_dynamics_alloc", "potential_energy",
-           "model_z_into", "NWORK"]
+           "model_z_into", "workspace", "mass_gravity_into", "mass_gravity_coriolis_into",
+           "velocity_product_into",
+           "NWORK"]
 
 _DYN = _series.DYN
 _ND = _series.N_DYN
 
+jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, error_model="numpy")
 
 #: size of the scratch buffer that `model_z_into` needs
 NWORK = 14
 
 
-@jit
+@jit_inline
 def _integrals(x, c):
     """A1, A2, A3, A4, B1, F1, F2 and their x-derivatives at x = phi^2, into c (14,)."""
+    # terms needed for float64 resolution grow with x (measured in tests/test_dynamics.py);
+    # the circle of the paper has x ~ 0.3, where 10 of the 36 stored terms suffice
+    if x <= 0.5:
+        n = 10
+    elif x <= 2.0:
+        n = 13
+    elif x <= 9.0:
+        n = 18
+    elif x <= 25.0:
+        n = 23
+    else:
+        n = _ND
     for j in range(14):
-        c[j] = _DYN[_ND - 1, j]
-    for k in range(_ND - 2, -1, -1):
+        c[j] = _DYN[n - 1, j]
+    for k in range(n - 2, -1, -1):
         for j in range(14):
             c[j] = c[j] * x + _DYN[k, j]
 
 
-@jit
+@jit_inline
 def model_z_into(p, z, mz, dmz, gz, c):
     """Inertia M_z (3, 3), its derivatives dmz[i] = dM_z/dz_i (3, 3, 3) and gravity dV/dz (3,).
 
@@ -133,7 +148,7 @@ def model_z_into(p, z, mz, dmz, gz, c):
     gz[2] = -m * (F1 * gp + F2 * gzz)
 
 
-@jit
+@jit_inline
 def _congruence(a, mz, out):
     """out = A^T mz A for 3x3 matrices."""
     for i in range(3):
@@ -181,7 +196,7 @@ def mass_matrix_derivative(p, q):
     return out
 
 
-@jit
+@jit_inline
 def _christoffel_z(dmz, zd, cz):
     """C_z[k, j] = sum_i 1/2 (dM[k,j]/dz_i + dM[k,i]/dz_j - dM[i,j]/dz_k) zd_i (paper Eq. 8)."""
     for k in range(3):
@@ -226,7 +241,7 @@ def potential_energy(p, q):
     return vg + ve
 
 
-@jit
+@jit_inline
 def hysteresis_rate_into(p, qd, h, out):
     """Bouc–Wen rate form (MODEL.md §2), written into out (3,) [N/s].
 
@@ -247,25 +262,98 @@ def hysteresis_rate(p, qd, h):
 
 
 @jit
-def _solve_spd3(m, b, x):
-    """x = m^-1 b for a symmetric positive definite 3x3 m (Cholesky, no pivoting needed)."""
-    l00 = math.sqrt(m[0, 0])
-    l10 = m[1, 0] / l00
-    l20 = m[2, 0] / l00
-    l11 = math.sqrt(m[1, 1] - l10 * l10)
-    l21 = (m[2, 1] - l20 * l10) / l11
-    l22 = math.sqrt(m[2, 2] - l20 * l20 - l21 * l21)
-    y0 = b[0] / l00
-    y1 = (b[1] - l10 * y0) / l11
-    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
-    x[2] = y2 / l22
-    x[1] = (y1 - l21 * x[2]) / l11
-    x[0] = (y0 - l10 * x[1] - l20 * x[2]) / l00
+def workspace():
+    """Scratch arrays for `mass_gravity_coriolis_into` (the full Christoffel matrix)."""
+    return (np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3, 3)), np.zeros(3),
+            np.zeros(NWORK), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))
 
 
-@jit
-def forward_dynamics(p, q, qd, tau, h, f_tip, qdd, work):
-    """qdd (3,) [m/s^2] of the equation of motion; allocation-free.
+@jit_inline
+def _coefficients(p, u, v, s):
+    """The scalar coefficients of T and V at z = (u, v, s), without arrays (hot path).
+
+    Returns a, b, e, c; their x-derivatives a_x, b_x, e_x, c_x and s-derivatives a_s, b_s,
+    e_s (c_s = 0); and dV/dz = (g_u, g_v, g_s). See the module docstring for the definitions.
+    """
+    m, ixx, izz = p[P_M], p[P_IXX], p[P_IZZ]
+    x = u * u + v * v
+    if x <= 0.5:
+        n = 10
+    elif x <= 2.0:
+        n = 13
+    elif x <= 9.0:
+        n = 18
+    elif x <= 25.0:
+        n = 23
+    else:
+        n = _ND
+    k = n - 1
+    a1, a2, a3, a4, b1, F1, F2 = (_DYN[k, 0], _DYN[k, 1], _DYN[k, 2], _DYN[k, 3], _DYN[k, 4],
+                                  _DYN[k, 5], _DYN[k, 6])
+    a1x, a2x, a3x, a4x, b1x, F1x, F2x = (_DYN[k, 7], _DYN[k, 8], _DYN[k, 9], _DYN[k, 10],
+                                         _DYN[k, 11], _DYN[k, 12], _DYN[k, 13])
+    for k in range(n - 2, -1, -1):
+        a1 = a1 * x + _DYN[k, 0]
+        a2 = a2 * x + _DYN[k, 1]
+        a3 = a3 * x + _DYN[k, 2]
+        a4 = a4 * x + _DYN[k, 3]
+        b1 = b1 * x + _DYN[k, 4]
+        F1 = F1 * x + _DYN[k, 5]
+        F2 = F2 * x + _DYN[k, 6]
+        a1x = a1x * x + _DYN[k, 7]
+        a2x = a2x * x + _DYN[k, 8]
+        a3x = a3x * x + _DYN[k, 9]
+        a4x = a4x * x + _DYN[k, 10]
+        b1x = b1x * x + _DYN[k, 11]
+        F1x = F1x * x + _DYN[k, 12]
+        F2x = F2x * x + _DYN[k, 13]
+    rot = ixx * b1 + izz * a1
+    rotx = ixx * b1x + izz * a1x
+    ms2 = m * s * s
+    a = ms2 * a1 + ixx / 3.0 + x * rot
+    b = ms2 * a2 - rot
+    e = m * s * a3
+    c = m * a4
+    ax = ms2 * a1x + rot + x * rotx
+    bx = ms2 * a2x - rotx
+    ex = m * s * a3x
+    cx = m * a4x
+    as_ = 2.0 * m * s * a1
+    bs = 2.0 * m * s * a2
+    es = m * a3
+    gx, gy, gz = p[P_G], p[P_G + 1], p[P_G + 2]
+    gp = gx * u + gy * v
+    w = 2.0 * (F1x * gp + F2x * gz)
+    gu = -m * s * (u * w + F1 * gx)
+    gv = -m * s * (v * w + F1 * gy)
+    gs = -m * (F1 * gp + F2 * gz)
+    return a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs
+
+
+@jit_inline
+def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
+    """C_z(z, zd) zd in closed form, from Lagrange's equations of
+    2T = a |rhod|^2 + b sigma^2 + 2 e sigma sd + c sd^2:
+
+        h_rho = (2 a_x sigma + a_s sd) rhod
+                + ((b - a_x)|rhod|^2 + b_x sigma^2 + b_s sigma sd + (e_s - c_x) sd^2) rho
+        h_s   = (e - a_s / 2)|rhod|^2 + (2 e_x - b_s / 2) sigma^2 + 2 c_x sigma sd
+
+    (tests check it against the Christoffel symbols of `coriolis_matrix`).
+    """
+    sig = u * ud + v * vd
+    w2 = ud * ud + vd * vd
+    k1 = 2.0 * ax * sig + as_ * sd
+    k2 = (b - ax) * w2 + bx * sig * sig + bs * sig * sd + (es - cx) * sd * sd
+    hu = k1 * ud + k2 * u
+    hv = k1 * vd + k2 * v
+    hs = (e - 0.5 * as_) * w2 + (2.0 * ex - 0.5 * bs) * sig * sig + 2.0 * cx * sig * sd
+    return hu, hv, hs
+
+
+@jit_inline
+def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
+    """qdd (3,) [m/s^2] of the equation of motion; allocation-free, scalars only.
 
     Parameters
     ----------
@@ -276,80 +364,116 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd, work):
         at the tip in the base frame [N].
     qdd : (3,) float
         Output accelerations.
-    work : (>= 64,) float
-        Scratch buffer (see `new_work`).
 
     Notes
     -----
     Solved in z: M_z zdd = A^-T (tau - D qd - K q - H) + J_z^T f - dV/dz - C_z zd, then
-    qdd = A^-1 zdd; C_z zd is formed as Mdot zd - 1/2 d(zd^T M zd)/dz, cheaper than C.
+    qdd = A^-1 zdd, with M_z = [[a I + b rho rho^T, e rho], [e rho^T, c]].
     """
-    z = work[0:3]
-    zd = work[3:6]
-    mz = work[6:15].reshape((3, 3))
-    dmz = work[15:42].reshape((3, 3, 3))
-    gz = work[42:45]
-    c = work[45:45 + NWORK]
-    fz = work[59:62]
-    zdd = work[62:65]
     r = p[P_R]
-    z_of_q(p, q, z)
-    zd[0] = (qd[1] + qd[2] - 2.0 * qd[0]) / (3.0 * r)
-    zd[1] = (qd[2] - qd[1]) / (math.sqrt(3.0) * r)
-    zd[2] = (qd[0] + qd[1] + qd[2]) / 3.0
-    model_z_into(p, z, mz, dmz, gz, c)
+    ir = 1.0 / r
+    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    v = (q[2] - q[1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
+    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
+    vd = (qd[2] - qd[1]) * (ir / _SQ3)
+    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
+    a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = _coefficients(p, u, v, s)
+    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
     # generalised non-conservative forces in q, pulled back to z by A^-T
-    for j in range(3):
-        fz[j] = 0.0
+    fu, fv, fs = -gu - hu, -gv - hv, -gs - hs
     for i in range(3):
         fq = tau[i] - p[P_D + i] * qd[i] - p[P_K + i] * q[i] - h[i]
-        fz[0] -= r * _COSB[i] * fq
-        fz[1] -= r * _SINB[i] * fq
-        fz[2] += fq
-    # external tip force through the tip Jacobian (in z)
+        fu -= r * _COSB[i] * fq
+        fv -= r * _SINB[i] * fq
+        fs += fq
     if f_tip[0] != 0.0 or f_tip[1] != 0.0 or f_tip[2] != 0.0:
-        f = np.empty(8)
-        jz = np.empty((3, 3))
-        shape_functions(z[0] * z[0] + z[1] * z[1], f)
-        tip_jacobian_z(z, f, jz)
-        for j in range(3):
-            fz[j] += jz[0, j] * f_tip[0] + jz[1, j] * f_tip[1] + jz[2, j] * f_tip[2]
-    # Coriolis/centrifugal: C_z zd = Mdot zd - 1/2 d(zd^T M zd)/dz
-    for k in range(3):
-        acc = 0.0
-        for i in range(3):
-            for j in range(3):
-                acc += (dmz[i, k, j] - 0.5 * dmz[k, i, j]) * zd[i] * zd[j]
-        fz[k] -= acc + gz[k]
-    _solve_spd3(mz, fz, zdd)
+        f1, f2, _, f1p, f2p, _, _, _ = shape_scalars(u * u + v * v)
+        fu += s * ((f1 + 2.0 * u * u * f1p) * f_tip[0] + 2.0 * u * v * f1p * f_tip[1]
+                   + 2.0 * u * f2p * f_tip[2])
+        fv += s * (2.0 * u * v * f1p * f_tip[0] + (f1 + 2.0 * v * v * f1p) * f_tip[1]
+                   + 2.0 * v * f2p * f_tip[2])
+        fs += f1 * u * f_tip[0] + f1 * v * f_tip[1] + f2 * f_tip[2]
+    # M_z zdd = f by the adjugate (one division; M_z is far from singular)
+    m00, m01, m02 = a + b * u * u, b * u * v, e * u
+    m11, m12, m22 = a + b * v * v, e * v, c
+    c00 = m11 * m22 - m12 * m12
+    c01 = m02 * m12 - m01 * m22
+    c02 = m01 * m12 - m02 * m11
+    c11 = m00 * m22 - m02 * m02
+    c12 = m01 * m02 - m00 * m12
+    c22 = m00 * m11 - m01 * m01
+    inv = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+    uu = (c00 * fu + c01 * fv + c02 * fs) * inv
+    vv = (c01 * fu + c11 * fv + c12 * fs) * inv
+    ss = (c02 * fu + c12 * fv + c22 * fs) * inv
     for i in range(3):
-        qdd[i] = zdd[2] - r * (zdd[0] * _COSB[i] + zdd[1] * _SINB[i])
-
-
-#: length of the scratch buffer `forward_dynamics` needs
-FD_WORK = 72
+        qdd[i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
 
 
 @jit
 def forward_dynamics_alloc(p, q, qd, tau, h, f_tip):
     """Allocating convenience form of `forward_dynamics`; returns qdd (3,)."""
     qdd = np.empty(3)
-    work = np.empty(FD_WORK)
-    forward_dynamics(p, q, qd, tau, h, f_tip, qdd, work)
+    forward_dynamics(p, q, qd, tau, h, f_tip, qdd)
     return qdd
 
 
-@jit
-def forward_dynamics_general_into(p, q, qd, tau, h, jq_t_f, qdd, work):
-    """Like `forward_dynamics`, but with the external generalised force J^T F (3,) given in q.
-
-    Used for loads at arbitrary points of the end plate (payload strings, disturbances).
-    """
-    zero = work[65:68]
-    zero[0] = 0.0
-    zero[1] = 0.0
-    zero[2] = 0.0
-    tot = work[68:71]
+@jit_inline
+def mass_gravity_into(p, q, mq, gq):
+    """M(q) (3, 3) and G(q) (3,) into caller arrays; scalars only, no allocation."""
+    ir = 1.0 / p[P_R]
+    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    v = (q[2] - q[1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
+    a, b, e, c, _, _, _, _, _, _, _, gu, gv, gs = _coefficients(p, u, v, s)
+    m00, m01, m02 = a + b * u * u, b * u * v, e * u
+    m11, m12, m22 = a + b * v * v, e * v, c
+    ku, kv = ir / 3.0, ir / _SQ3
+    # columns i of A = dz/dq
+    au = (-2.0 * ku, ku, ku)
+    av = (0.0, -kv, kv)
+    t = 1.0 / 3.0
     for i in range(3):
-        tot[i] = tau[i] + jq_t_f[i]
-    forward_dynamics(p, q, qd, tot, h, zero, qdd, work)
+        bu = m00 * au[i] + m01 * av[i] + m02 * t
+        bv = m01 * au[i] + m11 * av[i] + m12 * t
+        bs = m02 * au[i] + m12 * av[i] + m22 * t
+        for j in range(i, 3):
+            val = au[j] * bu + av[j] * bv + t * bs
+            mq[i, j] = val
+            mq[j, i] = val
+        gq[i] = au[i] * gu + av[i] * gv + t * gs
+
+
+@jit_inline
+def velocity_product_into(p, q, qd, out):
+    """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
+    ir = 1.0 / p[P_R]
+    r = p[P_R]
+    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    v = (q[2] - q[1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
+    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
+    vd = (qd[2] - qd[1]) * (ir / _SQ3)
+    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
+    a, b, e, c, ax, bx, ex, cx, as_, bs, es, _, _, _ = _coefficients(p, u, v, s)
+    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
+    # generalised forces pull back by A^T
+    ku, kv = ir / 3.0, ir / _SQ3
+    out[0] = -2.0 * ku * hu + hs / 3.0
+    out[1] = ku * hu - kv * hv + hs / 3.0
+    out[2] = ku * hu + kv * hv + hs / 3.0
+
+
+@jit
+def mass_gravity_coriolis_into(p, q, qd, mq, gq, cq, ws):
+    """M (3, 3), G (3,) and the full Christoffel matrix C(q, qd) (3, 3); ws from `workspace()`."""
+    mass_gravity_into(p, q, mq, gq)
+    z, zd, mz, dmz, gz, c, a, cz = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[8], ws[9]
+    z_of_q(p, q, z)
+    model_z_into(p, z, mz, dmz, gz, c)
+    a_matrix(p, a)
+    for k in range(3):
+        zd[k] = a[k, 0] * qd[0] + a[k, 1] * qd[1] + a[k, 2] * qd[2]
+    _christoffel_z(dmz, zd, cz)
+    _congruence(a, cz, cq)

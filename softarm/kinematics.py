@@ -29,7 +29,8 @@ from .parameters import P_L0, P_R
 
 __all__ = ["configuration", "transform", "tip_position", "jacobian", "inverse_kinematics",
            "z_of_q", "q_of_z", "shape_functions", "tip_z", "tip_jacobian_z", "tip_bias_z",
-           "point_jacobian", "reference_from_task"]
+           "point_jacobian", "point_jacobian_into", "shape_scalars",
+           "reference_from_task", "tip_positions"]
 
 _KIN = _series.KIN
 _SQ3 = math.sqrt(3.0)
@@ -38,20 +39,21 @@ _NK = _series.N_KIN
 _COSB = np.array([1.0, -0.5, -0.5])
 _SINB = np.array([0.0, _SQ3 / 2.0, -_SQ3 / 2.0])
 
+jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, fastmath=False, error_model="numpy")
 
 
 # --------------------------------------------------------------------------- coordinates
-@jit
+@jit_inline
 def z_of_q(p, q, z):
     """z = (u, v, s) of elongations q (3,); written into z (3,)."""
-    r = p[P_R]
-    z[0] = (q[1] + q[2] - 2.0 * q[0]) / (3.0 * r)
-    z[1] = (q[2] - q[1]) / (_SQ3 * r)
-    z[2] = p[P_L0] + (q[0] + q[1] + q[2]) / 3.0
+    ir = 1.0 / p[P_R]
+    z[0] = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    z[1] = (q[2] - q[1]) * (ir / _SQ3)
+    z[2] = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
 
 
-@jit
+@jit_inline
 def q_of_z(p, z, q):
     """Elongations q (3,) of z = (u, v, s): l_i = s - L0 - r (u cos b_i + v sin b_i)."""
     r = p[P_R]
@@ -59,7 +61,7 @@ def q_of_z(p, z, q):
         q[i] = z[2] - p[P_L0] - r * (z[0] * _COSB[i] + z[1] * _SINB[i])
 
 
-@jit
+@jit_inline
 def a_matrix(p, a):
     """A = dz/dq (3, 3), constant."""
     r = p[P_R]
@@ -68,17 +70,55 @@ def a_matrix(p, a):
     a[2, 0], a[2, 1], a[2, 2] = 1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0
 
 
-@jit
+@jit_inline
 def shape_functions(y, out):
     """F1, F2, F3, F1', F2', F3', F1'', F2'' at xi = 1 as functions of y = phi^2.
 
     Written into out (8,); ' = d/dy. Evaluated by Horner on the exact Taylor series.
     """
+    if y <= 0.5:
+        n = 9
+    elif y <= 2.0:
+        n = 11
+    elif y <= 9.0:
+        n = 15
+    elif y <= 25.0:
+        n = 18
+    else:
+        n = _NK
     for j in range(8):
-        out[j] = _KIN[_NK - 1, j]
-    for k in range(_NK - 2, -1, -1):
+        out[j] = _KIN[n - 1, j]
+    for k in range(n - 2, -1, -1):
         for j in range(8):
             out[j] = out[j] * y + _KIN[k, j]
+
+
+@jit_inline
+def shape_scalars(y):
+    """`shape_functions` as a tuple of 8 scalars (no array: for the hot paths)."""
+    if y <= 0.5:
+        n = 9
+    elif y <= 2.0:
+        n = 11
+    elif y <= 9.0:
+        n = 15
+    elif y <= 25.0:
+        n = 18
+    else:
+        n = _NK
+    k = n - 1
+    f0, f1, f2, f3 = _KIN[k, 0], _KIN[k, 1], _KIN[k, 2], _KIN[k, 3]
+    f4, f5, f6, f7 = _KIN[k, 4], _KIN[k, 5], _KIN[k, 6], _KIN[k, 7]
+    for k in range(n - 2, -1, -1):
+        f0 = f0 * y + _KIN[k, 0]
+        f1 = f1 * y + _KIN[k, 1]
+        f2 = f2 * y + _KIN[k, 2]
+        f3 = f3 * y + _KIN[k, 3]
+        f4 = f4 * y + _KIN[k, 4]
+        f5 = f5 * y + _KIN[k, 5]
+        f6 = f6 * y + _KIN[k, 6]
+        f7 = f7 * y + _KIN[k, 7]
+    return f0, f1, f2, f3, f4, f5, f6, f7
 
 
 # --------------------------------------------------------------------------- configuration
@@ -131,7 +171,7 @@ def transform(p, q, xi):
 
 
 # --------------------------------------------------------------------------- tip
-@jit
+@jit_inline
 def tip_z(z, f, out):
     """Tip position (3,) from z and shape functions f (from `shape_functions`)."""
     out[0] = z[2] * f[0] * z[0]
@@ -139,7 +179,7 @@ def tip_z(z, f, out):
     out[2] = z[2] * f[1]
 
 
-@jit
+@jit_inline
 def tip_jacobian_z(z, f, jz):
     """d tip / dz (3, 3) from z and shape functions f."""
     u, v, s = z[0], z[1], z[2]
@@ -196,53 +236,60 @@ def jacobian(p, q):
     return jz @ a
 
 
-@jit
-def point_jacobian(p, q, c, pos, jq):
+@jit_inline
+def point_jacobian_into(p, q, c, pos, jq):
     """Position (3,) and Jacobian (3, 3) d/dq of the end-plate point at offset c (3,).
 
     c is given in the tip frame; the point is tip + R(1) c. Its Jacobian is
-    J_tip + R [Wb_j]x c with Wb the body angular Jacobian of the end plate. Results are
-    written into pos (3,) and jq (3, 3).
+    J_tip + R [Wb_j]x c with Wb the body angular Jacobian of the end plate,
+    Wb = (I - f1 W + f3 W^2) dw/dz, w = (-v, u, 0). Written into pos (3,) and jq (3, 3);
+    scalars only, no allocation.
     """
-    z = np.empty(3)
-    f = np.empty(8)
-    jz = np.empty((3, 3))
-    a = np.empty((3, 3))
-    rot = np.empty((3, 3))
-    tip = np.empty(3)
-    z_of_q(p, q, z)
-    u, v = z[0], z[1]
+    ir = 1.0 / p[P_R]
+    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    v = (q[2] - q[1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
     x = u * u + v * v
-    shape_functions(x, f)
-    tip_z(z, f, tip)
-    tip_jacobian_z(z, f, jz)
-    f1, f2, f3 = f[0], f[1], f[2]
-    rot[0, 0] = 1.0 - f1 * u * u
-    rot[0, 1] = -f1 * u * v
-    rot[0, 2] = f2 * u
-    rot[1, 0] = -f1 * u * v
-    rot[1, 1] = 1.0 - f1 * v * v
-    rot[1, 2] = f2 * v
-    rot[2, 0] = -f2 * u
-    rot[2, 1] = -f2 * v
-    rot[2, 2] = 1.0 - f1 * x
-    for i in range(3):
-        pos[i] = tip[i] + rot[i, 0] * c[0] + rot[i, 1] * c[1] + rot[i, 2] * c[2]
-    # body angular Jacobian columns (d omega_b / d ud, d omega_b / d vd); s does not rotate
-    wb = np.empty((3, 2))
-    wb[0, 0], wb[1, 0], wb[2, 0] = -f3 * u * v, 1.0 - f3 * v * v, f1 * v
-    wb[0, 1], wb[1, 1], wb[2, 1] = -1.0 + f3 * u * u, f3 * u * v, -f1 * u
-    for j in range(2):
-        # w x c in the tip frame, then rotated to the base frame
-        wc0 = wb[1, j] * c[2] - wb[2, j] * c[1]
-        wc1 = wb[2, j] * c[0] - wb[0, j] * c[2]
-        wc2 = wb[0, j] * c[1] - wb[1, j] * c[0]
-        for i in range(3):
-            jz[i, j] += rot[i, 0] * wc0 + rot[i, 1] * wc1 + rot[i, 2] * wc2
-    a_matrix(p, a)
-    for i in range(3):
-        for j in range(3):
-            jq[i, j] = jz[i, 0] * a[0, j] + jz[i, 1] * a[1, j] + jz[i, 2] * a[2, j]
+    f1, f2, f3, f1p, f2p, _, _, _ = shape_scalars(x)
+    r00, r01, r02 = 1.0 - f1 * u * u, -f1 * u * v, f2 * u
+    r10, r11, r12 = -f1 * u * v, 1.0 - f1 * v * v, f2 * v
+    r20, r21, r22 = -f2 * u, -f2 * v, 1.0 - f1 * x
+    pos[0] = s * f1 * u + r00 * c[0] + r01 * c[1] + r02 * c[2]
+    pos[1] = s * f1 * v + r10 * c[0] + r11 * c[1] + r12 * c[2]
+    pos[2] = s * f2 + r20 * c[0] + r21 * c[1] + r22 * c[2]
+    # tip Jacobian in z, columns (u, v, s)
+    ju0, ju1, ju2 = s * (f1 + 2.0 * u * u * f1p), s * 2.0 * u * v * f1p, s * 2.0 * u * f2p
+    jv0, jv1, jv2 = s * 2.0 * u * v * f1p, s * (f1 + 2.0 * v * v * f1p), s * 2.0 * v * f2p
+    js0, js1, js2 = f1 * u, f1 * v, f2
+    # body angular Jacobian columns; (w x c) in the tip frame, rotated to the base frame
+    w0, w1, w2 = -f3 * u * v, 1.0 - f3 * v * v, f1 * v
+    a0, a1, a2 = w1 * c[2] - w2 * c[1], w2 * c[0] - w0 * c[2], w0 * c[1] - w1 * c[0]
+    ju0 += r00 * a0 + r01 * a1 + r02 * a2
+    ju1 += r10 * a0 + r11 * a1 + r12 * a2
+    ju2 += r20 * a0 + r21 * a1 + r22 * a2
+    w0, w1, w2 = -1.0 + f3 * u * u, f3 * u * v, -f1 * u
+    a0, a1, a2 = w1 * c[2] - w2 * c[1], w2 * c[0] - w0 * c[2], w0 * c[1] - w1 * c[0]
+    jv0 += r00 * a0 + r01 * a1 + r02 * a2
+    jv1 += r10 * a0 + r11 * a1 + r12 * a2
+    jv2 += r20 * a0 + r21 * a1 + r22 * a2
+    # times A = dz/dq: du/dq = (-2, 1, 1) / (3 r), dv/dq = (0, -1, 1) / (sqrt(3) r), ds/dq = 1/3
+    ku, kv = ir / 3.0, ir / _SQ3
+    jq[0, 0] = -2.0 * ku * ju0 + js0 / 3.0
+    jq[1, 0] = -2.0 * ku * ju1 + js1 / 3.0
+    jq[2, 0] = -2.0 * ku * ju2 + js2 / 3.0
+    jq[0, 1] = ku * ju0 - kv * jv0 + js0 / 3.0
+    jq[1, 1] = ku * ju1 - kv * jv1 + js1 / 3.0
+    jq[2, 1] = ku * ju2 - kv * jv2 + js2 / 3.0
+    jq[0, 2] = ku * ju0 + kv * jv0 + js0 / 3.0
+    jq[1, 2] = ku * ju1 + kv * jv1 + js1 / 3.0
+    jq[2, 2] = ku * ju2 + kv * jv2 + js2 / 3.0
+
+
+@jit
+def point_jacobian(p, q, c, pos, jq):
+    """Position (3,) and Jacobian (3, 3) of the end-plate point at offset c (3,) (see
+    `point_jacobian_into`)."""
+    point_jacobian_into(p, q, c, pos, jq)
 
 
 # --------------------------------------------------------------------------- inverse
@@ -333,3 +380,17 @@ def inverse_kinematics_checked(arm, pt) -> np.ndarray:
             f"point {pt.tolist()} [m] is unreachable: actuator {bad + 1} would need length "
             f"L0 + l = {arm.length0 + q[bad]:.4g} m <= 0")
     return q
+
+
+@jit
+def tip_positions(p, qs):
+    """Tip positions (N, 3) [m] of many elongation vectors qs (N, 3) [m]."""
+    n = qs.shape[0]
+    out = np.empty((n, 3))
+    z = np.empty(3)
+    f = np.empty(8)
+    for k in range(n):
+        z_of_q(p, qs[k], z)
+        shape_functions(z[0] * z[0] + z[1] * z[1], f)
+        tip_z(z, f, out[k])
+    return out

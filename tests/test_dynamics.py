@@ -132,3 +132,21 @@ def test_hysteresis_rate_form_and_loading_curve():
         k1 = f(h); k2 = f(h + dl / 2 * k1); k3 = f(h + dl / 2 * k2); k4 = f(h + dl * k3)
         h += dl / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     assert h == pytest.approx(a / k * (math.exp(k * 0.05) - 1), rel=1e-9)
+
+
+@pytest.mark.parametrize("x", [1e-4, 0.3, 0.5, 0.51, 1.9, 2.1, 8.9, 9.1, 24.0, 26.0, 39.0])
+def test_truncated_series_match_full_series(x):
+    # the kernels truncate the stored series adaptively in x = phi^2; the full 36/24-term sums
+    # (exact to float64 for phi < 2 pi) are the reference
+    from softarm import _series
+    from softarm.dynamics import _integrals
+    from softarm.kinematics import shape_functions
+
+    c = np.empty(14)
+    _integrals(x, c)
+    full = np.array([np.polyval(_series.DYN[::-1, j], x) for j in range(14)])
+    np.testing.assert_allclose(c, full, rtol=1e-15, atol=1e-18)
+    f = np.empty(8)
+    shape_functions(x, f)
+    fullk = np.array([np.polyval(_series.KIN[::-1, j], x) for j in range(8)])
+    np.testing.assert_allclose(f, fullk, rtol=1e-15, atol=1e-18)

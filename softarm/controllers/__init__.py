@@ -1,0 +1,18 @@
+"""Controllers: PD + feedback linearisation (Eq. 13) and adaptive passivity (Eq. 14–17)."""
+
+from .adaptive_passivity import AdaptivePassivity
+from .base import CompiledController, Controller, PythonController
+from .pdfl import PDFL
+
+__all__ = ["Controller", "CompiledController", "PythonController", "PDFL", "AdaptivePassivity",
+           "make_controller"]
+
+
+def make_controller(name: str, model=None, **options) -> Controller:
+    """Build a controller by its CLI name: ``ap`` or ``pdfl``."""
+    key = name.lower()
+    if key in ("ap", "adaptive", "adaptive-passivity"):
+        return AdaptivePassivity(model, **options)
+    if key == "pdfl":
+        return PDFL(model, **options)
+    raise ValueError(f"unknown controller {name!r}; choose 'ap' or 'pdfl'")

@@ -1,0 +1,35 @@
+"""Compiled controller kernels and their dispatch by integer kind.
+
+One dispatch function (rather than passing kernels as first-class functions) keeps every
+kernel cacheable by numba and callable from the compiled closed loop.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ..dynamics import workspace
+from .adaptive_passivity import AP_KIND, ap_step
+from .pdfl import PDFL_KIND, pdfl_step
+
+__all__ = ["controller_step", "ctrl_workspace"]
+
+
+@nb.njit(cache=True)
+def ctrl_workspace():
+    """Scratch for the controller kernels: (dynamics workspace, M, G, C, three (3,) vectors)."""
+    return (workspace(), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
+            np.zeros(3), np.zeros(3))
+
+
+@nb.njit(cache=True, error_model="numpy")
+def controller_step(kind, params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
+    """Run controller `kind` for one period; writes tau (3,) [N], updates state in place."""
+    if kind == PDFL_KIND:
+        pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
+    elif kind == AP_KIND:
+        ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
+    else:
+        for i in range(3):
+            tau[i] = 0.0

@@ -1,0 +1,84 @@
+"""PD + feedback linearisation, the paper's benchmark controller (Eq. 13).
+
+    tau = alpha tau' + beta,   tau' = qdd_d - K_d edot - K_p e,
+    alpha = M(q),              beta = C(q, qd) qd + D qd + K q + G(q),
+
+with e = q - q_d (MODEL.md §3: the sign matters), K_p = k_p I, K_d = k_d I and M, C, D, K, G
+those of the *nominal* model. With a perfect model the closed loop is the linear error
+dynamics  edd + k_d edot + k_p e = 0  (Table I: k_p = 30^2, k_d = 60, critically damped at
+30 rad/s).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ..dynamics import mass_gravity_into, velocity_product_into
+from ..parameters import P_D, P_K, Arm
+from .base import DEFAULT_P_RANGE, CompiledController
+
+__all__ = ["PDFL", "pdfl_step", "PDFL_KIND"]
+
+PDFL_KIND = 0
+
+
+@nb.njit(cache=True, error_model="numpy")
+def pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
+    """Eq. 13. params = (k_p, k_d, use_coriolis); no state."""
+    kp, kd, use_c = params[0], params[1], params[2]
+    mq, gq, tp, cqd = work[1], work[2], work[4], work[5]
+    mass_gravity_into(model, q, mq, gq)
+    if use_c != 0.0:
+        velocity_product_into(model, q, qd, cqd)                 # C(q, qd) qd
+    else:
+        cqd[0] = 0.0
+        cqd[1] = 0.0
+        cqd[2] = 0.0
+    for i in range(3):
+        e = q[i] - qr[i]
+        ed = qd[i] - qdr[i]
+        tp[i] = qddr[i] - kd * ed - kp * e                      # tau'
+    for i in range(3):
+        acc = mq[i, 0] * tp[0] + mq[i, 1] * tp[1] + mq[i, 2] * tp[2]            # alpha tau'
+        acc += cqd[i] + model[P_D + i] * qd[i] + model[P_K + i] * q[i] + gq[i]  # beta
+        tau[i] = acc
+
+
+class PDFL(CompiledController):
+    """PD + feedback linearisation (paper Eq. 13) on the nominal model.
+
+    Parameters
+    ----------
+    model : Arm
+        Nominal model (M, C, D, K, G).
+    k_p : float
+        Proportional gain [1/s^2] (Table I: 30^2).
+    k_d : float
+        Derivative gain [1/s] (Table I: 60).
+    coriolis : bool
+        Include C(q, qd) qd in beta, as Eq. 13 writes (default True).
+    p_range : (float, float)
+        Realisable pressures [Pa].
+    """
+
+    name = "PDFL"
+    kind = PDFL_KIND
+
+    def __init__(self, model: Arm | None = None, k_p: float = 30.0 ** 2, k_d: float = 60.0,
+                 coriolis: bool = True, p_range=DEFAULT_P_RANGE):
+        super().__init__(model if model is not None else Arm.paper(), p_range)
+        if not (k_p > 0 and k_d > 0):
+            raise ValueError(f"PDFL gains must be > 0 (got k_p={k_p!r}, k_d={k_d!r})")
+        self.k_p, self.k_d, self.coriolis = float(k_p), float(k_d), bool(coriolis)
+        self._params = np.array([self.k_p, self.k_d, float(self.coriolis)])
+
+    @property
+    def params(self) -> np.ndarray:
+        return self._params
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(0)
+
+    def gains(self) -> dict:
+        return {"k_p": self.k_p, "k_d": self.k_d, "coriolis": self.coriolis}

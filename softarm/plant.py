@@ -1,0 +1,336 @@
+"""The simulated rig ("truth" plant): arm + pneumatic chain + sensors + limits, and its presets.
+
+A `RigModel` bundles everything that differs between the nominal model the controllers use and
+the rig they run on: the rig's own `Arm` (per-actuator stiffness and damping, extra mass,
+hysteresis), its `Regulator`, `Encoder`, `PressureSensor`, the host's `VelocityFilter`, a
+`Camera` and the physical `Limits`. Presets ship as TOML files in ``softarm/presets/``
+(``nominal``, ``paper-rig``); a user file needs only the values that differ from a base preset,
+with the arm under the same flat keys that `Arm.to_toml` writes.
+
+Plant state (one float64 vector of `NX`): q (3), qd (3), h (3) Bouc–Wen forces, p (3) actual
+pressures, payload position (3) and velocity (3).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from .actuation import R_TAU, Regulator
+from .dynamics import forward_dynamics, hysteresis_rate_into, mass_matrix
+from .kinematics import point_jacobian_into
+from .parameters import P_AEFF, P_G, P_L0, Arm
+from .payloads import MODE_LOOSE, MODE_RIGID, Payload, loose_payload_force
+from .sensing import Camera, Encoder, PressureSensor, VelocityFilter
+
+__all__ = ["Limits", "RigModel", "NX", "plant_rhs", "rk4_step", "PRESETS", "load_rig",
+           "static_equilibrium"]
+
+NX = 18
+PRESETS = ("nominal", "paper-rig")
+
+jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
+jit = nb.njit(cache=True, error_model="numpy")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Physical range of the rig; leaving it stops a run as unstable.
+
+    Parameters
+    ----------
+    elongation_min, elongation_max : float
+        Range of each actuator's elongation l_i [m] (silicone strain limits, assumed).
+    hysteresis_max : float
+        |h_i| beyond which the Bouc–Wen state counts as runaway [N] (beyond any realisable
+        actuator force, 0.5 MPa x A_eff = 130 N).
+    """
+
+    elongation_min: float = -0.05
+    elongation_max: float = 0.15
+    hysteresis_max: float = 150.0
+
+    def __post_init__(self):
+        if not self.elongation_min < 0 < self.elongation_max:
+            raise ValueError("limits: need elongation_min < 0 < elongation_max [m] (got "
+                             f"{self.elongation_min!r}, {self.elongation_max!r})")
+        if not self.hysteresis_max > 0:
+            raise ValueError(f"limits.hysteresis_max must be > 0 [N] (got {self.hysteresis_max!r})")
+
+    def to_dict(self):
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d, source="limits"):
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
+        return cls(**d)
+
+
+_SECTIONS = {
+    "regulator": Regulator,
+    "encoder": Encoder,
+    "pressure_sensor": PressureSensor,
+    "velocity_filter": VelocityFilter,
+    "camera": Camera,
+    "limits": Limits,
+}
+
+
+@dataclass(frozen=True)
+class RigModel:
+    """Everything the simulated rig is made of (see module docstring)."""
+
+    arm: Arm = field(default_factory=Arm)
+    regulator: Regulator = field(default_factory=Regulator)
+    encoder: Encoder = field(default_factory=Encoder)
+    pressure_sensor: PressureSensor = field(default_factory=PressureSensor)
+    velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
+    camera: Camera = field(default_factory=Camera)
+    limits: Limits = field(default_factory=Limits)
+    name: str = "custom"
+
+    # --------------------------------------------------------------- presets and TOML
+    @classmethod
+    def preset(cls, name: str) -> "RigModel":
+        """A preset shipped with softarm: ``nominal`` or ``paper-rig``."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}")
+        text = resources.files("softarm.presets").joinpath(f"{name}.toml").read_text()
+        return cls._from_text(text, source=f"preset {name}", base=None, name=name)
+
+    @classmethod
+    def from_toml(cls, path: str | Path, base: "RigModel | str | None" = "paper-rig") -> "RigModel":
+        """Read a rig file; values it does not give come from `base` (a preset or a RigModel)."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"rig file {path} does not exist")
+        if isinstance(base, str):
+            base = cls.preset(base)
+        return cls._from_text(path.read_text(), source=str(path), base=base, name=path.stem)
+
+    @classmethod
+    def _from_text(cls, text: str, source: str, base: "RigModel | None", name: str):
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{source}: not valid TOML: {exc}") from None
+        data.pop("softarm_version", None)
+        name = data.pop("name", name)
+        parts: dict[str, Any] = {}
+        for key, kind in _SECTIONS.items():
+            section = data.pop(key, None)
+            if section is None:
+                if base is None:
+                    raise ValueError(f"{source}: missing [{key}] table")
+                parts[key] = getattr(base, key)
+                continue
+            if not isinstance(section, dict):
+                raise ValueError(f"{source}: {key} must be a table")
+            start = getattr(base, key).to_dict() if base is not None else {}
+            try:
+                parts[key] = kind.from_dict({**start, **section}, source=f"{source} [{key}]")
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{source} [{key}]: {exc}") from None
+        arm = Arm.from_dict(data, base=base.arm if base is not None else None, source=source)
+        return cls(arm=arm, name=name, **parts)
+
+    def to_toml(self, path: str | Path | None = None) -> str:
+        """Write the whole rig (flat arm keys + one table per component); return the text."""
+        import tomli_w
+
+        lines = [self.arm.to_toml().rstrip("\n"), f'name = "{self.name}"', ""]
+        text = "\n".join(lines) + "\n" + tomli_w.dumps(
+            {k: getattr(self, k).to_dict() for k in _SECTIONS})
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "arm": self.arm.to_dict(),
+                **{k: getattr(self, k).to_dict() for k in _SECTIONS}}
+
+    def replace(self, **changes) -> "RigModel":
+        return replace(self, **changes)
+
+    def ideal(self) -> "RigModel":
+        """Same arm with ideal actuation and sensing (no delay, lag, quantisation or noise)."""
+        return replace(self, regulator=Regulator.ideal(),
+                       encoder=Encoder(pulses_per_rev=0),
+                       pressure_sensor=PressureSensor(noise_std=0.0, resolution=0.0),
+                       velocity_filter=VelocityFilter(cutoff_hz=0.0), name=self.name + "-ideal")
+
+    @property
+    def limits_vector(self) -> np.ndarray:
+        lim = self.limits
+        return np.array([lim.elongation_min, lim.elongation_max, lim.hysteresis_max])
+
+
+def load_rig(spec: "str | Path | RigModel") -> RigModel:
+    """A preset name, a TOML file path (values over ``paper-rig``), or a RigModel."""
+    if isinstance(spec, RigModel):
+        return spec
+    spec = str(spec)
+    if spec in PRESETS:
+        return RigModel.preset(spec)
+    if spec.endswith(".toml") or Path(spec).exists():
+        return RigModel.from_toml(spec)
+    raise ValueError(f"--rig must be a preset ({', '.join(PRESETS)}) or a .toml file (got {spec!r})")
+
+
+# --------------------------------------------------------------------------- kernels
+@jit
+def plant_workspace():
+    """Scratch for `plant_rhs` / `rk4_step` (a tuple; make one per loop, reuse it)."""
+    return (np.zeros(0), np.zeros(0), np.zeros(NX), np.zeros(NX), np.zeros(NX),
+            np.zeros(NX), np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
+            np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3))
+
+
+@jit
+def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
+    """qdd with a point mass fixed at the end-plate offset: (M + m Jc^T Jc) qdd = ...
+
+    The velocity-product term Jcdot qd is taken by a central difference of J_c along qd, whose
+    error (~1e-10 relative) is far below the model's.
+    """
+    pos, jc, jp, jm, qdd0 = ws[12], ws[11], ws[13], ws[14], ws[15]
+    m = pay[1]
+    c = pay[2:5]
+    point_jacobian_into(arm, q, c, pos, jc)
+    nqd = math.sqrt(qd[0] ** 2 + qd[1] ** 2 + qd[2] ** 2)
+    bias = np.zeros(3)
+    if nqd > 0.0:
+        eps = 1e-6 / nqd
+        point_jacobian_into(arm, q + eps * qd, c, pos, jp)
+        point_jacobian_into(arm, q - eps * qd, c, pos, jm)
+        bias = ((jp - jm) / (2.0 * eps)) @ qd
+    g = arm[P_G:P_G + 3]
+    tot = tau + jc.T @ (m * (g - bias))
+    forward_dynamics(arm, q, qd, tot, h, f_tip, qdd0)
+    mq = mass_matrix(arm, q)
+    sol = np.linalg.solve(mq + m * (jc.T @ jc), mq @ qdd0)
+    for i in range(3):
+        qdd[i] = sol[i]
+
+
+@jit_inline
+def plant_rhs(arm, reg, pay, x, p_set, f_tip, dx, ws):
+    """Time derivative dx (NX,) of the plant state x (NX,).
+
+    p_set (3,) [Pa] is the (delayed) regulator setpoint, f_tip (3,) [N] an external force at
+    the tip in the base frame; ws from `plant_workspace()`.
+    """
+    q = x[0:3]
+    qd = x[3:6]
+    h = x[6:9]
+    p = x[9:12]
+    tau, qdd, f, hd, jc, pos = ws[7], ws[8], ws[9], ws[10], ws[11], ws[12]
+    area = arm[P_AEFF]
+    for i in range(3):
+        tau[i] = area * p[i]
+    mode = int(pay[0])
+    for i in range(12, NX):
+        dx[i] = 0.0
+    if mode == MODE_LOOSE:
+        loose_payload_force(arm, pay, q, qd, x[12:15], x[15:18], pos, f, jc)
+        for i in range(3):
+            tau[i] += jc[0, i] * f[0] + jc[1, i] * f[1] + jc[2, i] * f[2]
+        m = pay[1]
+        for i in range(3):
+            dx[12 + i] = x[15 + i]
+            dx[15 + i] = arm[P_G + i] - f[i] / m
+        forward_dynamics(arm, q, qd, tau, h, f_tip, qdd)
+    elif mode == MODE_RIGID:
+        _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws)
+    else:
+        forward_dynamics(arm, q, qd, tau, h, f_tip, qdd)
+    hysteresis_rate_into(arm, qd, h, hd)
+    tp = reg[R_TAU]
+    for i in range(3):
+        dx[i] = qd[i]
+        dx[3 + i] = qdd[i]
+        dx[6 + i] = hd[i]
+        dx[9 + i] = (p_set[i] - p[i]) / tp if tp > 0.0 else 0.0
+
+
+@jit
+def rk4_step(arm, reg, pay, x, p_set, f_tip, dt, ws):
+    """Advance x (NX,) in place by one classical Runge–Kutta step of dt [s]."""
+    k1, k2, k3, k4, xs = ws[2], ws[3], ws[4], ws[5], ws[6]
+    if reg[R_TAU] <= 0.0:
+        # ideal regulator: the pressure is the setpoint, no state
+        for i in range(3):
+            x[9 + i] = p_set[i]
+    plant_rhs(arm, reg, pay, x, p_set, f_tip, k1, ws)
+    for i in range(NX):
+        xs[i] = x[i] + 0.5 * dt * k1[i]
+    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k2, ws)
+    for i in range(NX):
+        xs[i] = x[i] + 0.5 * dt * k2[i]
+    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k3, ws)
+    for i in range(NX):
+        xs[i] = x[i] + dt * k3[i]
+    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k4, ws)
+    for i in range(NX):
+        x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
+                       q0=None) -> np.ndarray:
+    """Elongations q (3,) [m] at rest under constant pressures (3,) [Pa] (and a payload).
+
+    Solves K q + G(q) = A_eff p + J_c^T m_p g by Newton's method with a finite-difference
+    Jacobian (hysteresis at zero). Raises ValueError if it does not converge.
+    """
+    from .kinematics import point_jacobian as pj
+
+    p = np.asarray(pressures, dtype=float) * np.ones(3)
+    k = np.asarray(arm.stiffness)
+    q = np.zeros(3) if q0 is None else np.array(q0, dtype=float)
+    g = np.asarray(arm.gravity)
+
+    def residual(q):
+        r = k * q + arm.gravity_vector(q) - arm.piston_area * p
+        if payload is not None and payload.mass > 0 and payload.mode != "none":
+            pos, jc = np.empty(3), np.empty((3, 3))
+            pj(arm.vector, q, np.asarray(payload.offset, dtype=float), pos, jc)
+            r -= jc.T @ (payload.mass * g)
+        return r
+
+    for _ in range(50):
+        r = residual(q)
+        if np.max(np.abs(r)) < 1e-10:
+            return q
+        jac = np.empty((3, 3))
+        for j in range(3):
+            e = np.zeros(3)
+            e[j] = 1e-7
+            jac[:, j] = (residual(q + e) - r) / 1e-7
+        q = q - np.linalg.solve(jac, r)
+        if not np.all(np.isfinite(q)) or np.max(np.abs(q)) > arm.length0:
+            break
+    raise ValueError(f"no static equilibrium found for pressures {p.tolist()} Pa")
+
+
+def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
+    """Plant state (NX,) at rest under constant pressures p0 (3,) [Pa], payload hanging."""
+    x = np.zeros(NX)
+    q = static_equilibrium(rig.arm, p0, payload)
+    x[0:3] = q
+    x[9:12] = p0
+    if payload.mode == "loose" and payload.mass > 0:
+        x[12:15] = payload.hanging_position(rig.arm, q)
+    return x
+
+
+__all__ += ["initial_state", "plant_workspace"]

@@ -1,0 +1,160 @@
+"""Reference trajectories: task-space closed paths turned into actuator-space references.
+
+The paper's task (§V-D): X = 0.05 sin(w t), Y = 0.05 cos(w t), Z = 0.19 m, converted to
+actuator space by the closed-form IK (Eq. 16-17 with MODEL.md's repairs). qd_d and qdd_d are
+analytic (`kinematics.reference_from_task`), not finite differences. A run starts from rest:
+the reference is blended from the starting elongations onto the path by a quintic smoothstep
+over `ramp` seconds, in actuator space, so q_d, qd_d and qdd_d are continuous and start at
+(q_start, 0, 0).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from .kinematics import reference_from_task
+from .parameters import Arm
+
+__all__ = ["TaskPath", "Circle", "FigureEight", "ActuatorReference", "actuator_reference"]
+
+
+class TaskPath(abc.ABC):
+    """A task-space path p(t) with analytic derivatives."""
+
+    @abc.abstractmethod
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities, accelerations, each (N, 3) [m, m/s, m/s^2], at times t (N,)."""
+
+    def describe(self) -> dict:
+        return {"path": type(self).__name__, **self.__dict__}
+
+
+@dataclass(frozen=True)
+class Circle(TaskPath):
+    """The paper's circle: X = cx + R sin(w t + ph), Y = cy + R cos(w t + ph), Z = height.
+
+    Parameters
+    ----------
+    radius : float
+        R [m] (0.05).
+    height : float
+        Z of the circle's plane [m] (0.19, along the hanging arm).
+    omega : float
+        Angular speed w [rad/s] (1 or 3 in the paper).
+    center : (float, float)
+        (cx, cy) [m].
+    phase : float
+        ph [rad].
+    """
+
+    radius: float = 0.05
+    height: float = 0.19
+    omega: float = 1.0
+    center: tuple = (0.0, 0.0)
+    phase: float = 0.0
+
+    def __post_init__(self):
+        if not self.radius > 0:
+            raise ValueError(f"circle radius must be > 0 [m] (got {self.radius!r})")
+        if not math.isfinite(self.omega):
+            raise ValueError(f"omega must be finite [rad/s] (got {self.omega!r})")
+
+    def sample(self, t):
+        t = np.asarray(t, dtype=float)
+        w, r = self.omega, self.radius
+        a = w * t + self.phase
+        s, c = np.sin(a), np.cos(a)
+        p = np.column_stack([self.center[0] + r * s, self.center[1] + r * c,
+                             np.full_like(t, self.height)])
+        pd = np.column_stack([r * w * c, -r * w * s, np.zeros_like(t)])
+        pdd = np.column_stack([-r * w * w * s, -r * w * w * c, np.zeros_like(t)])
+        return p, pd, pdd
+
+    def describe(self):
+        return {"path": "circle", "radius": self.radius, "height": self.height,
+                "omega": self.omega, "center": list(self.center), "phase": self.phase}
+
+
+@dataclass(frozen=True)
+class FigureEight(TaskPath):
+    """A lemniscate of Gerono in a horizontal plane: X = A sin(2 w t) / 2, Y = A sin(w t)."""
+
+    amplitude: float = 0.05
+    height: float = 0.19
+    omega: float = 1.0
+
+    def sample(self, t):
+        t = np.asarray(t, dtype=float)
+        w, a = self.omega, self.amplitude
+        s1, c1 = np.sin(w * t), np.cos(w * t)
+        s2, c2 = np.sin(2 * w * t), np.cos(2 * w * t)
+        p = np.column_stack([a * s2 / 2, a * s1, np.full_like(t, self.height)])
+        pd = np.column_stack([a * w * c2, a * w * c1, np.zeros_like(t)])
+        pdd = np.column_stack([-2 * a * w * w * s2, -a * w * w * s1, np.zeros_like(t)])
+        return p, pd, pdd
+
+    def describe(self):
+        return {"path": "figure-eight", "amplitude": self.amplitude, "height": self.height,
+                "omega": self.omega}
+
+
+@dataclass
+class ActuatorReference:
+    """Sampled actuator-space reference (all (N, 3) except t (N,))."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    p: np.ndarray          # task-space reference FK(q_d) (equals the path after the ramp)
+
+
+@nb.njit(cache=True)
+def _ik_batch(arm, p, pd, pdd, q, qd, qdd):
+    for k in range(p.shape[0]):
+        status = reference_from_task(arm, p[k], pd[k], pdd[k], q[k], qd[k], qdd[k])
+        if status != 0:
+            return k, status
+    return -1, 0
+
+
+def actuator_reference(arm: Arm, path: TaskPath, t: np.ndarray, q_start=None,
+                       ramp: float = 2.0) -> ActuatorReference:
+    """Actuator-space reference of `path` at times t, blended from q_start over `ramp` s.
+
+    Raises
+    ------
+    ValueError
+        If a point of the path is out of reach (with its time and position).
+    """
+    from .kinematics import tip_positions
+
+    t = np.ascontiguousarray(t, dtype=float)
+    p, pd, pdd = (np.ascontiguousarray(a) for a in path.sample(t))
+    n = t.size
+    q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    k, status = _ik_batch(arm.vector, p, pd, pdd, q, qd, qdd)
+    if k >= 0:
+        why = ("on the axis behind the base" if status == 1
+               else "needing an actuator length <= 0")
+        raise ValueError(f"reference point at t = {t[k]:.3f} s, p = {p[k].tolist()} m is "
+                         f"unreachable ({why})")
+    if ramp > 0:
+        q0 = np.zeros(3) if q_start is None else np.asarray(q_start, dtype=float)
+        tau = np.clip(t / ramp, 0.0, 1.0)[:, None]
+        inside = (t < ramp)[:, None]
+        s = tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+        sd = np.where(inside, 30 * tau ** 2 * (1 - tau) ** 2 / ramp, 0.0)
+        sdd = np.where(inside, 60 * tau * (1 - tau) * (1 - 2 * tau) / ramp ** 2, 0.0)
+        dq = q - q0
+        qdd = sdd * dq + 2 * sd * qd + s * qdd
+        qd = sd * dq + s * qd
+        q = q0 + s * dq
+    pref = tip_positions(arm.vector, np.ascontiguousarray(q)) if ramp > 0 else p
+    return ActuatorReference(t=t, q=np.ascontiguousarray(q), qd=np.ascontiguousarray(qd),
+                             qdd=np.ascontiguousarray(qdd), p=np.ascontiguousarray(pref))

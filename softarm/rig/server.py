@@ -1,0 +1,767 @@
+"""Rig-side UDP server: runs a plant in real time and speaks the rig protocol.
+
+:class:`RigServer` is what a microcontroller or real-time target would implement (see
+``docs/rig-protocol.md``), written against a *plant* object so that the same server drives a
+simulated arm (``softarm rig serve --sim``) or, with a driver implementing the plant interface,
+real hardware:
+
+* ``plant.reset() -> None`` -- start a session from rest;
+* ``plant.advance(dt_s, setpoints_pa) -> None`` -- apply ``setpoints_pa`` (ndarray (3,) [Pa])
+  for ``dt_s`` seconds (the real elapsed time: a multiple of the tick period when the server
+  fell behind); the plant must not keep a reference to the array;
+* ``plant.read() -> (counts, pressure_pa)`` -- encoder counts (3 ints) and regulator pressure
+  readings (3 floats [Pa]).
+
+Each tick (absolute deadlines on ``perf_counter_ns``): take the newest valid COMMAND received
+since the previous tick, arm/disarm/clear as it asks, trip the watchdog if the session is armed
+and the last valid COMMAND is older than the watchdog time, clamp the setpoints to the safe
+range (or use the safe pressure when not armed), advance the plant, read it and send one STATE.
+Between ticks it waits in ``select`` on the socket, answering PING at once and queuing
+COMMANDs. Every bad datagram is counted and dropped; nothing a peer sends can stop the server.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import math
+import os
+import pickle
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from . import protocol as P
+from .base import N_ACTUATORS, P_MAX_PA, P_MIN_PA, SAFE_PRESSURE_PA
+from .realtime import try_sched_fifo, try_timer_slack
+
+__all__ = ["RigServer", "LoopbackPlant", "RigProcess", "spawn_server", "serve"]
+
+_NS = 1_000_000_000
+#: the rig refuses a new host while the current one sent something this recently [s]
+_BUSY_S = 1.0
+_RATE_RANGE_HZ = (1, 10_000)
+#: tick wake-up lateness histogram bin edges [ns]: <50 µs, <100, <200, <500, <1000, >= 1 ms
+_LATE_EDGES_NS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
+_WATCHDOG_RANGE_US = (1_000, 10_000_000)
+
+
+class LoopbackPlant:
+    """Minimal stand-in plant for link tests and benchmarks (not the soft-arm model).
+
+    Pressures follow the setpoints with a first-order lag ``tau_s``; the elongation is the
+    static spring deflection ``p * A_eff / K`` converted to encoder counts.
+
+    Parameters
+    ----------
+    tau_s : float
+        Regulator lag [s].
+    a_eff : float
+        Effective area [m^2].
+    k : float
+        Stiffness [N/m].
+    m_per_count : float
+        Encoder resolution [m/count] (5 mm rotor, 600 ppr, x4).
+    """
+
+    def __init__(self, tau_s: float = 0.03, a_eff: float = 2.6e-4, k: float = 538.18,
+                 m_per_count: float = 2 * math.pi * 0.005 / (4 * 600)):
+        self.tau_s, self.a_eff, self.k, self.m_per_count = tau_s, a_eff, k, m_per_count
+        self.reset()
+
+    def reset(self) -> None:
+        self.p = np.full(N_ACTUATORS, SAFE_PRESSURE_PA)
+        self.t = 0.0
+
+    def advance(self, dt_s: float, setpoints_pa) -> None:
+        a = 1.0 - math.exp(-dt_s / self.tau_s)
+        self.p += a * (np.asarray(setpoints_pa, dtype=float) - self.p)
+        self.t += dt_s
+
+    def read(self):
+        q = self.p * self.a_eff / self.k
+        return np.rint(q / self.m_per_count).astype(np.int64), self.p.copy()
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+class RigServer:
+    """Serve a plant over UDP at a fixed tick rate.
+
+    Parameters
+    ----------
+    plant : object
+        Implements ``reset()``, ``advance(dt_s, setpoints_pa)``, ``read()`` (module docstring).
+    host : str
+        Address to bind. Loopback only unless ``allow_remote`` (the protocol has no
+        authentication: anyone who can reach the port can drive the regulators).
+    port : int
+        UDP port; 0 picks a free one (see :attr:`port`).
+    rate_hz : float
+        Tick (STATE) rate [Hz]; a HELLO may request another one within 1-10000 Hz.
+    watchdog_s : float
+        [s] longest gap between valid COMMANDs while armed before falling back to the safe
+        pressure and latching WATCHDOG_TRIPPED (a HELLO may request another value).
+    safe_pressure : float
+        [Pa] applied whenever not armed.
+    p_range : (float, float)
+        [Pa] setpoints outside are clamped (status CLAMPED).
+    reset_on_connect : bool
+        Call ``plant.reset()`` on each accepted HELLO (a simulated rig starts every session
+        from rest; a real rig cannot).
+    allow_remote : bool
+        Permit a non-loopback ``host``.
+    initial_seq : int
+        First STATE sequence number (tests use values near 2**32 to exercise the wrap).
+    overrun_tol_s : float
+        A tick that starts later than this after its deadline counts as an overrun.
+    realtime : bool
+        Run the server thread under SCHED_FIFO (``rt_priority``) when permitted. The timer
+        slack of the thread is set to 1 ns in any case (select() wakes ~50 µs late otherwise).
+    """
+
+    def __init__(
+        self,
+        plant,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        rate_hz: float = 1000.0,
+        watchdog_s: float = 0.05,
+        safe_pressure: float = SAFE_PRESSURE_PA,
+        p_range: tuple[float, float] = (P_MIN_PA, P_MAX_PA),
+        *,
+        reset_on_connect: bool = True,
+        allow_remote: bool = False,
+        initial_seq: int = 0,
+        overrun_tol_s: float = 2e-4,
+        realtime: bool = False,
+        rt_priority: int = 40,
+    ):
+        missing = [n for n in ("reset", "advance", "read") if not callable(getattr(plant, n, None))]
+        if missing:
+            raise TypeError(
+                f"plant must implement reset(), advance(dt_s, setpoints_pa) and read(); "
+                f"{type(plant).__name__} lacks {', '.join(missing)}"
+            )
+        if not allow_remote and not _is_loopback(host):
+            raise ValueError(
+                f"refusing to bind the rig server to non-loopback address {host!r}: the protocol "
+                "is unauthenticated; pass allow_remote=True if the network is trusted"
+            )
+        p_min, p_max = float(p_range[0]), float(p_range[1])
+        if not (0 < p_min < p_max):
+            raise ValueError(f"p_range must satisfy 0 < p_min < p_max, got {p_range}")
+        if not (p_min <= safe_pressure <= p_max):
+            raise ValueError(f"safe_pressure {safe_pressure} Pa is outside p_range {p_range}")
+        self._check_rate(rate_hz)
+        self._check_watchdog(watchdog_s, rate_hz)
+        self.plant = plant
+        self.p_min, self.p_max, self.safe_pressure = p_min, p_max, float(safe_pressure)
+        self.reset_on_connect = reset_on_connect
+        self._realtime, self._rt_priority = bool(realtime), int(rt_priority)
+        #: what the loop thread obtained (SCHED_FIFO, timer slack), filled when it starts
+        self.realtime_status = "not started"
+        self._overrun_tol_ns = int(overrun_tol_s * _NS)
+        self._set_rate(rate_hz)
+        self._watchdog_ns = int(round(watchdog_s * _NS))
+        # a HELLO asking for 0 gets these, not whatever the previous session negotiated
+        self._default_rate_hz = self.rate_hz
+        self._default_watchdog_us = round(watchdog_s * 1e6)
+
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((host, port))
+        self._sock.setblocking(False)
+        self.host, self.port = self._sock.getsockname()[:2]
+        self._rx_buf = bytearray(2048)
+        self._rx_mv = memoryview(self._rx_buf)
+
+        self.link = P.LinkCounters()
+        self.cmd_tracker = P.SeqTracker()
+        self._state_seq = initial_seq & 0xFFFFFFFF
+        self._tx_seq = 0  # ACK/PONG/STOP numbering (not loss-tracked)
+        self._epoch_ns = time.perf_counter_ns()
+        self._running = False
+        self._done = threading.Event()
+        self._done.set()
+        self._thread: threading.Thread | None = None
+        self._client: tuple | None = None
+        self._client_last_rx_ns = 0
+        self._reset_session()
+
+        # statistics
+        self.ticks = 0
+        self.missed_ticks = 0
+        self.overruns = 0
+        self.watchdog_trips = 0
+        self.faults = 0
+        self.clamped_ticks = 0
+        self.commands_applied = 0
+        self.hellos = self.rejected_hellos = self.stops = self.pings = 0
+        self.last_fault = ""
+        self._late_hist = [0] * (len(_LATE_EDGES_NS) + 1)
+
+    # -- configuration ------------------------------------------------------------------------
+
+    @staticmethod
+    def _check_rate(rate_hz: float) -> None:
+        if not (_RATE_RANGE_HZ[0] <= rate_hz <= _RATE_RANGE_HZ[1]):
+            raise ValueError(f"rate_hz must be within {_RATE_RANGE_HZ} Hz, got {rate_hz}")
+
+    @staticmethod
+    def _check_watchdog(watchdog_s: float, rate_hz: float) -> None:
+        if not (2.0 / rate_hz <= watchdog_s <= _WATCHDOG_RANGE_US[1] * 1e-6):
+            raise ValueError(
+                f"watchdog_s must be between two tick periods ({2.0 / rate_hz:g} s) and "
+                f"{_WATCHDOG_RANGE_US[1] * 1e-6:g} s, got {watchdog_s}"
+            )
+
+    def _set_rate(self, rate_hz: float) -> None:
+        self.rate_hz = float(rate_hz)
+        self._period_ns = int(round(_NS / rate_hz))
+
+    def _reset_session(self) -> None:
+        self._armed = False
+        self._latched = 0  # WATCHDOG_TRIPPED / FAULT bits
+        self._pending: P.Packet | None = None
+        self._pending_rx_ns = 0
+        self._last_cmd_rx_ns = 0
+        self._cmd_sp = (self.safe_pressure,) * N_ACTUATORS
+        self._cmd_seq = 0
+        self._cmd_host_t_ns = 0
+        self._cmd_latency_ns = P.NO_LATENCY
+        self._overrun_flag = False
+        self.cmd_tracker.reset()
+        self._applied = np.full(N_ACTUATORS, self.safe_pressure)
+        self._counts = np.zeros(N_ACTUATORS, dtype=np.int64)
+        self._pressure = np.full(N_ACTUATORS, self.safe_pressure)
+
+    @property
+    def url(self) -> str:
+        """``udp://host:port`` to give to :class:`~softarm.rig.udp.UdpRig`."""
+        return f"udp://{self.host}:{self.port}"
+
+    @property
+    def watchdog_s(self) -> float:
+        return self._watchdog_ns / _NS
+
+    @property
+    def client(self) -> tuple | None:
+        """Address of the host holding the session, or None."""
+        return self._client
+
+    def _rig_ns(self) -> int:
+        return time.perf_counter_ns() - self._epoch_ns
+
+    # -- running ------------------------------------------------------------------------------
+
+    def start(self) -> "RigServer":
+        """Run the server loop in a daemon thread; returns self.
+
+        Running the host loop in the same process works for logic tests, but the GIL couples
+        the two loops' timing; use :func:`spawn_server` (own process) for timing work.
+        """
+        if self._thread is not None:
+            raise RuntimeError("server already started")
+        self._running = True
+        self._done.clear()
+        self._thread = threading.Thread(target=self._loop, name="softarm-rig-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> dict:
+        """Stop the loop (thread or :meth:`serve_forever`), close the socket, return :meth:`stats`."""
+        self._running = False
+        # the loop notices within one tick period; never close the socket under it
+        if self._loop_ident != threading.get_ident():
+            self._done.wait(timeout)
+        self.close()
+        return self.stats()
+
+    def serve_forever(self) -> None:
+        """Run the server loop in the calling thread until :meth:`stop` or KeyboardInterrupt."""
+        self._running = True
+        self._done.clear()
+        self._loop()
+
+    def close(self) -> None:
+        """Close the socket (once the loop has ended; idempotent)."""
+        if self._done.is_set() and self._sock.fileno() != -1:
+            self._sock.close()
+
+    def __enter__(self) -> "RigServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    _loop_ident: int | None = None
+
+    def _loop(self) -> None:
+        sock = self._sock
+        sel = [sock]
+        self._loop_ident = threading.get_ident()
+        restores = []
+        slack_ok, slack_detail, r = try_timer_slack(1)
+        restores.append(r)
+        parts = [f"timer slack 1 ns {'granted' if slack_ok else 'NOT granted (' + slack_detail + ')'}"]
+        if self._realtime:
+            fifo_ok, fifo_detail, r = try_sched_fifo(self._rt_priority)
+            restores.append(r)
+            parts.insert(0, f"SCHED_FIFO {'granted' if fifo_ok else 'NOT granted'} ({fifo_detail})")
+        else:
+            parts.insert(0, "SCHED_FIFO not requested")
+        self.realtime_status = "; ".join(parts)
+        try:
+            self.plant.reset()
+            deadline = time.perf_counter_ns() + self._period_ns
+            while self._running:
+                # Wait for the deadline in select() so commands are taken as they arrive.
+                while True:
+                    rem = deadline - time.perf_counter_ns()
+                    if rem <= 0:
+                        break
+                    r, _, _ = select.select(sel, (), (), rem * 1e-9)
+                    if r:
+                        self._drain()
+                    if self._rate_changed:
+                        self._rate_changed = False
+                        deadline = time.perf_counter_ns() + self._period_ns
+                period = self._period_ns
+                late = time.perf_counter_ns() - deadline
+                hist = self._late_hist
+                for b, edge in enumerate(_LATE_EDGES_NS):
+                    if late < edge:
+                        hist[b] += 1
+                        break
+                else:
+                    hist[-1] += 1
+                n = 1
+                if late >= period:
+                    # Skip ahead (advancing the plant by the real elapsed time) instead of
+                    # bursting ticks to catch up.
+                    skipped = late // period
+                    self.missed_ticks += skipped
+                    n += skipped
+                if late > self._overrun_tol_ns:
+                    self.overruns += 1
+                    self._overrun_flag = True
+                self._drain()
+                self._tick(n)
+                deadline += n * period
+        finally:
+            self._running = False
+            if self._client is not None:
+                self._send(P.encode_stop(self._next_tx(), self._rig_ns(), P.StopReason.SHUTDOWN), self._client)
+            for r in reversed(restores):
+                r()
+            self._loop_ident = None
+            self._done.set()
+
+    _rate_changed = False
+
+    # -- receive path -------------------------------------------------------------------------
+
+    def _drain(self) -> None:
+        sock, buf, mv, c = self._sock, self._rx_buf, self._rx_mv, self.link
+        while True:
+            try:
+                nbytes, addr = sock.recvfrom_into(buf)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                c.rx_errors += 1
+                return
+            rx_ns = time.perf_counter_ns()
+            c.received += 1
+            try:
+                pkt = P.decode(mv[:nbytes])
+            except P.ProtocolError as exc:
+                c.malformed[exc.kind] += 1
+                continue
+            t = pkt.type
+            if t is P.MsgType.COMMAND:
+                self._on_command(pkt, addr, rx_ns)
+            elif t is P.MsgType.PING:
+                self.pings += 1
+                self._send(P.encode_pong(self._next_tx(), self._rig_ns(), pkt.seq, pkt.t_ns), addr)
+            elif t is P.MsgType.HELLO:
+                self._on_hello(pkt, addr, rx_ns)
+            elif t is P.MsgType.STOP:
+                if addr == self._client:
+                    self.stops += 1
+                    self._client = None
+                    self._reset_session()
+                else:
+                    c.unexpected += 1
+            else:
+                c.unexpected += 1
+
+    def _on_command(self, pkt: P.Packet, addr, rx_ns: int) -> None:
+        if addr != self._client:
+            self.link.unexpected += 1
+            return
+        self._client_last_rx_ns = rx_ns
+        if self.cmd_tracker.classify(pkt.seq) == P.SeqTracker.NEW:
+            if self._pending is not None:
+                self.link.flooded += 1
+            self._pending = pkt
+            self._pending_rx_ns = rx_ns
+
+    def _on_hello(self, pkt: P.Packet, addr, rx_ns: int) -> None:
+        self.hellos += 1
+        h: P.Hello = pkt.body
+        reason = P.AckReason.OK
+        rate = h.rate_hz or self._default_rate_hz
+        wd_us = h.watchdog_us or self._default_watchdog_us
+        if (
+            self._client is not None
+            and addr != self._client
+            and rx_ns - self._client_last_rx_ns < _BUSY_S * _NS
+        ):
+            reason = P.AckReason.BUSY
+        elif not (_RATE_RANGE_HZ[0] <= rate <= _RATE_RANGE_HZ[1]):
+            reason = P.AckReason.BAD_RATE
+        elif not (max(_WATCHDOG_RANGE_US[0], 2e6 / rate) <= wd_us <= _WATCHDOG_RANGE_US[1]):
+            reason = P.AckReason.BAD_WATCHDOG
+        if reason == P.AckReason.OK:
+            self._client = addr
+            self._client_last_rx_ns = rx_ns
+            self._reset_session()
+            if rate != self.rate_hz:
+                self._set_rate(rate)
+                self._rate_changed = True
+            self._watchdog_ns = int(wd_us) * 1000
+            if self.reset_on_connect:
+                self.plant.reset()
+        else:
+            self.rejected_hellos += 1
+        ack = P.encode_ack(
+            self._next_tx(), self._rig_ns(), int(round(self.rate_hz)), round(self._watchdog_ns / 1000),
+            h.session, self.p_min, self.p_max, self.safe_pressure, reason,
+        )
+        self._send(ack, addr)
+
+    # -- tick ---------------------------------------------------------------------------------
+
+    def _tick(self, n: int) -> None:
+        now = self._rig_ns()
+        cmd = self._pending
+        if cmd is not None:
+            self._pending = None
+            self._last_cmd_rx_ns = self._pending_rx_ns
+            if cmd.flags & P.CommandFlag.CLEAR:
+                self._latched = 0
+            if cmd.flags & P.CommandFlag.ARM:
+                if not self._latched:
+                    self._armed = True
+            else:
+                self._armed = False
+            body: P.Command = cmd.body
+            self._cmd_sp = body.setpoints
+            self._cmd_seq = cmd.seq
+            self._cmd_host_t_ns = cmd.t_ns
+            if body.echo_rig_t_ns:
+                self._cmd_latency_ns = max(0, now - body.echo_rig_t_ns)
+            self.commands_applied += 1
+        status = 0
+        if self._armed and time.perf_counter_ns() - self._last_cmd_rx_ns > self._watchdog_ns:
+            self._armed = False
+            self._latched |= P.Status.WATCHDOG_TRIPPED
+            self.watchdog_trips += 1
+        applied = self._applied
+        if self._armed:
+            sp = self._cmd_sp
+            for i in range(N_ACTUATORS):
+                v = sp[i]
+                if v < self.p_min:
+                    v = self.p_min
+                    status |= P.Status.CLAMPED
+                elif v > self.p_max:
+                    v = self.p_max
+                    status |= P.Status.CLAMPED
+                applied[i] = v
+            if status:
+                self.clamped_ticks += 1
+        else:
+            applied[:] = self.safe_pressure
+        try:
+            self.plant.advance(n * self._period_ns / _NS, applied.copy())
+            counts, pressure = self.plant.read()
+            counts = np.asarray(counts)
+            pressure = np.asarray(pressure, dtype=float)
+            if counts.shape != (N_ACTUATORS,) or pressure.shape != (N_ACTUATORS,):
+                raise ValueError(f"plant.read() shapes {counts.shape}, {pressure.shape}, expected (3,), (3,)")
+            if not np.all(np.isfinite(pressure)):
+                raise ValueError(f"plant.read() returned non-finite pressure {pressure}")
+            if np.any(np.abs(counts) >= 2**31):
+                raise ValueError(f"plant.read() counts {counts} do not fit int32")
+            self._counts[:] = counts
+            self._pressure[:] = pressure
+        except Exception as exc:  # a plant error must not stop the rig: vent and latch FAULT
+            self.faults += 1
+            self.last_fault = f"{type(exc).__name__}: {exc}"
+            self._armed = False
+            self._latched |= P.Status.FAULT
+            applied[:] = self.safe_pressure
+        self.ticks += 1
+        if self._armed:
+            status |= P.Status.ARMED
+        status |= self._latched
+        if self._overrun_flag:
+            status |= P.Status.OVERRUN
+            self._overrun_flag = False
+        if self._client is not None:
+            seq = self._state_seq
+            self._state_seq = (seq + 1) & 0xFFFFFFFF
+            pkt = P.encode_state(
+                seq, self._rig_ns(), self._counts, self._pressure, applied,
+                status=int(status), cmd_seq=self._cmd_seq, cmd_host_t_ns=self._cmd_host_t_ns,
+                cmd_latency_ns=self._cmd_latency_ns, rig_overruns=self.overruns,
+            )
+            self._send(pkt, self._client)
+
+    def _next_tx(self) -> int:
+        s = self._tx_seq
+        self._tx_seq = (s + 1) & 0xFFFFFFFF
+        return s
+
+    def _send(self, pkt: bytes, addr) -> None:
+        try:
+            self._sock.sendto(pkt, addr)
+            self.link.sent += 1
+        except OSError:
+            self.link.send_errors += 1
+
+    # -- statistics ---------------------------------------------------------------------------
+
+    def stats(self) -> dict:
+        """Counters and statistics since the server was created (flat dict of numbers)."""
+        d = {
+            "rate_hz": self.rate_hz,
+            "watchdog_s": self.watchdog_s,
+            "ticks": self.ticks,
+            "missed_ticks": self.missed_ticks,
+            "overruns": self.overruns,
+            "watchdog_trips": self.watchdog_trips,
+            "faults": self.faults,
+            "clamped_ticks": self.clamped_ticks,
+            "commands_applied": self.commands_applied,
+            "hellos": self.hellos,
+            "rejected_hellos": self.rejected_hellos,
+            "stops": self.stops,
+            "pings": self.pings,
+            "armed": self._armed,
+            "latched": int(self._latched),
+            "last_fault": self.last_fault,
+            "realtime": self.realtime_status,
+        }
+        names = ("lt50us", "lt100us", "lt200us", "lt500us", "lt1ms", "ge1ms")
+        d.update({f"lateness_{k}": v for k, v in zip(names, self._late_hist)})
+        d.update(self.link.as_dict(self.cmd_tracker, prefix="cmd_"))
+        return d
+
+
+# --- running in a child process ------------------------------------------------------------
+#
+# A fresh interpreter (subprocess, not multiprocessing) so that scripts without an
+# ``if __name__ == "__main__"`` guard, notebooks and pytest can all start one. The factory and
+# the server arguments travel pickled on stdin; the child answers "READY <port>" on stdout,
+# serves until a line (or EOF) on stdin, then answers "STATS <json>".
+
+
+def _child_main() -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops us via stdin
+    raw = sys.stdin.buffer
+    n = int.from_bytes(raw.read(8), "little")
+    try:
+        plant_factory, kwargs = pickle.loads(raw.read(n))
+        server = RigServer(plant_factory(), **kwargs)
+    except BaseException as exc:
+        print(f"ERROR {type(exc).__name__}: {exc}", flush=True)
+        return 1
+    server.start()
+    print(f"READY {server.port}", flush=True)
+    raw.readline()  # any line, or EOF when the parent dies
+    stats = server.stop()
+    print("STATS " + json.dumps(stats), flush=True)
+    return 0
+
+
+class RigProcess:
+    """Handle to a :class:`RigServer` running in a child process (see :func:`spawn_server`)."""
+
+    def __init__(self, proc: subprocess.Popen, port: int, host: str):
+        self._proc, self.port, self.host = proc, port, host
+        self.final_stats: dict | None = None
+
+    @property
+    def url(self) -> str:
+        return f"udp://{self.host}:{self.port}"
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def stop(self, timeout: float = 5.0) -> dict:
+        """Stop the server, wait for the child and return its final :meth:`RigServer.stats`."""
+        if self.final_stats is not None:
+            return self.final_stats
+        stats: dict = {}
+        try:
+            out, _ = self._proc.communicate(b"stop\n", timeout=timeout)
+            for line in out.decode(errors="replace").splitlines():
+                if line.startswith("STATS "):
+                    stats = json.loads(line[6:])
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(timeout)
+        except (OSError, ValueError):
+            pass
+        self.final_stats = stats
+        return stats
+
+    def __enter__(self) -> "RigProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def spawn_server(
+    plant_factory: Callable[[], Any],
+    *,
+    ready_timeout: float = 30.0,
+    **server_kwargs,
+) -> RigProcess:
+    """Start a :class:`RigServer` in its own process (so its timing is independent of ours).
+
+    Parameters
+    ----------
+    plant_factory : callable
+        Picklable zero-argument callable returning the plant: a class, or
+        ``functools.partial`` of a module-level class or function, importable in a fresh
+        interpreter (the child gets this process's ``sys.path``).
+    ready_timeout : float
+        [s] to wait for the child to bind its socket.
+    **server_kwargs
+        Passed to :class:`RigServer` (``port``, ``rate_hz``, ``watchdog_s``, ...).
+
+    Returns
+    -------
+    RigProcess
+        With ``.url``/``.port``; ``.stop()`` returns the server's statistics.
+
+    Raises
+    ------
+    RuntimeError
+        If the child fails to build the plant or the server, or does not start in time.
+    """
+    payload = pickle.dumps((plant_factory, server_kwargs))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+    proc = subprocess.Popen(
+        # -c rather than -m: running a module of an already imported package as __main__
+        # would define every class twice
+        [sys.executable, "-c", "import sys; from softarm.rig.server import _child_main; sys.exit(_child_main())"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+    )
+    try:
+        proc.stdin.write(len(payload).to_bytes(8, "little") + payload)
+        proc.stdin.flush()
+        ready, _, _ = select.select([proc.stdout], (), (), ready_timeout)
+        line = proc.stdout.readline().decode(errors="replace").strip() if ready else ""
+    except OSError as exc:
+        line = f"ERROR {exc}"
+    if not line.startswith("READY "):
+        proc.kill()
+        proc.wait(5)
+        why = line or f"no answer within {ready_timeout:g} s"
+        raise RuntimeError(f"rig server process failed to start: {why}")
+    return RigProcess(proc, int(line.split()[1]), server_kwargs.get("host", "127.0.0.1"))
+
+
+# --- CLI entry point -----------------------------------------------------------------------
+
+
+class _Terminate(Exception):
+    pass
+
+
+def serve(
+    plant,
+    port: int = 0,
+    host: str = "127.0.0.1",
+    *,
+    rate_hz: float = 1000.0,
+    watchdog_s: float = 0.05,
+    safe_pressure: float = SAFE_PRESSURE_PA,
+    p_range: tuple[float, float] = (P_MIN_PA, P_MAX_PA),
+    realtime: bool = True,
+    print_fn: Callable[[str], None] = print,
+    **server_kwargs,
+) -> dict:
+    """Serve ``plant`` in the foreground until Ctrl-C or SIGTERM (for ``softarm rig serve``).
+
+    Prints the bound address first (``softarm rig: serving udp://127.0.0.1:PORT ...``) so that
+    a script starting it with ``port=0`` can read the port, then a statistics summary on exit.
+    Arguments as for :class:`RigServer`; ``realtime`` (SCHED_FIFO for the server thread when
+    permitted) defaults to True here.
+
+    Returns
+    -------
+    dict
+        Final :meth:`RigServer.stats`.
+    """
+    server = RigServer(plant, host=host, port=port, rate_hz=rate_hz, watchdog_s=watchdog_s,
+                       safe_pressure=safe_pressure, p_range=p_range, realtime=realtime,
+                       **server_kwargs)
+    in_main = threading.current_thread() is threading.main_thread()
+    old_term = None
+    if in_main:
+        def _on_term(signum, frame):
+            raise _Terminate()
+        old_term = signal.signal(signal.SIGTERM, _on_term)
+    print_fn(
+        f"softarm rig: serving {server.url} (rate {server.rate_hz:g} Hz, watchdog "
+        f"{server.watchdog_s * 1e3:g} ms, safe {server.safe_pressure:g} Pa); Ctrl-C to stop"
+    )
+    if hasattr(sys.stdout, "flush"):
+        sys.stdout.flush()
+    how = "stopped"
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        how = "interrupted (Ctrl-C)"
+    except _Terminate:
+        how = "terminated (SIGTERM)"
+    finally:
+        if in_main and old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        stats = server.stop()
+    m = stats["cmd_malformed"]
+    print_fn(
+        f"softarm rig: {how} after {stats['ticks']} ticks; overruns {stats['overruns']}, "
+        f"missed {stats['missed_ticks']}, watchdog trips {stats['watchdog_trips']}, "
+        f"commands {stats['commands_applied']} (lost {stats['cmd_lost']}, dup {stats['cmd_duplicated']}, "
+        f"reordered {stats['cmd_reordered']}, flooded {stats['cmd_flooded']}, malformed {m})"
+    )
+    print_fn(f"softarm rig: real-time: {stats['realtime']}")
+    return stats
+
+
+if __name__ == "__main__":  # child of spawn_server()
+    if sys.argv[1:] == ["--child"]:
+        sys.exit(_child_main())
+    sys.exit("usage: python -m softarm.rig.server --child  (internal; use `softarm rig serve`)")

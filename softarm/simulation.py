@@ -1,0 +1,587 @@
+"""Sampled-data closed-loop simulation: controller at 1 kHz with zero-order hold, plant in between.
+
+One control tick k (t_k = k dt) does, in this order, exactly what the rig loop does:
+
+1. **sense** the plant state x(t_k): string-encoder counts -> compensated elongations
+   (`sensing`), velocity by backward difference + low-pass, regulator pressure readings;
+2. **control**: the controller's step from measurements and reference to forces, then
+   force -> pressure against the realisable range (saturations counted);
+3. **actuate**: DAC + regulator setpoint quantisation, into the dead-time line;
+4. **advance** the plant over [t_k, t_k+1) with `substeps` classical RK4 steps (the regulator
+   setpoint is piecewise constant on substep boundaries, so RK4 sees smooth inputs);
+5. **check** for divergence: non-finite state, runaway hysteresis, elongation outside the
+   rig's physical range. A failing check stops the run, keeps the log up to that tick and
+   flags the result unstable, with the reason.
+
+The whole loop runs in compiled code for the built-in controllers; a `PythonController` runs
+the same compiled sense/actuate/advance kernels with a Python call per tick.
+
+Default step: dt = 1 ms with one RK4 substep, justified by the refinement test
+(tests/test_simulation.py: tip error < 10 µm against an 8x finer step on the loose-payload run).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from . import __version__
+from .actuation import R_TD, force_to_pressure, regulator_setpoint
+from .controllers import CompiledController, Controller
+from .controllers._kernels import controller_step, ctrl_workspace
+from .kinematics import tip_positions
+from .payloads import Payload
+from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rk4_step, static_equilibrium
+from .references import Circle, TaskPath, actuator_reference
+from .sensing import encoder_counts, encoder_elongations, pressure_reading, velocity_update
+
+__all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
+
+STATUS = {
+    0: "completed",
+    1: "non-finite plant state (integration blew up)",
+    2: "runaway hysteresis (|h| above limits.hysteresis_max)",
+    3: "actuator elongation outside its physical range (limits.elongation_min/max)",
+    4: "controller output not finite",
+}
+
+# layout of the cfg vector of the compiled loop
+C_DT, C_NSUB, C_NDELAY, C_AREA, C_PMIN, C_PMAX, C_PRES = range(7)
+
+jit = nb.njit(cache=True, error_model="numpy")
+
+
+class SimulationDiverged(RuntimeError):
+    """Raised by `TrackingResult.raise_if_unstable`."""
+
+
+@jit
+def _sense(arm, enc, vel, cfg, x, noise_k, first, q_meas, qd_meas, counts, p_meas, q_prev):
+    q = x[0:3]
+    if enc[0] > 0.0:
+        encoder_counts(arm, enc, q, counts)
+        encoder_elongations(arm, enc, counts, q_meas)
+    else:
+        for i in range(3):
+            q_meas[i] = q[i]
+    if vel[1] <= 0.0:
+        for i in range(3):
+            qd_meas[i] = x[3 + i]
+    else:
+        velocity_update(vel, q_meas, q_prev, qd_meas, first)
+    pressure_reading(x[9:12], noise_k, cfg[C_PRES], p_meas)
+
+
+@jit
+def _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, f_k, p_cmd, p_set, work):
+    n_sat = force_to_pressure(tau, cfg[C_AREA], cfg[C_PMIN], cfg[C_PMAX], p_cmd)
+    regulator_setpoint(reg, p_cmd, p_set)
+    nring = ring.shape[0]
+    for i in range(3):
+        ring[k % nring, i] = p_set[i]
+    nsub = int(cfg[C_NSUB])
+    ndelay = int(cfg[C_NDELAY])
+    h = cfg[C_DT] / nsub
+    for j in range(nsub):
+        src = (k * nsub + j - ndelay) // nsub
+        if src < 0:
+            rk4_step(arm, reg, pay, x, p_set0, f_k, h, work)
+        else:
+            rk4_step(arm, reg, pay, x, ring[src % nring], f_k, h, work)
+    return n_sat
+
+
+@jit
+def _check(x, limits):
+    for i in range(NX):
+        if not math.isfinite(x[i]):
+            return 1
+    for i in range(3):
+        if abs(x[6 + i]) > limits[2]:
+            return 2
+    for i in range(3):
+        if x[i] < limits[0] or x[i] > limits[1]:
+            return 3
+    return 0
+
+
+@jit
+def _closed_loop(arm, reg, enc, pay, limits, vel, cfg, noise, kind, cparams, model, cstate,
+                 qr, qdr, qddr, fdist, x, ring, p_set0,
+                 log_x, log_qm, log_qdm, log_counts, log_pm, log_tau, log_pcmd, log_pset,
+                 log_sat, log_cs):
+    """The whole run in compiled code; returns (status, number of ticks logged)."""
+    n = qr.shape[0]
+    q_meas = np.zeros(3)
+    qd_meas = np.zeros(3)
+    q_prev = np.zeros(3)
+    counts = np.zeros(3, dtype=np.int64)
+    p_meas = np.zeros(3)
+    tau = np.zeros(3)
+    p_cmd = np.zeros(3)
+    p_set = np.zeros(3)
+    work = plant_workspace()
+    cwork = ctrl_workspace()
+    dt = cfg[C_DT]
+    ns = cstate.shape[0]
+    for k in range(n):
+        t = k * dt
+        _sense(arm, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
+        controller_step(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr[k], qdr[k],
+                        qddr[k], tau, cwork)
+        log_x[k] = x
+        log_qm[k] = q_meas
+        log_qdm[k] = qd_meas
+        log_counts[k] = counts
+        log_pm[k] = p_meas
+        log_tau[k] = tau
+        for i in range(ns):
+            log_cs[k, i] = cstate[i]
+        if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+            return 4, k + 1
+        log_sat[k] = _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, fdist[k],
+                                      p_cmd, p_set, work)
+        log_pcmd[k] = p_cmd
+        log_pset[k] = p_set
+        status = _check(x, limits)
+        if status != 0:
+            return status, k + 1
+    return 0, n
+
+
+@dataclass
+class TrackingResult:
+    """One closed-loop run: logged signals per control tick plus metadata.
+
+    Arrays have one row per logged tick (N <= the planned number when the run stopped early):
+    ``t`` (N,) [s]; ``q``, ``qd``, ``h``, ``p`` (N, 3) true elongations [m], rates [m/s],
+    hysteresis forces [N], pressures [Pa]; ``payload_pos`` (N, 3) [m]; ``q_meas``, ``qd_meas``
+    (N, 3) what the controller saw; ``counts`` (N, 3) encoder counts; ``p_meas`` (N, 3)
+    pressure readings [Pa]; ``tau`` (N, 3) commanded forces [N]; ``p_cmd`` (N, 3) commanded
+    pressures [Pa]; ``p_set`` (N, 3) regulator setpoints [Pa]; ``saturated`` (N,) actuators
+    saturated per tick; ``ctrl_state`` (N, n) controller state; ``q_ref``, ``qd_ref`` (N, 3),
+    ``p_ref`` (N, 3) task-space reference [m]; ``tip_meas`` (N, 3) FK of the measured q (as
+    the paper reports); ``tip_true`` (N, 3) FK of the true q.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    h: np.ndarray
+    p: np.ndarray
+    payload_pos: np.ndarray
+    q_meas: np.ndarray
+    qd_meas: np.ndarray
+    counts: np.ndarray
+    p_meas: np.ndarray
+    tau: np.ndarray
+    p_cmd: np.ndarray
+    p_set: np.ndarray
+    saturated: np.ndarray
+    ctrl_state: np.ndarray
+    ctrl_state_names: tuple
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    p_ref: np.ndarray
+    tip_meas: np.ndarray
+    tip_true: np.ndarray
+    status: int
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def stable(self) -> bool:
+        return self.status == 0
+
+    @property
+    def message(self) -> str:
+        if self.status == 0:
+            return STATUS[0]
+        t = self.t[-1] if self.t.size else 0.0
+        return f"unstable: {STATUS[self.status]} at t = {t:.3f} s (log kept up to there)"
+
+    @property
+    def label(self) -> str:
+        return self.meta.get("label", "run")
+
+    def raise_if_unstable(self) -> "TrackingResult":
+        if not self.stable:
+            raise SimulationDiverged(self.message)
+        return self
+
+    def metrics(self, transient: float | None = None) -> dict:
+        """Error statistics (see `softarm.metrics.tracking_metrics`)."""
+        from .metrics import tracking_metrics
+        return tracking_metrics(self, transient=transient)
+
+    def to_pandas(self):
+        """One row per tick, SI-unit columns named like the experiment-log format."""
+        import pandas as pd
+
+        cols = {"t": self.t}
+        for name in ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas", "tau",
+                     "p_cmd", "p_set", "q_ref", "qd_ref", "p_ref", "tip_meas", "tip_true",
+                     "payload_pos"):
+            arr = getattr(self, name)
+            for i in range(3):
+                cols[f"{name}_{i + 1}"] = arr[:, i]
+        cols["saturated"] = self.saturated
+        for j, n in enumerate(self.ctrl_state_names):
+            cols[n] = self.ctrl_state[:, j]
+        return pd.DataFrame(cols)
+
+    def to_log(self):
+        """The run as an `ExperimentLog` (the rig's on-disk format, with the truth added)."""
+        from .logs import ExperimentLog
+
+        extra = {f"{n}": self.ctrl_state[:, j] for j, n in enumerate(self.ctrl_state_names)}
+        meta = {"source": "simulated", "rig": self.meta.get("rig", {}).get("name", "sim"),
+                "seed": self.meta.get("seed"), "softarm_version": __version__,
+                "sample_rate_hz": 1.0 / self.meta.get("dt", 1e-3),
+                "extra": {k: v for k, v in self.meta.items() if k not in ("seed",)}}
+        return ExperimentLog.from_arrays(
+            self.t, meta=meta, p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas,
+            qd=self.qd_meas, counts=self.counts.astype(float), q_ref=self.q_ref, tau=self.tau,
+            q_true=self.q, saturated=self.saturated.astype(float), **extra)
+
+    def save(self, directory) -> dict:
+        """Write ``<label>.csv`` + ``<label>.json`` (log format) and ``<label>-metrics.json``."""
+        import json
+        from pathlib import Path
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        csv, side = self.to_log().write(d / f"{self.label}.csv")
+        mpath = d / f"{self.label}-metrics.json"
+        mpath.write_text(json.dumps({"label": self.label, "status": self.message,
+                                     **self.metrics()}, indent=2, default=_json_default))
+        return {"csv": csv, "json": side, "metrics": mpath}
+
+    def plot(self, other: "TrackingResult | None" = None):
+        """The paper's tracking figure (l1, l2, l3; XY; XYZ) for this run (and `other`)."""
+        from .reports import tracking_figure
+        runs = [self] if other is None else [self, other]
+        return tracking_figure(runs)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, tuple):
+        return list(o)
+    return str(o)
+
+
+def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
+             path: TaskPath | None = None, *, payload: Payload | None = None,
+             duration: float = 20.0, dt: float = 1e-3, substeps: int = 1, ramp: float = 2.0,
+             disturbance=None, seed: int = 0, label: str | None = None,
+             payload_jitter: float = 0.005) -> TrackingResult:
+    """Run one closed-loop tracking experiment on the simulated rig.
+
+    Parameters
+    ----------
+    controller : Controller
+        PDFL, AdaptivePassivity, or any PythonController (slower path).
+    rig : RigModel or str
+        The truth plant (preset name or TOML path); default ``paper-rig``.
+    path : TaskPath
+        Task-space path (default: the paper's circle at 1 rad/s).
+    payload : Payload
+        None, rigid or loose (default none).
+    duration : float
+        Simulated time [s].
+    dt : float
+        Control period [s] (1 ms: the paper's 1 kHz loop).
+    substeps : int
+        RK4 steps of the plant per control period.
+    ramp : float
+        Smooth start from rest onto the path [s].
+    disturbance : callable or (N, 3) array, optional
+        External tip force [N, base frame] per tick: an array, or f(t (N,)) -> (N, 3).
+    seed : int
+        Seeds the pressure-sensor noise and the initial swing of a loose payload.
+    label : str
+        Name of the run (default: the paper's code, e.g. ``AP-L2-3``).
+    payload_jitter : float
+        Standard deviation of the loose payload's initial horizontal offset [m] (seeded).
+
+    Returns
+    -------
+    TrackingResult
+        Flagged unstable (not raised) if the run diverged; the log is kept up to there.
+    """
+    rig = load_rig(rig)
+    payload = payload if payload is not None else Payload.none()
+    path = path if path is not None else Circle()
+    if not (duration > 0 and math.isfinite(duration)):
+        raise ValueError(f"duration must be > 0 [s] (got {duration!r})")
+    if not (dt > 0 and substeps >= 1 and int(substeps) == substeps):
+        raise ValueError(f"need dt > 0 [s] and an integer substeps >= 1 (got {dt!r}, {substeps!r})")
+    substeps = int(substeps)
+    n = int(round(duration / dt))
+    t = np.arange(n) * dt
+    rng = np.random.default_rng(seed)
+
+    model = controller.model
+    p_lo, p_hi = controller.p_range
+    # start at rest under the lowest pressure the controller can command
+    p0 = np.full(3, max(p_lo, rig.regulator.p_min))
+    x = initial_state(rig, payload, p0)
+    if payload.mode == "loose" and payload.mass > 0 and payload_jitter > 0:
+        x[12:14] += rng.normal(0.0, payload_jitter, 2)
+    q_start = static_equilibrium(model, p0)
+    ref = actuator_reference(model, path, t, q_start=q_start, ramp=ramp)
+
+    noise = np.ascontiguousarray(rng.normal(0.0, rig.pressure_sensor.noise_std, (n, 3)))
+    if disturbance is None:
+        fdist = np.zeros((n, 3))
+    elif callable(disturbance):
+        fdist = np.ascontiguousarray(disturbance(t), dtype=float)
+    else:
+        fdist = np.ascontiguousarray(disturbance, dtype=float)
+    if fdist.shape != (n, 3):
+        raise ValueError(f"disturbance must give shape ({n}, 3) [N] (got {fdist.shape})")
+
+    h_sub = dt / substeps
+    ndelay = int(round(rig.regulator.dead_time / h_sub))
+    cfg = np.array([dt, substeps, ndelay, model.piston_area, p_lo, p_hi,
+                    rig.pressure_sensor.resolution])
+    enc = rig.encoder.vector
+    fc = rig.velocity_filter.cutoff_hz
+    vel = np.array([dt, dt / (dt + 1.0 / (2 * math.pi * fc)) if fc > 0 else 0.0])
+    ring = np.zeros((ndelay // substeps + 2, 3))
+    p_set0 = p0.copy()
+    reg = rig.regulator.vector
+    arm_r = rig.arm.vector
+    pay = payload.vector
+    limits = rig.limits_vector
+
+    cstate = np.ascontiguousarray(controller.initial_state(), dtype=float)
+    ns = cstate.size
+    logs = dict(x=np.zeros((n, NX)), qm=np.zeros((n, 3)), qdm=np.zeros((n, 3)),
+                counts=np.zeros((n, 3), dtype=np.int64), pm=np.zeros((n, 3)),
+                tau=np.zeros((n, 3)), pcmd=np.zeros((n, 3)), pset=np.zeros((n, 3)),
+                sat=np.zeros(n, dtype=np.int64), cs=np.zeros((n, ns)))
+    wall = time.perf_counter()
+    if isinstance(controller, CompiledController):
+        status, n_done = _closed_loop(
+            arm_r, reg, enc, pay, limits, vel, cfg, noise, controller.kind, controller.params,
+            model.vector, cstate, ref.q, ref.qd, ref.qdd, fdist, x, ring, p_set0,
+            logs["x"], logs["qm"], logs["qdm"], logs["counts"], logs["pm"], logs["tau"],
+            logs["pcmd"], logs["pset"], logs["sat"], logs["cs"])
+    else:
+        status, n_done = _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise,
+                                      cstate, ref, fdist, x, ring, p_set0, logs)
+    wall = time.perf_counter() - wall
+
+    k = n_done
+    xs = logs["x"][:k]
+    qm = logs["qm"][:k]
+    label = label or f"{controller.name}-{payload.label}-{_fmt(getattr(path, 'omega', 0))}"
+    meta = {
+        "label": label, "controller": controller.describe(), "rig": rig.to_dict(),
+        "payload": payload.to_dict(), "path": path.describe(), "duration": duration, "dt": dt,
+        "substeps": substeps, "ramp": ramp, "seed": seed, "softarm_version": __version__,
+        "wall_time_s": wall, "status": STATUS[status],
+        "compiled": isinstance(controller, CompiledController),
+    }
+    return TrackingResult(
+        t=t[:k], q=xs[:, 0:3].copy(), qd=xs[:, 3:6].copy(), h=xs[:, 6:9].copy(),
+        p=xs[:, 9:12].copy(), payload_pos=xs[:, 12:15].copy(), q_meas=qm.copy(),
+        qd_meas=logs["qdm"][:k].copy(), counts=logs["counts"][:k].copy(),
+        p_meas=logs["pm"][:k].copy(), tau=logs["tau"][:k].copy(), p_cmd=logs["pcmd"][:k].copy(),
+        p_set=logs["pset"][:k].copy(), saturated=logs["sat"][:k].copy(),
+        ctrl_state=logs["cs"][:k].copy(), ctrl_state_names=tuple(controller.state_names),
+        q_ref=ref.q[:k].copy(), qd_ref=ref.qd[:k].copy(), p_ref=ref.p[:k].copy(),
+        tip_meas=tip_positions(model.vector, np.ascontiguousarray(qm)),
+        tip_true=tip_positions(arm_r, np.ascontiguousarray(xs[:, 0:3])),
+        status=int(status), meta=meta)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise, cstate, ref, fdist,
+                 x, ring, p_set0, logs):
+    """The closed loop with a Python controller: same kernels, one Python call per tick."""
+    n = ref.q.shape[0]
+    q_meas, qd_meas, q_prev, p_meas = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+    counts = np.zeros(3, dtype=np.int64)
+    p_cmd, p_set = np.zeros(3), np.zeros(3)
+    work = plant_workspace()
+    dt = cfg[C_DT]
+    ns = cstate.shape[0]
+    for k in range(n):
+        t = k * dt
+        _sense(arm_r, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
+        tau = np.ascontiguousarray(controller.step(cstate, t, dt, q_meas.copy(), qd_meas.copy(),
+                                                   ref.q[k], ref.qd[k], ref.qdd[k]), dtype=float)
+        logs["x"][k] = x
+        logs["qm"][k] = q_meas
+        logs["qdm"][k] = qd_meas
+        logs["counts"][k] = counts
+        logs["pm"][k] = p_meas
+        if tau.shape != (3,):
+            raise ValueError(f"{type(controller).__name__}.step must return 3 forces "
+                             f"(got shape {tau.shape})")
+        logs["tau"][k] = tau
+        if ns:
+            logs["cs"][k] = cstate
+        if not np.all(np.isfinite(tau)):
+            return 4, k + 1
+        logs["sat"][k] = _actuate_advance(arm_r, reg, pay, cfg, x, k, tau, ring, p_set0,
+                                          fdist[k], p_cmd, p_set, work)
+        logs["pcmd"][k] = p_cmd
+        logs["pset"][k] = p_set
+        status = _check(x, limits)
+        if status != 0:
+            return status, k + 1
+    return 0, n
+
+
+@jit
+def _open_loop(arm, reg, enc, pay, limits, vel, cfg, noise, p_cmd_in, fdist, x, ring, p_set0,
+               log_x, log_qm, log_qdm, log_counts, log_pm, log_pcmd, log_pset):
+    n = p_cmd_in.shape[0]
+    q_meas = np.zeros(3)
+    qd_meas = np.zeros(3)
+    q_prev = np.zeros(3)
+    counts = np.zeros(3, dtype=np.int64)
+    p_meas = np.zeros(3)
+    tau = np.zeros(3)
+    p_cmd = np.zeros(3)
+    p_set = np.zeros(3)
+    work = plant_workspace()
+    area = cfg[C_AREA]
+    for k in range(n):
+        _sense(arm, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
+        log_x[k] = x
+        log_qm[k] = q_meas
+        log_qdm[k] = qd_meas
+        log_counts[k] = counts
+        log_pm[k] = p_meas
+        for i in range(3):
+            tau[i] = area * p_cmd_in[k, i]
+        _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, fdist[k], p_cmd, p_set,
+                         work)
+        log_pcmd[k] = p_cmd
+        log_pset[k] = p_set
+        status = _check(x, limits)
+        if status != 0:
+            return status, k + 1
+    return 0, n
+
+
+@dataclass
+class OpenLoopResult:
+    """An open-loop (pressure-programme) run on the simulated rig; arrays as in TrackingResult."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    h: np.ndarray
+    p: np.ndarray
+    q_meas: np.ndarray
+    qd_meas: np.ndarray
+    counts: np.ndarray
+    p_meas: np.ndarray
+    p_cmd: np.ndarray
+    p_set: np.ndarray
+    tip_true: np.ndarray
+    status: int
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def stable(self) -> bool:
+        return self.status == 0
+
+    @property
+    def message(self) -> str:
+        if self.status == 0:
+            return STATUS[0]
+        return f"unstable: {STATUS[self.status]} at t = {self.t[-1]:.3f} s (log kept up to there)"
+
+    def to_log(self, camera_xyz=None):
+        """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""
+        from .logs import ExperimentLog
+
+        cols = dict(p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas, qd=self.qd_meas,
+                    counts=self.counts.astype(float), q_true=self.q)
+        if camera_xyz is not None:
+            cols["cam"] = camera_xyz
+        meta = {"source": "simulated", "rig": self.meta.get("rig", {}).get("name", "sim"),
+                "seed": self.meta.get("seed"), "softarm_version": __version__,
+                "sample_rate_hz": 1.0 / self.meta.get("dt", 1e-3), "extra": self.meta}
+        return ExperimentLog.from_arrays(self.t, meta=meta, **cols)
+
+
+def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | None = None,
+                       seed: int = 0, substeps: int = 1, disturbance=None,
+                       initial_pressure=None) -> OpenLoopResult:
+    """Drive the simulated rig with a pressure programme (e.g. a chirp) and record it.
+
+    Parameters
+    ----------
+    rig : RigModel or str
+        Truth plant (preset name, TOML path or RigModel).
+    t : (N,) float
+        Uniform sample times [s] starting at 0 (the loop period is t[1] - t[0]).
+    p_cmd : (N, 3) float
+        Commanded pressures [Pa] per sample (through the DAC/regulator chain).
+    payload : Payload, optional
+    seed : int
+        Seeds the sensor noise.
+    initial_pressure : (3,) float, optional
+        Pressures the rig rests under at t = 0 (default p_cmd[0]).
+    """
+    rig = load_rig(rig)
+    payload = payload if payload is not None else Payload.none()
+    t = np.ascontiguousarray(t, dtype=float)
+    p_cmd = np.ascontiguousarray(p_cmd, dtype=float)
+    n = t.size
+    if n < 2 or p_cmd.shape != (n, 3):
+        raise ValueError(f"need t (N,) with N >= 2 and p_cmd (N, 3) [Pa] (got {t.shape}, "
+                         f"{p_cmd.shape})")
+    dt = float(t[1] - t[0])
+    if not np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-12):
+        raise ValueError("t must be uniformly sampled for a simulated experiment")
+    rng = np.random.default_rng(seed)
+    p0 = np.asarray(initial_pressure if initial_pressure is not None else
+                    np.clip(p_cmd[0], rig.regulator.p_min, rig.regulator.p_max), dtype=float)
+    x = initial_state(rig, payload, p0)
+    noise = np.ascontiguousarray(rng.normal(0.0, rig.pressure_sensor.noise_std, (n, 3)))
+    fdist = np.zeros((n, 3)) if disturbance is None else np.ascontiguousarray(disturbance)
+    h_sub = dt / substeps
+    ndelay = int(round(rig.regulator.dead_time / h_sub))
+    # commanded pressures are clipped by the chain itself, not by a controller
+    cfg = np.array([dt, substeps, ndelay, rig.arm.piston_area, -np.inf, np.inf,
+                    rig.pressure_sensor.resolution])
+    fc = rig.velocity_filter.cutoff_hz
+    vel = np.array([dt, dt / (dt + 1.0 / (2 * math.pi * fc)) if fc > 0 else 0.0])
+    ring = np.zeros((ndelay // substeps + 2, 3))
+    logs = [np.zeros((n, NX)), np.zeros((n, 3)), np.zeros((n, 3)),
+            np.zeros((n, 3), dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 3)),
+            np.zeros((n, 3))]
+    status, k = _open_loop(rig.arm.vector, rig.regulator.vector, rig.encoder.vector,
+                           payload.vector, rig.limits_vector, vel, cfg, noise, p_cmd, fdist, x,
+                           ring, p0.copy(), *logs)
+    xs = logs[0][:k]
+    meta = {"rig": rig.to_dict(), "payload": payload.to_dict(), "dt": dt, "seed": seed,
+            "substeps": substeps, "softarm_version": __version__, "status": STATUS[status]}
+    return OpenLoopResult(
+        t=t[:k].copy(), q=xs[:, 0:3].copy(), qd=xs[:, 3:6].copy(), h=xs[:, 6:9].copy(),
+        p=xs[:, 9:12].copy(), q_meas=logs[1][:k].copy(), qd_meas=logs[2][:k].copy(),
+        counts=logs[3][:k].copy(), p_meas=logs[4][:k].copy(), p_cmd=logs[5][:k].copy(),
+        p_set=logs[6][:k].copy(), tip_true=tip_positions(rig.arm.vector,
+                                                          np.ascontiguousarray(xs[:, 0:3])),
+        status=int(status), meta=meta)
+
+
+__all__ += ["simulate_open_loop", "OpenLoopResult"]
