@@ -28,6 +28,9 @@ UNITS = {
     "forward_dynamics_call_us": "µs per Arm.forward_dynamics Python call",
     "import_cold_s": "s, import + compile, empty numba cache",
     "import_warm_s": "s, import + compile, warm numba cache",
+    "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
+    "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
+    "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
 }
 
 
@@ -77,6 +80,47 @@ def bench_dynamics(quick: bool = False) -> dict:
     m = 2_000 if quick else 20_000
     tc = _median_time(lambda: [arm.forward_dynamics(q, qd, tau, h) for _ in range(m)], 5)
     return {"forward_dynamics_us": t / n * 1e6, "forward_dynamics_call_us": tc / m * 1e6}
+
+
+@benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s")
+def bench_closed_loop(quick: bool = False) -> dict:
+    from .controllers import AdaptivePassivity, PythonController
+    from .payloads import Payload
+    from .references import Circle
+    from .simulation import simulate
+
+    duration = 5.0 if quick else 20.0
+    kw = dict(payload=Payload.loose(0.5), duration=duration)
+    simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 0.1})
+    walls = [simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **kw)
+             .meta["wall_time_s"] for _ in range(3 if quick else 7)]
+
+    class _Py(PythonController):
+        # the same AP law through the Python path: a Python call per tick
+        def __init__(self):
+            super().__init__(AdaptivePassivity().model)
+            self._ap = AdaptivePassivity()
+
+        def initial_state(self):
+            return self._ap.initial_state()
+
+        def step(self, state, t, dt, q, qd, qr, qdr, qddr):
+            return self._ap.step(state, t, dt, q, qd, qr, qdr, qddr)
+
+    py = simulate(_Py(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 2.0})
+    return {"closed_loop_rtf": duration / float(np.median(walls)),
+            "closed_loop_python_rtf": 2.0 / py.meta["wall_time_s"]}
+
+
+@benchmark("paper", "`softarm paper` end to end (warm), default duration")
+def bench_paper(quick: bool = False) -> dict:
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        args = [sys.executable, "-m", "softarm.cli", "paper", "--out", out]
+        if quick:
+            args += ["--duration", "4"]
+        subprocess.run(args, check=True, capture_output=True)
+        return {"paper_warm_s": time.perf_counter() - t0}
 
 
 _WARMUP = "import softarm; softarm.warmup()"

@@ -48,5 +48,117 @@ def bench(as_json: bool, quick: bool, only: tuple[str, ...]) -> None:
     console.print(table)
 
 
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), transient=False)
+
+
+def _load_rig_option(value):
+    from .plant import load_rig
+    try:
+        return load_rig(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--rig") from None
+
+
+@main.command()
+@click.option("--out", "out_dir", default="paper-out", show_default=True,
+              type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.5),
+              help="Simulated seconds per run.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Base random seed.")
+@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
+              help="Worker processes.")
+@click.option("--rig", "rig", default="paper-rig", show_default=True,
+              help="Truth plant: a preset (paper-rig, nominal) or a TOML file.")
+def paper(out_dir, duration, seed, jobs, rig):
+    """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
+    import time
+
+    from .reports import orderings, write_study
+    from .study import paper_scenarios, run_study
+
+    rig_model = _load_rig_option(rig)
+    t0 = time.perf_counter()
+    scenarios = paper_scenarios()
+    with _progress() as bar:
+        task = bar.add_task("simulating", total=len(scenarios))
+        results = run_study(scenarios, rig=rig_model, duration=duration, seed=seed, jobs=jobs,
+                            progress=lambda r: bar.advance(task))
+        task2 = bar.add_task("figures and report", total=1)
+        settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "jobs": jobs}
+        written = write_study(results, out_dir, settings=settings, jobs=jobs)
+        bar.advance(task2)
+    _print_summary(results)
+    for claim, holds, evidence in orderings(results):
+        click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")
+    click.echo(f"wrote {len(written)} files to {out_dir}/ (report: {written['report.html']}) "
+               f"in {time.perf_counter() - t0:.1f} s")
+
+
+def _print_summary(results):
+    from rich.console import Console
+    from rich.table import Table
+
+    from .study import PAPER_TABLE_II
+
+    table = Table(title="mean task-space L2 error after the transient [mm]")
+    for col in ("data ID", "simulated", "paper", "actuator", "saturated ticks", "status"):
+        table.add_column(col, justify="right" if col not in ("data ID", "status") else "left")
+    for r in results:
+        m = r.metrics()
+        paper = PAPER_TABLE_II.get(r.label)
+        table.add_row(r.label, f"{m['mean_task_mm']:.2f}",
+                      "unstable" if r.label == "PDFL-L5-3" else ("" if paper is None else f"{paper:.2f}"),
+                      f"{m['mean_actuator_mm']:.2f}", str(m["saturated_ticks"]),
+                      "ok" if r.stable else r.message)
+    Console().print(table)
+
+
+@main.command()
+@click.option("--controller", type=click.Choice(["ap", "pdfl"], case_sensitive=False),
+              default="ap", show_default=True)
+@click.option("--omega", default=1.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--payload", "payload_kg", default=0.0, show_default=True,
+              type=click.FloatRange(min=0.0), help="Payload mass [kg].")
+@click.option("--loose/--rigid", default=True, show_default=True,
+              help="Loosely attached (swinging) or rigid payload.")
+@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.5))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--rig", "rig", default="paper-rig", show_default=True,
+              help="Truth plant: preset or TOML file (values over paper-rig).")
+@click.option("--model", "model", default="nominal", show_default=True,
+              help="Controllers' model: preset or TOML file (e.g. an identified.toml).")
+@click.option("--out", "out_dir", default="track-out", show_default=True,
+              type=click.Path(file_okay=False))
+def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir):
+    """Run one tracking scenario of the study with the same outputs as `softarm paper`."""
+    from .parameters import Arm
+    from .plant import RigModel
+    from .reports import write_study
+    from .study import Scenario, run_study
+
+    rig_model = _load_rig_option(rig)
+    if model in ("nominal", "paper-rig"):
+        arm = RigModel.preset(model).arm
+    else:
+        try:
+            arm = Arm.from_toml(model, base=RigModel.preset("nominal").arm)
+        except (OSError, ValueError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--model") from None
+    sc = Scenario(controller.lower(), omega, payload_kg, loose=loose)
+    try:
+        results = run_study([sc], rig=rig_model, model=arm, duration=duration, seed=seed)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    written = write_study(results, out_dir, settings={"duration_s": duration, "seed": seed,
+                                                      "rig": rig_model.name, "model": model})
+    _print_summary(results)
+    click.echo(f"wrote {len(written)} files to {out_dir}/")
+    if not results[0].stable:
+        click.echo(results[0].message, err=True)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -20,8 +20,12 @@ F1 = int f1, F2 = int f2. Since z = A q + b is linear, M = A^T M_z A, C = A^T C_
 G = A^T dV/dz. Christoffel symbols (paper Eq. 8) are formed from dM_z/dz in closed form.
 
 All functions are ``numba.njit(cache=True)`` kernels on float64 arrays taking ``p = Arm.vector``.
-`forward_dynamics` and the ``*_into`` kernels write into caller-provided arrays and take a
-scratch `workspace()`; they allocate nothing and are the ones the closed-loop simulator calls.
+`forward_dynamics`, `mass_gravity_into` and `velocity_product_into` work on scalars (the
+inertia coefficients a, b, e, c and the closed-form Coriolis vector below) and write into
+caller-provided arrays: they allocate nothing and are the ones the closed-loop simulator and
+the controllers call. The array-based `model_z_into` (with the full dM/dz and the Christoffel
+symbols) serves `mass_matrix_derivative` and `coriolis_matrix`, and is the independent route
+the tests check the closed forms against.
 """
 
 from __future__ import annotations
@@ -37,8 +41,7 @@ from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
            "hysteresis_rate", "forward_dynamics", "forward_dynamics_alloc", "potential_energy",
-           "model_z_into", "workspace", "mass_gravity_into", "mass_gravity_coriolis_into",
-           "velocity_product_into",
+           "model_z_into", "mass_gravity_into", "velocity_product_into",
            "NWORK"]
 
 _DYN = _series.DYN
@@ -262,13 +265,6 @@ def hysteresis_rate(p, qd, h):
 
 
 @jit
-def workspace():
-    """Scratch arrays for `mass_gravity_coriolis_into` (the full Christoffel matrix)."""
-    return (np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3, 3)), np.zeros(3),
-            np.zeros(NWORK), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))
-
-
-@jit_inline
 def _coefficients(p, u, v, s):
     """The scalar coefficients of T and V at z = (u, v, s), without arrays (hot path).
 
@@ -330,7 +326,7 @@ def _coefficients(p, u, v, s):
     return a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs
 
 
-@jit_inline
+@jit
 def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
     """C_z(z, zd) zd in closed form, from Lagrange's equations of
     2T = a |rhod|^2 + b sigma^2 + 2 e sigma sd + c sd^2:
@@ -351,7 +347,7 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
     return hu, hv, hs
 
 
-@jit_inline
+@jit
 def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     """qdd (3,) [m/s^2] of the equation of motion; allocation-free, scalars only.
 
@@ -463,17 +459,3 @@ def velocity_product_into(p, q, qd, out):
     out[0] = -2.0 * ku * hu + hs / 3.0
     out[1] = ku * hu - kv * hv + hs / 3.0
     out[2] = ku * hu + kv * hv + hs / 3.0
-
-
-@jit
-def mass_gravity_coriolis_into(p, q, qd, mq, gq, cq, ws):
-    """M (3, 3), G (3,) and the full Christoffel matrix C(q, qd) (3, 3); ws from `workspace()`."""
-    mass_gravity_into(p, q, mq, gq)
-    z, zd, mz, dmz, gz, c, a, cz = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[8], ws[9]
-    z_of_q(p, q, z)
-    model_z_into(p, z, mz, dmz, gz, c)
-    a_matrix(p, a)
-    for k in range(3):
-        zd[k] = a[k, 0] * qd[0] + a[k, 1] * qd[1] + a[k, 2] * qd[2]
-    _christoffel_z(dmz, zd, cz)
-    _congruence(a, cz, cq)

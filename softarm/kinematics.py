@@ -93,7 +93,7 @@ def shape_functions(y, out):
             out[j] = out[j] * y + _KIN[k, j]
 
 
-@jit_inline
+@jit
 def shape_scalars(y):
     """`shape_functions` as a tuple of 8 scalars (no array: for the hot paths)."""
     if y <= 0.5:
@@ -119,6 +119,29 @@ def shape_scalars(y):
         f6 = f6 * y + _KIN[k, 6]
         f7 = f7 * y + _KIN[k, 7]
     return f0, f1, f2, f3, f4, f5, f6, f7
+
+
+@jit_inline
+def solve3(m, b0, b1, b2):
+    """x = m^-1 b for a general 3x3 m (3, 3) by the adjugate; returns 3 scalars.
+
+    Used for the tip Jacobian in z, which is far from singular away from phi = 2 pi.
+    """
+    a00, a01, a02 = m[0, 0], m[0, 1], m[0, 2]
+    a10, a11, a12 = m[1, 0], m[1, 1], m[1, 2]
+    a20, a21, a22 = m[2, 0], m[2, 1], m[2, 2]
+    c00 = a11 * a22 - a12 * a21
+    c01 = a02 * a21 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c10 = a12 * a20 - a10 * a22
+    c11 = a00 * a22 - a02 * a20
+    c12 = a02 * a10 - a00 * a12
+    c20 = a10 * a21 - a11 * a20
+    c21 = a01 * a20 - a00 * a21
+    c22 = a00 * a11 - a01 * a10
+    inv = 1.0 / (a00 * c00 + a01 * c10 + a02 * c20)
+    return ((c00 * b0 + c01 * b1 + c02 * b2) * inv, (c10 * b0 + c11 * b1 + c12 * b2) * inv,
+            (c20 * b0 + c21 * b1 + c22 * b2) * inv)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -350,9 +373,11 @@ def reference_from_task(p, pt, ptd, ptdd, q, qd, qdd):
         return 1
     shape_functions(z[0] * z[0] + z[1] * z[1], f)
     tip_jacobian_z(z, f, jz)
-    zd = np.linalg.solve(jz, ptd)
+    zd = np.empty(3)
+    zd[0], zd[1], zd[2] = solve3(jz, ptd[0], ptd[1], ptd[2])
     tip_bias_z(z, zd, f, bias)
-    zdd = np.linalg.solve(jz, ptdd - bias)
+    zdd = np.empty(3)
+    zdd[0], zdd[1], zdd[2] = solve3(jz, ptdd[0] - bias[0], ptdd[1] - bias[1], ptdd[2] - bias[2])
     q_of_z(p, z, q)
     r = p[P_R]
     for i in range(3):

@@ -24,8 +24,8 @@ import numba as nb
 import numpy as np
 
 from .actuation import R_TAU, Regulator
-from .dynamics import forward_dynamics, hysteresis_rate_into, mass_matrix
-from .kinematics import point_jacobian_into
+from .dynamics import forward_dynamics, hysteresis_rate_into, mass_gravity_into
+from .kinematics import point_jacobian_into, solve3
 from .parameters import P_AEFF, P_G, P_L0, Arm
 from .payloads import MODE_LOOSE, MODE_RIGID, Payload, loose_payload_force
 from .sensing import Camera, Encoder, PressureSensor, VelocityFilter
@@ -191,7 +191,7 @@ def load_rig(spec: "str | Path | RigModel") -> RigModel:
 @jit
 def plant_workspace():
     """Scratch for `plant_rhs` / `rk4_step` (a tuple; make one per loop, reuse it)."""
-    return (np.zeros(0), np.zeros(0), np.zeros(NX), np.zeros(NX), np.zeros(NX),
+    return (np.zeros((3, 3)), np.zeros(3), np.zeros(NX), np.zeros(NX), np.zeros(NX),
             np.zeros(NX), np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
             np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3))
 
@@ -203,27 +203,44 @@ def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
     The velocity-product term Jcdot qd is taken by a central difference of J_c along qd, whose
     error (~1e-10 relative) is far below the model's.
     """
-    pos, jc, jp, jm, qdd0 = ws[12], ws[11], ws[13], ws[14], ws[15]
+    pos, jc, jp, jm, qdd0, qtmp, mq = ws[12], ws[11], ws[13], ws[14], ws[15], ws[1], ws[0]
     m = pay[1]
     c = pay[2:5]
     point_jacobian_into(arm, q, c, pos, jc)
     nqd = math.sqrt(qd[0] ** 2 + qd[1] ** 2 + qd[2] ** 2)
-    bias = np.zeros(3)
+    b0 = b1 = b2 = 0.0
     if nqd > 0.0:
         eps = 1e-6 / nqd
-        point_jacobian_into(arm, q + eps * qd, c, pos, jp)
-        point_jacobian_into(arm, q - eps * qd, c, pos, jm)
-        bias = ((jp - jm) / (2.0 * eps)) @ qd
-    g = arm[P_G:P_G + 3]
-    tot = tau + jc.T @ (m * (g - bias))
-    forward_dynamics(arm, q, qd, tot, h, f_tip, qdd0)
-    mq = mass_matrix(arm, q)
-    sol = np.linalg.solve(mq + m * (jc.T @ jc), mq @ qdd0)
+        for i in range(3):
+            qtmp[i] = q[i] + eps * qd[i]
+        point_jacobian_into(arm, qtmp, c, pos, jp)
+        for i in range(3):
+            qtmp[i] = q[i] - eps * qd[i]
+        point_jacobian_into(arm, qtmp, c, pos, jm)
+        k = 1.0 / (2.0 * eps)
+        b0 = k * ((jp[0, 0] - jm[0, 0]) * qd[0] + (jp[0, 1] - jm[0, 1]) * qd[1]
+                  + (jp[0, 2] - jm[0, 2]) * qd[2])
+        b1 = k * ((jp[1, 0] - jm[1, 0]) * qd[0] + (jp[1, 1] - jm[1, 1]) * qd[1]
+                  + (jp[1, 2] - jm[1, 2]) * qd[2])
+        b2 = k * ((jp[2, 0] - jm[2, 0]) * qd[0] + (jp[2, 1] - jm[2, 1]) * qd[1]
+                  + (jp[2, 2] - jm[2, 2]) * qd[2])
+    g0, g1, g2 = m * (arm[P_G] - b0), m * (arm[P_G + 1] - b1), m * (arm[P_G + 2] - b2)
+    tot = ws[10]
     for i in range(3):
-        qdd[i] = sol[i]
+        tot[i] = tau[i] + jc[0, i] * g0 + jc[1, i] * g1 + jc[2, i] * g2
+    forward_dynamics(arm, q, qd, tot, h, f_tip, qdd0)
+    # (M + m Jc^T Jc) qdd = M qdd0
+    mass_gravity_into(arm, q, mq, qtmp)
+    r0 = mq[0, 0] * qdd0[0] + mq[0, 1] * qdd0[1] + mq[0, 2] * qdd0[2]
+    r1 = mq[1, 0] * qdd0[0] + mq[1, 1] * qdd0[1] + mq[1, 2] * qdd0[2]
+    r2 = mq[2, 0] * qdd0[0] + mq[2, 1] * qdd0[1] + mq[2, 2] * qdd0[2]
+    for i in range(3):
+        for j in range(3):
+            mq[i, j] += m * (jc[0, i] * jc[0, j] + jc[1, i] * jc[1, j] + jc[2, i] * jc[2, j])
+    qdd[0], qdd[1], qdd[2] = solve3(mq, r0, r1, r2)
 
 
-@jit_inline
+@jit
 def plant_rhs(arm, reg, pay, x, p_set, f_tip, dx, ws):
     """Time derivative dx (NX,) of the plant state x (NX,).
 
@@ -333,4 +350,26 @@ def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
     return x
 
 
-__all__ += ["initial_state", "plant_workspace"]
+def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndarray]:
+    """Plant state (NX,) at rest at elongations q0 (3,) and the pressures (3,) [Pa] holding it.
+
+    The pressures balance K q0 + G(q0) - J_c^T m_p g (payload hanging still); they are not
+    clipped, so a pose the regulators cannot hold is visible in the returned pressures.
+    """
+    arm = rig.arm
+    q0 = np.ascontiguousarray(q0, dtype=float)
+    f = np.asarray(arm.stiffness) * q0 + arm.gravity_vector(q0)
+    if payload.mode != "none" and payload.mass > 0:
+        pos, jc = np.empty(3), np.empty((3, 3))
+        point_jacobian_into(arm.vector, q0, np.asarray(payload.offset, dtype=float), pos, jc)
+        f = f - jc.T @ (payload.mass * np.asarray(arm.gravity))
+    p0 = f / arm.piston_area
+    x = np.zeros(NX)
+    x[0:3] = q0
+    x[9:12] = p0
+    if payload.mode == "loose" and payload.mass > 0:
+        x[12:15] = payload.hanging_position(arm, q0)
+    return x, p0
+
+
+__all__ += ["initial_state", "plant_workspace", "rest_state"]

@@ -35,7 +35,8 @@ from .controllers import CompiledController, Controller
 from .controllers._kernels import controller_step, ctrl_workspace
 from .kinematics import tip_positions
 from .payloads import Payload
-from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rk4_step, static_equilibrium
+from .plant import (NX, RigModel, initial_state, load_rig, plant_workspace, rest_state, rk4_step,
+                    static_equilibrium)
 from .references import Circle, TaskPath, actuator_reference
 from .sensing import encoder_counts, encoder_elongations, pressure_reading, velocity_update
 
@@ -281,7 +282,7 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
              path: TaskPath | None = None, *, payload: Payload | None = None,
              duration: float = 20.0, dt: float = 1e-3, substeps: int = 1, ramp: float = 2.0,
              disturbance=None, seed: int = 0, label: str | None = None,
-             payload_jitter: float = 0.005) -> TrackingResult:
+             payload_jitter: float = 0.005, q0=None) -> TrackingResult:
     """Run one closed-loop tracking experiment on the simulated rig.
 
     Parameters
@@ -310,6 +311,10 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         Name of the run (default: the paper's code, e.g. ``AP-L2-3``).
     payload_jitter : float
         Standard deviation of the loose payload's initial horizontal offset [m] (seeded).
+    q0 : (3,) float, optional
+        Start the plant at rest at these elongations [m], held by the pressures that balance
+        them (default: at rest under the lowest pressure the controller can command). The
+        reference then starts from q0 too.
 
     Returns
     -------
@@ -330,12 +335,19 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
 
     model = controller.model
     p_lo, p_hi = controller.p_range
-    # start at rest under the lowest pressure the controller can command
-    p0 = np.full(3, max(p_lo, rig.regulator.p_min))
-    x = initial_state(rig, payload, p0)
+    if q0 is None:
+        # start at rest under the lowest pressure the controller can command
+        p0 = np.full(3, max(p_lo, rig.regulator.p_min))
+        x = initial_state(rig, payload, p0)
+        q_start = static_equilibrium(model, p0)
+    else:
+        q0 = np.ascontiguousarray(q0, dtype=float)
+        if q0.shape != (3,) or not np.all(np.isfinite(q0)):
+            raise ValueError(f"q0 must be 3 finite elongations [m] (got {q0!r})")
+        x, p0 = rest_state(rig, payload, q0)
+        q_start = q0
     if payload.mode == "loose" and payload.mass > 0 and payload_jitter > 0:
         x[12:14] += rng.normal(0.0, payload_jitter, 2)
-    q_start = static_equilibrium(model, p0)
     ref = actuator_reference(model, path, t, q_start=q_start, ramp=ramp)
 
     noise = np.ascontiguousarray(rng.normal(0.0, rig.pressure_sensor.noise_std, (n, 3)))

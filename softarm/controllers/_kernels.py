@@ -9,7 +9,6 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..dynamics import workspace
 from .adaptive_passivity import AP_KIND, ap_step
 from .pdfl import PDFL_KIND, pdfl_step
 
@@ -18,8 +17,8 @@ __all__ = ["controller_step", "ctrl_workspace"]
 
 @nb.njit(cache=True)
 def ctrl_workspace():
-    """Scratch for the controller kernels: (dynamics workspace, M, G, C, three (3,) vectors)."""
-    return (workspace(), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
+    """Scratch for the controller kernels: (unused, M, G, (3, 3), three (3,) vectors)."""
+    return (np.zeros(0), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
             np.zeros(3), np.zeros(3))
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..dynamics import mass_gravity_coriolis_into, mass_gravity_into
+from ..dynamics import mass_gravity_into, velocity_product_into
 from ..parameters import Arm
 from .base import DEFAULT_P_RANGE, CompiledController
 
@@ -31,27 +31,44 @@ AP_KIND = 1
 
 
 @nb.njit(cache=True, error_model="numpy")
+def _c_times_v(model, q, qd, v, out):
+    """C(q, qd) v into out[:, 0] (out is (3, 3) scratch; columns 1, 2 are overwritten)."""
+    wp = out[:, 1].copy()
+    wm = out[:, 2].copy()
+    for i in range(3):
+        wp[i] = qd[i] + v[i]
+        wm[i] = qd[i] - v[i]
+    hp = np.empty(3)
+    hm = np.empty(3)
+    velocity_product_into(model, q, wp, hp)
+    velocity_product_into(model, q, wm, hm)
+    for i in range(3):
+        out[i, 0] = 0.25 * (hp[i] - hm[i])
+
+
+@nb.njit(cache=True, error_model="numpy")
 def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
     """Eq. 14–17. params = (Lambda, k_g, Gamma_K, Gamma_D, use_coriolis, sigma, use_bounds,
     K_lo, K_hi, D_lo, D_hi); state = thetahat (6,) = (Khat_1..3, Dhat_1..3)."""
     lam, kg, gk, gd, use_c, sigma = params[0], params[1], params[2], params[3], params[4], params[5]
-    mq, gq, cq = work[1], work[2], work[3]
+    mq, gq, cv = work[1], work[2], work[3]
     v, a, r = work[4], work[5], work[6]
-    if use_c != 0.0:
-        mass_gravity_coriolis_into(model, q, qd, mq, gq, cq, work[0])
-    else:
-        mass_gravity_into(model, q, mq, gq)
+    mass_gravity_into(model, q, mq, gq)
     for i in range(3):
         e = q[i] - qr[i]
         ed = qd[i] - qdr[i]
         v[i] = qdr[i] - lam * e
         a[i] = qddr[i] - lam * ed
         r[i] = qd[i] - v[i]
+    if use_c != 0.0:
+        # C(q, qd) v: Christoffel symbols are symmetric in their velocity indices, so
+        # C(q, qd) v = (h(qd + v) - h(qd - v)) / 4 with h(w) = C(q, w) w in closed form
+        _c_times_v(model, q, qd, v, cv)
     for i in range(3):
         acc = mq[i, 0] * a[0] + mq[i, 1] * a[1] + mq[i, 2] * a[2] + gq[i] - kg * r[i]
         acc += state[i] * q[i] + state[3 + i] * v[i]              # Y thetahat
         if use_c != 0.0:
-            acc += cq[i, 0] * v[0] + cq[i, 1] * v[1] + cq[i, 2] * v[2]
+            acc += cv[i, 0]
         tau[i] = acc
     # adaptation law (Eq. 17), explicit Euler over the period
     for i in range(3):
