@@ -47,14 +47,13 @@ __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_
 _DYN = _series.DYN
 _ND = _series.N_DYN
 
-jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, error_model="numpy")
 
 #: size of the scratch buffer that `model_z_into` needs
 NWORK = 14
 
 
-@jit_inline
+@jit
 def _integrals(x, c):
     """A1, A2, A3, A4, B1, F1, F2 and their x-derivatives at x = phi^2, into c (14,)."""
     # terms needed for float64 resolution grow with x (measured in tests/test_dynamics.py);
@@ -76,7 +75,7 @@ def _integrals(x, c):
             c[j] = c[j] * x + _DYN[k, j]
 
 
-@jit_inline
+@jit
 def model_z_into(p, z, mz, dmz, gz, c):
     """Inertia M_z (3, 3), its derivatives dmz[i] = dM_z/dz_i (3, 3, 3) and gravity dV/dz (3,).
 
@@ -151,7 +150,7 @@ def model_z_into(p, z, mz, dmz, gz, c):
     gz[2] = -m * (F1 * gp + F2 * gzz)
 
 
-@jit_inline
+@jit
 def _congruence(a, mz, out):
     """out = A^T mz A for 3x3 matrices."""
     for i in range(3):
@@ -180,9 +179,9 @@ def _work(p, q):
 @jit
 def mass_matrix(p, q):
     """M(q) (3, 3) [kg]."""
-    z, mz, dmz, gz, a = _work(p, q)
     out = np.empty((3, 3))
-    _congruence(a, mz, out)
+    g = np.empty(3)
+    mass_gravity_into(p, q, out, g)
     return out
 
 
@@ -199,7 +198,7 @@ def mass_matrix_derivative(p, q):
     return out
 
 
-@jit_inline
+@jit
 def _christoffel_z(dmz, zd, cz):
     """C_z[k, j] = sum_i 1/2 (dM[k,j]/dz_i + dM[k,i]/dz_j - dM[i,j]/dz_k) zd_i (paper Eq. 8)."""
     for k in range(3):
@@ -225,8 +224,10 @@ def coriolis_matrix(p, q, qd):
 @jit
 def gravity_vector(p, q):
     """G(q) = dV/dq (3,) [N]."""
-    z, mz, dmz, gz, a = _work(p, q)
-    return a.T @ gz
+    out = np.empty((3, 3))
+    g = np.empty(3)
+    mass_gravity_into(p, q, out, g)
+    return g
 
 
 @jit
@@ -244,7 +245,7 @@ def potential_energy(p, q):
     return vg + ve
 
 
-@jit_inline
+@jit
 def hysteresis_rate_into(p, qd, h, out):
     """Bouc–Wen rate form (MODEL.md §2), written into out (3,) [N/s].
 
@@ -415,7 +416,7 @@ def forward_dynamics_alloc(p, q, qd, tau, h, f_tip):
     return qdd
 
 
-@jit_inline
+@jit
 def mass_gravity_into(p, q, mq, gq):
     """M(q) (3, 3) and G(q) (3,) into caller arrays; scalars only, no allocation."""
     ir = 1.0 / p[P_R]
@@ -441,7 +442,7 @@ def mass_gravity_into(p, q, mq, gq):
         gq[i] = au[i] * gu + av[i] * gv + t * gs
 
 
-@jit_inline
+@jit
 def velocity_product_into(p, q, qd, out):
     """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
     ir = 1.0 / p[P_R]

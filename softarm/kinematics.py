@@ -39,12 +39,11 @@ _NK = _series.N_KIN
 _COSB = np.array([1.0, -0.5, -0.5])
 _SINB = np.array([0.0, _SQ3 / 2.0, -_SQ3 / 2.0])
 
-jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, fastmath=False, error_model="numpy")
 
 
 # --------------------------------------------------------------------------- coordinates
-@jit_inline
+@jit
 def z_of_q(p, q, z):
     """z = (u, v, s) of elongations q (3,); written into z (3,)."""
     ir = 1.0 / p[P_R]
@@ -53,7 +52,7 @@ def z_of_q(p, q, z):
     z[2] = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
 
 
-@jit_inline
+@jit
 def q_of_z(p, z, q):
     """Elongations q (3,) of z = (u, v, s): l_i = s - L0 - r (u cos b_i + v sin b_i)."""
     r = p[P_R]
@@ -61,7 +60,7 @@ def q_of_z(p, z, q):
         q[i] = z[2] - p[P_L0] - r * (z[0] * _COSB[i] + z[1] * _SINB[i])
 
 
-@jit_inline
+@jit
 def a_matrix(p, a):
     """A = dz/dq (3, 3), constant."""
     r = p[P_R]
@@ -70,7 +69,7 @@ def a_matrix(p, a):
     a[2, 0], a[2, 1], a[2, 2] = 1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0
 
 
-@jit_inline
+@jit
 def shape_functions(y, out):
     """F1, F2, F3, F1', F2', F3', F1'', F2'' at xi = 1 as functions of y = phi^2.
 
@@ -121,7 +120,7 @@ def shape_scalars(y):
     return f0, f1, f2, f3, f4, f5, f6, f7
 
 
-@jit_inline
+@jit
 def solve3(m, b0, b1, b2):
     """x = m^-1 b for a general 3x3 m (3, 3) by the adjugate; returns 3 scalars.
 
@@ -194,7 +193,7 @@ def transform(p, q, xi):
 
 
 # --------------------------------------------------------------------------- tip
-@jit_inline
+@jit
 def tip_z(z, f, out):
     """Tip position (3,) from z and shape functions f (from `shape_functions`)."""
     out[0] = z[2] * f[0] * z[0]
@@ -202,7 +201,7 @@ def tip_z(z, f, out):
     out[2] = z[2] * f[1]
 
 
-@jit_inline
+@jit
 def tip_jacobian_z(z, f, jz):
     """d tip / dz (3, 3) from z and shape functions f."""
     u, v, s = z[0], z[1], z[2]
@@ -259,7 +258,7 @@ def jacobian(p, q):
     return jz @ a
 
 
-@jit_inline
+@jit
 def point_jacobian_into(p, q, c, pos, jq):
     """Position (3,) and Jacobian (3, 3) d/dq of the end-plate point at offset c (3,).
 

@@ -24,7 +24,6 @@ __all__ = ["Payload", "loose_payload_force", "MODE_NONE", "MODE_RIGID", "MODE_LO
 MODE_NONE, MODE_RIGID, MODE_LOOSE = 0, 1, 2
 _MODES = {"none": MODE_NONE, "rigid": MODE_RIGID, "loose": MODE_LOOSE}
 
-jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, error_model="numpy")
 
 
@@ -117,7 +116,7 @@ class Payload:
         return pos + g / gn * (self.string_length + stretch)
 
 
-@jit_inline
+@jit
 def loose_payload_force(arm, pay, q, qd, xp, vp, pos, f_arm, jq):
     """String force on the arm f_arm (3,) [N, base frame] and J_c (3, 3) at the attachment.
 

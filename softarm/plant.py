@@ -36,7 +36,6 @@ __all__ = ["Limits", "RigModel", "NX", "plant_rhs", "rk4_step", "PRESETS", "load
 NX = 18
 PRESETS = ("nominal", "paper-rig")
 
-jit_inline = nb.njit(cache=True, inline="always", error_model="numpy")
 jit = nb.njit(cache=True, error_model="numpy")
 
 
