@@ -160,5 +160,35 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
         click.echo(results[0].message, err=True)
 
 
+@main.command()
+@click.option("--omega", default=3.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--payload", "payload_kg", default=0.5, show_default=True,
+              type=click.FloatRange(min=0.0), help="Payload mass [kg].")
+@click.option("--loose/--rigid", default=True, show_default=True)
+@click.option("--samples", default=20, show_default=True, type=click.IntRange(min=1),
+              help="Rigs drawn around the base rig.")
+@click.option("--spread", default=0.1, show_default=True, type=click.FloatRange(0.0, 0.9),
+              help="Relative half-width of the uniform parameter factors.")
+@click.option("--duration", default=10.0, show_default=True, type=click.FloatRange(min=0.5))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--rig", "rig", default="paper-rig", show_default=True)
+@click.option("--out", "out_dir", default="robustness-out", show_default=True,
+              type=click.Path(file_okay=False))
+def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
+    """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
+    from .robustness import run_robustness
+
+    rig_model = _load_rig_option(rig)
+    with _progress() as bar:
+        task = bar.add_task("simulating", total=2 * samples)
+        res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose, samples=samples,
+                             spread=spread, rig=rig_model, duration=duration, seed=seed,
+                             jobs=jobs, progress=lambda: bar.advance(task))
+    res.save(out_dir)
+    click.echo(res.summary().to_string(float_format=lambda x: f"{x:.3g}"))
+    click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.png")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
