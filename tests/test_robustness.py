@@ -28,7 +28,7 @@ def test_zero_spread_reproduces_the_base_rig_result():
 
 
 def test_cli_writes_files(tmp_path):
-    r = CliRunner().invoke(main, ["robustness", "--samples", "2", "--duration", "2",
+    r = CliRunner().invoke(main, ["robustness", "--samples", "2", "--duration", "4",
                                   "--jobs", "1", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     for f in ("robustness.csv", "robustness-summary.csv", "robustness.png"):
