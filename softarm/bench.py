@@ -31,6 +31,10 @@ UNITS = {
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
     "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
+    "identify_60s_wall_s": "s wall, identification from 60 s of 1 kHz data (compiled)",
+    "identify_60s_nfev": "model simulations (function evaluations) of that fit",
+    "identify_60s_njev": "Jacobian evaluations of that fit",
+    "simulate_60s_s": "s, one model simulation of the 60 s log",
 }
 
 
@@ -121,6 +125,12 @@ def bench_paper(quick: bool = False) -> dict:
             args += ["--duration", "4"]
         subprocess.run(args, check=True, capture_output=True)
         return {"paper_warm_s": time.perf_counter() - t0}
+
+
+@benchmark("identification", "identify m, K, D, Bouc-Wen from 60 s of 1 kHz chirp data")
+def bench_identification(quick: bool = False) -> dict:
+    from .identification import bench_identification as run
+    return run(quick)
 
 
 _WARMUP = "import softarm; softarm.warmup()"

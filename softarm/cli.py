@@ -190,5 +190,17 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
     click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.png")
 
 
+def _register_commands() -> None:
+    # commands that live in their own modules (softarm/commands/)
+    from .commands.excite import excite
+    from .commands.identify import identify
+    from .commands.validate import validate_kinematics
+
+    for cmd in (excite, identify, validate_kinematics):
+        main.add_command(cmd)
+
+
+_register_commands()
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
