@@ -133,6 +133,13 @@ def bench_identification(quick: bool = False) -> dict:
     return run(quick)
 
 
+@benchmark("rig", "20 s AP run at 1 kHz over UDP against a simulated rig server")
+def bench_rig(quick: bool = False) -> dict:
+    from .rig.experiment import BENCH_UNITS, bench_rig as run
+    UNITS.update(BENCH_UNITS)
+    return run(quick)
+
+
 _WARMUP = "import softarm; softarm.warmup()"
 
 

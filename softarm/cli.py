@@ -194,9 +194,10 @@ def _register_commands() -> None:
     # commands that live in their own modules (softarm/commands/)
     from .commands.excite import excite
     from .commands.identify import identify
+    from .commands.rig import rig, run
     from .commands.validate import validate_kinematics
 
-    for cmd in (excite, identify, validate_kinematics):
+    for cmd in (excite, identify, validate_kinematics, rig, run):
         main.add_command(cmd)
 
 

@@ -1,0 +1,181 @@
+"""``softarm rig serve`` and ``softarm run``: the simulated rig as a UDP server, and a tracking
+experiment on any rig that speaks ``docs/rig-protocol.md``.
+
+The lead's main group adds them with ``main.add_command(rig)`` and ``main.add_command(run)``;
+until then (and for scripts) the same commands run as ``python -m softarm.commands.rig rig serve
+...`` and ``python -m softarm.commands.rig run ...``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+__all__ = ["rig", "serve", "run", "cli"]
+
+
+def _payload(payload_kg: float, loose: bool):
+    from ..payloads import Payload
+
+    if payload_kg <= 0:
+        return Payload.none()
+    return Payload.loose(payload_kg) if loose else Payload.rigid(payload_kg)
+
+
+@click.group("rig")
+def rig() -> None:
+    """The rig side: serve a (simulated) rig over UDP (docs/rig-howto.md)."""
+
+
+@rig.command("serve")
+@click.option("--sim", is_flag=True,
+              help="Serve the simulated rig (the only plant built in; a real rig runs firmware "
+                   "that speaks docs/rig-protocol.md).")
+@click.option("--preset", default=None, help="Rig preset: paper-rig (default) or nominal.")
+@click.option("--rig", "rig_file", default=None, type=click.Path(dir_okay=False),
+              help="Rig TOML file (values over paper-rig); instead of --preset.")
+@click.option("--payload", "payload_kg", default=0.0, show_default=True,
+              type=click.FloatRange(min=0.0), help="Payload hanging from the end plate [kg].")
+@click.option("--loose/--rigid", default=True, show_default=True,
+              help="Loosely attached (swinging) or rigid payload.")
+@click.option("--port", default=47000, show_default=True, type=click.IntRange(0, 65535),
+              help="UDP port (0: any free port; the URL is printed).")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to bind (non-loopback needs --allow-remote).")
+@click.option("--allow-remote", is_flag=True,
+              help="Permit a non-loopback --host: the protocol is unauthenticated, use a trusted link.")
+@click.option("--rate", "rate_hz", default=1000.0, show_default=True,
+              type=click.FloatRange(1, 10000), help="Default tick rate [Hz] (a host may ask for another).")
+@click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
+              help="Default watchdog [s]: longest gap between commands before venting.")
+@click.option("--seed", default=0, show_default=True, type=int,
+              help="Seeds the sensor noise and the loose payload's initial swing.")
+@click.option("--dt", "dt", default=1e-3, show_default=True, type=click.FloatRange(min=1e-6),
+              help="RK4 step of the simulated plant [s].")
+@click.option("--realtime/--no-realtime", default=True, show_default=True,
+              help="Ask for SCHED_FIFO for the server thread.")
+def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, rate_hz,
+          watchdog_s, seed, dt, realtime):
+    """Serve a rig over UDP until Ctrl-C or SIGTERM; prints its URL first.
+
+    The payload lives here, on the rig: give `softarm run` the same --payload and
+    --loose/--rigid (the protocol cannot report it; it only labels the run there).
+    """
+    from ..plant import load_rig
+    from ..rig.server import serve as serve_plant
+    from ..rig.sim_plant import SimPlant
+
+    if not sim:
+        raise click.UsageError(
+            "only the simulated rig is built in: pass --sim. A real rig runs its own server "
+            "(firmware speaking docs/rig-protocol.md, see docs/rig-howto.md).")
+    if preset is not None and rig_file is not None:
+        raise click.UsageError("give either --preset or --rig, not both")
+    spec = rig_file if rig_file is not None else (preset or "paper-rig")
+    try:
+        model = load_rig(spec)
+        plant = SimPlant(model, _payload(payload_kg, loose), seed=seed, dt=dt)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--rig" if rig_file else "--preset") from None
+    described = []
+
+    def say(line: str) -> None:
+        click.echo(line)
+        if not described:  # right after the URL line, which scripts read first
+            described.append(True)
+            click.echo(f"softarm rig: {plant.describe()}")
+            if payload_kg > 0:
+                click.echo(f"softarm rig: label runs with: softarm run --payload {payload_kg:g} "
+                           f"--{'loose' if loose else 'rigid'}")
+
+    try:
+        stats = serve_plant(plant, port=port, host=host, rate_hz=rate_hz, watchdog_s=watchdog_s,
+                            realtime=realtime, allow_remote=allow_remote, print_fn=say)
+    except (OSError, ValueError) as exc:
+        raise click.ClickException(f"cannot serve on {host}:{port}: {exc}") from None
+    if stats.get("faults"):  # the protocol carries only the FAULT bit: say why here
+        click.echo(f"softarm rig: {stats['faults']} faulted ticks; last fault: {stats['last_fault']}")
+
+
+@click.command("run")
+@click.option("--rig", "url", required=True, metavar="udp://HOST:PORT",
+              help="URL of the rig server (as printed by `softarm rig serve`).")
+@click.option("--controller", type=click.Choice(["ap", "pdfl"], case_sensitive=False),
+              default="ap", show_default=True)
+@click.option("--omega", default=1.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--payload", "payload_kg", default=0.0, show_default=True,
+              type=click.FloatRange(min=0.0),
+              help="Payload on the rig [kg]: labels the run only; must match the rig's.")
+@click.option("--loose/--rigid", default=True, show_default=True,
+              help="How the rig's payload is attached (label only).")
+@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.1),
+              help="Run length [s].")
+@click.option("--out", "out_dir", default="rig-out", show_default=True,
+              type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--realtime/--no-realtime", default=True, show_default=True,
+              help="Ask for SCHED_FIFO and mlockall for the loop (outcome printed).")
+@click.option("--model", "model", default="nominal", show_default=True,
+              help="Controllers' model: preset or TOML file (e.g. an identified.toml).")
+@click.option("--rig-model", "rig_model", default="paper-rig", show_default=True,
+              help="The rig's sensing (encoder geometry, velocity filter): preset or TOML file.")
+@click.option("--rate", "rate_hz", default=1000.0, show_default=True,
+              type=click.FloatRange(1, 10000), help="Loop and rig rate [Hz].")
+@click.option("--ramp", default=2.0, show_default=True, type=click.FloatRange(min=0.0),
+              help="Smooth start onto the path [s].")
+@click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
+              help="Rig watchdog to request [s].")
+@click.option("--label", default=None, help="Run name [default: the paper's code, e.g. AP-L2-1].")
+def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
+        rig_model, rate_hz, ramp, watchdog_s, label):
+    """Track the paper's circle on a rig over UDP; writes what `softarm track` writes plus timing.json.
+
+    Stops safely (vent, disarm, log flushed) on Ctrl-C, SIGTERM, an encoder jump, an
+    elongation out of range, lost rig samples, a rig fault or a diverging controller; the exit
+    status is 1 then.
+    """
+    from ..controllers import make_controller
+    from ..parameters import Arm
+    from ..plant import RigModel, load_rig
+    from ..references import Circle
+    from ..rig.base import RigError
+    from ..rig.experiment import run_experiment
+
+    try:
+        if model in ("nominal", "paper-rig"):
+            arm = RigModel.preset(model).arm
+        else:
+            arm = Arm.from_toml(model, base=RigModel.preset("nominal").arm)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--model") from None
+    try:
+        sensing = load_rig(rig_model)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--rig-model") from None
+    try:
+        path = Circle(omega=omega)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--omega") from None
+    try:
+        result = run_experiment(url, make_controller(controller, arm), path,
+                                _payload(payload_kg, loose), duration, out_dir,
+                                rig_model=sensing, rate_hz=rate_hz, ramp=ramp,
+                                watchdog_s=watchdog_s, label=label, realtime=realtime,
+                                print_fn=click.echo)
+    except (RigError, OSError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if not result.stable:
+        click.echo(f"softarm run: {result.message}", err=True)
+        sys.exit(1)
+
+
+@click.group("softarm")
+def cli() -> None:
+    """Stand-alone entry point (``python -m softarm.commands.rig``) until ``softarm`` has these."""
+
+
+cli.add_command(rig)
+cli.add_command(run)
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(cli())

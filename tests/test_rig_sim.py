@@ -1,0 +1,289 @@
+"""The simulated rig over a real loopback UDP link: SimPlant (rig side) + TrackingPolicy (host).
+
+Exactness is checked without a network (lock-step against ``simulate``, bit for bit); over UDP
+the assertions are on completeness, logic and tracking error against the offline simulation,
+never on timing figures (shared 2-core machine).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from softarm import Arm
+from softarm.controllers import PythonController, make_controller
+from softarm.logs import ExperimentLog
+from softarm.payloads import Payload
+from softarm.plant import Limits, RigModel
+from softarm.references import Circle
+from softarm.rig import RigServer, StopConditions, UdpRig, run_loop, spawn_server
+from softarm.rig.base import SAFE_PRESSURE_PA, Sample, Status
+from softarm.rig.experiment import result_from_loop, run_experiment
+from softarm.rig.policy import TrackingPolicy
+from softarm.rig.sim_plant import PlantFault, SimPlant
+from softarm.simulation import simulate
+
+DT = 1e-3
+
+
+class PyPD(PythonController):
+    """A plain-Python controller, to exercise the policy's (and simulate's) Python path."""
+
+    name = "PyPD"
+
+    def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
+        return 538.0 * q_ref + 3e3 * (q_ref - q) + 80.0 * (qd_ref - qd) + 1.5
+
+
+@pytest.mark.parametrize("controller, payload, omega", [
+    ("ap", Payload.loose(0.2), 3.0), ("pdfl", Payload.none(), 1.0), ("python", Payload.rigid(0.5), 1.0)])
+def test_lockstep_plant_and_policy_reproduce_simulate_bit_for_bit(controller, payload, omega):
+    """Read -> policy -> advance one period, in process: the same numbers as simulate()."""
+    make = (lambda: PyPD(Arm.paper())) if controller == "python" else (lambda: make_controller(controller))
+    duration, seed = 1.5, 3
+    plant = SimPlant("paper-rig", payload, seed=seed)
+    policy = TrackingPolicy(make(), Circle(omega=omega), "paper-rig", duration=duration).prepare()
+    sim = simulate(make(), "paper-rig", Circle(omega=omega), payload=payload, duration=duration,
+                   seed=seed)
+    plant.reset()
+    policy.reset()
+    n = sim.t.size
+    got = {k: np.zeros((n, 3)) for k in ("tau", "q_meas", "qd_meas", "p_meas", "p_cmd", "counts")}
+    sat = np.zeros(n, dtype=int)
+    for k in range(n):
+        counts, pressure = plant.read()
+        u = policy.update(k * DT, Sample(t=k * DT, seq=k, counts=counts, pressure=pressure))
+        for name, v in (("tau", policy.tau), ("q_meas", policy.q_meas),
+                        ("qd_meas", policy.qd_meas), ("p_meas", pressure), ("p_cmd", u),
+                        ("counts", counts)):
+            got[name][k] = v
+        sat[k] = policy.n_saturated
+        plant.advance(DT, u)
+    for name, v in got.items():
+        ref = getattr(sim, name)
+        assert np.array_equal(v, ref), f"{name}: max difference {np.max(np.abs(v - ref))}"
+    assert np.array_equal(sat, sim.saturated)
+    if controller == "ap":
+        assert sat.sum() > 0  # the comparison covered saturation too
+
+
+def test_sim_plant_sub_steps_several_periods_and_carries_remainders():
+    a, b, c = SimPlant(), SimPlant(), SimPlant()
+    sp = np.array([3e4, 6e4, 9e4])
+    a.advance(3e-3, sp)
+    for _ in range(3):
+        b.advance(1e-3, sp)
+    c.advance(1.5e-3, sp)
+    c.advance(1.5e-3, sp)
+    assert a.t == b.t == c.t == pytest.approx(3e-3)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.x, c.x)
+    counts, pressure = a.read()
+    assert counts.dtype == np.int64 and counts.shape == (3,) and np.all(np.isfinite(pressure))
+
+
+def test_sim_plant_divergence_is_a_latched_fault_until_reset():
+    # the paper rig's strain limit is beyond what 0.5 MPa reaches (~0.13 m): tighten it
+    rig = RigModel.preset("paper-rig").replace(limits=Limits(elongation_max=0.08))
+    plant = SimPlant(rig)
+    with pytest.raises(PlantFault, match="elongation"):
+        for _ in range(5000):
+            plant.advance(DT, np.array([5e5, 5e3, 5e3]))
+    assert plant.fault and "diverged" in plant.fault
+    assert np.all(np.isfinite(plant.x)) and plant.x[0] <= plant.rig.limits.elongation_max
+    with pytest.raises(PlantFault):  # stays faulted: a host that clears the latch is refused
+        plant.advance(DT, np.full(3, 5e3))
+    plant.reset()
+    assert plant.fault is None and plant.t == 0.0
+    plant.advance(DT, np.full(3, 5e3))
+
+    # through the server: FAULT latched, vented, the reason in its statistics
+    with RigServer(SimPlant(rig), rate_hz=1000).start() as server:
+        with UdpRig(server.url, watchdog_s=0.5) as rig:
+            rig.arm()
+            s = rig.read(0.1)
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and not s.status & Status.FAULT:
+                rig.write([5e5, 5e3, 5e3])
+                s = rig.read(0.01)
+            assert s.status & Status.FAULT and not s.status & Status.ARMED
+            assert np.all(s.p_applied == rig.safe_pressure)
+        assert "diverged" in server.stats()["last_fault"]
+
+
+@pytest.fixture(scope="module")
+def sim_server():
+    # SCHED_FIFO when permitted (as `softarm rig serve` asks for): keeps the comparison with
+    # the offline simulation about the chain, not about what else runs on the machine
+    proc = spawn_server(functools.partial(SimPlant, "paper-rig"), rate_hz=1000, realtime=True)
+    yield proc
+    proc.stop()
+
+
+def test_ap_run_over_udp_logs_every_tick_and_tracks_like_the_offline_simulation(sim_server):
+    duration = 5.0
+    res = run_experiment(sim_server.url, make_controller("ap"), Circle(omega=1.0), "F", duration,
+                         None, realtime=True, print_fn=None,
+                         stop=StopConditions(max_consecutive_stale=500, max_stale_fraction=0.9))
+    assert res.stop_reason == "completed", res.stop_detail
+    cols = res.loop.columns
+    assert res.loop.ticks_logged == res.loop.ticks_planned == 5000 == res.t.size
+    assert np.array_equal(cols["tick"], np.arange(5000))
+    assert res.loop.ticks_executed + res.loop.missed_ticks == 5000
+    assert np.all(np.isfinite(res.q_meas)) and np.all(np.isfinite(res.tau))
+    assert res.log is not None and {"q_ref_1", "tau_3", "Khat_1", "saturated"} <= set(res.log.data)
+    assert np.all(np.isnan(res.tip_true))  # the rig cannot know the truth
+
+    sim = simulate(make_controller("ap"), "paper-rig", Circle(omega=1.0), duration=duration)
+    m, ms = res.metrics(), sim.metrics()
+    assert m["samples"] == ms["samples"] == 2000  # 3-5 s: after ramp + settling
+    # Same plant, controller and reference; what differs is timing: a command that misses the
+    # rig's next tick (or a host tick missed under load) acts one 1 ms tick late, against a
+    # 5 ms dead time + 30 ms regulator lag. Measured: 1.83 vs 1.78 mm without SCHED_FIFO on a
+    # loaded machine, 1.272 vs 1.272 mm with it; allow 20 % or 0.3 mm, whichever is larger.
+    # A starved host (no SCHED_FIFO and CPU hogs: a quarter of the ticks missed, 2.6 mm
+    # measured) is a different experiment; then only a loose bound is checked, with a warning.
+    lost = (res.loop.missed_ticks + res.loop.stale_ticks) / res.loop.ticks_planned
+    scale = 1.0
+    if lost > 0.05:
+        scale = 3.0
+        warnings.warn(f"host loop starved ({100 * lost:.0f} % of ticks missed or stale): "
+                      f"tracking compared with a 3x tolerance\n{res.loop.summary()}")
+    for key in ("mean_task_mm", "mean_actuator_mm"):
+        tol = scale * max(0.2 * ms[key], 0.3)
+        assert abs(m[key] - ms[key]) <= tol, (f"{key}: UDP {m[key]:.3f} mm vs offline "
+                                              f"{ms[key]:.3f} mm\n{res.loop.summary()}")
+    assert m["mean_task_mm"] < 5.0
+
+
+class Stall:
+    """Wrap a policy; at tick ``at`` the controller hangs for ``pause_s`` (a stuck host)."""
+
+    def __init__(self, policy, at, pause_s):
+        self.policy, self.at, self.pause_s = policy, at, pause_s
+        self.log_columns = policy.log_columns
+
+    def reset(self):
+        self.n = 0
+        self.policy.reset()
+
+    def update(self, t, s):
+        self.n += 1
+        if self.n == self.at:
+            time.sleep(self.pause_s)
+        return self.policy.update(t, s)
+
+    def log_values(self):
+        return self.policy.log_values()
+
+
+def test_watchdog_vents_when_the_controller_stalls_mid_run():
+    ctrl = make_controller("ap")
+    policy = TrackingPolicy(ctrl, Circle(), "paper-rig", duration=3.0).prepare()
+    with RigServer(SimPlant("paper-rig"), rate_hz=1000, watchdog_s=0.05).start() as server:
+        with UdpRig(server.url, watchdog_s=0.05) as rig:
+            loop = run_loop(rig, Stall(policy, at=800, pause_s=0.3), rate_hz=1000, duration_s=3.0,
+                            q_from_counts=policy.elongations, realtime=False, print_fn=None,
+                            stop=StopConditions(max_consecutive_stale=500, max_stale_fraction=0.9))
+            after = rig.read(0.2)
+        trips = server.stats()["watchdog_trips"]
+    assert loop.stop_reason == "rig_fault", loop.stop_detail
+    assert "WATCHDOG_TRIPPED" in loop.stop_detail
+    assert trips == 1
+    cols = loop.columns
+    # the sample that stopped the loop shows the rig venting on its own
+    assert cols["status"][-1] & Status.WATCHDOG_TRIPPED
+    assert cols["p_applied_1"][-1] == cols["p_applied_2"][-1] == SAFE_PRESSURE_PA
+    assert cols["stop"][-1] == 1 and 800 < loop.ticks_logged < 3000
+    assert not after.status & Status.ARMED and np.all(after.p_applied == rig.safe_pressure)
+    res = result_from_loop(loop, policy, label="stall")
+    assert not res.stable and "rig_fault" in res.message and res.t.size == loop.ticks_logged
+
+
+def test_injected_encoder_jump_stops_safely_and_flushes_the_partial_log(tmp_path):
+    plant = SimPlant("paper-rig")
+    plant.inject_encoder_jump(1, 5000, at_time_s=1.0)
+    with RigServer(plant, rate_hz=1000).start() as server:
+        res = run_experiment(server.url, make_controller("ap"), Circle(), "F", 3.0, tmp_path,
+                             realtime=False, print_fn=None,
+                             stop=StopConditions(max_consecutive_stale=500, max_stale_fraction=0.9))
+    assert res.stop_reason == "encoder_jump", res.stop_detail
+    # the injected 5000 counts (plus a few of real motion), on the injected encoder
+    jump = re.search(r"encoder (\d) changed by (\d+) counts", res.stop_detail)
+    assert jump and jump[1] == "2" and 4900 < int(jump[2]) < 5100, res.stop_detail
+    n = res.loop.ticks_logged
+    assert 0 < n < 2500  # ~1 s of plant time after the HELLO: well before the end
+    cols = res.loop.columns
+    assert cols["stop"][-1] == 1 and np.all(cols["p_cmd"][-1] == SAFE_PRESSURE_PA)
+    back = ExperimentLog.read(tmp_path / "runs" / f"{res.label}.csv")
+    assert len(back) == n and back.meta["extra"]["stop_reason"] == "encoder_jump"
+    metrics = json.loads((tmp_path / "runs" / f"{res.label}-metrics.json").read_text())
+    assert metrics["stop_reason"] == "encoder_jump" and metrics["stable"] is False
+    assert json.loads((tmp_path / "timing.json").read_text())["stop_reason"] == "encoder_jump"
+
+
+def test_cli_serve_in_a_subprocess_and_run_end_to_end(tmp_path):
+    from click.testing import CliRunner
+
+    from softarm.commands.rig import run
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softarm.commands.rig", "rig", "serve", "--sim", "--port", "0",
+         "--payload", "0.2", "--loose", "--no-realtime"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "serving udp://127.0.0.1:" in line, line
+        url = line.split()[3]
+        assert "payload L2 (0.2 kg, loose)" in proc.stdout.readline()
+        out = tmp_path / "out"
+        r = CliRunner().invoke(run, ["--rig", url, "--controller", "ap", "--omega", "1",
+                                     "--payload", "0.2", "--loose", "--duration", "3",
+                                     "--out", str(out), "--no-realtime"])
+        proc.send_signal(signal.SIGTERM)
+        tail, _ = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    assert "stop reason: COMPLETED" in r.output and "deadlines met" in r.output
+    for name in ("runs/AP-L2-1.csv", "runs/AP-L2-1.json", "runs/AP-L2-1-metrics.json",
+                 "runs/AP-L2-1-timing.json", "timing.json", "fig-L2-1.png", "report.html"):
+        assert (out / name).is_file(), name
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["ticks_logged"] == 3000 and 0.0 <= timing["deadlines_met_pct"] <= 100.0
+    assert {"p50", "p99", "max"} <= set(timing["jitter_us"]) and "lost" in timing["packets"]
+    log = ExperimentLog.read(out / "runs" / "AP-L2-1.csv")
+    assert len(log) == 3000 and log.meta["extra"]["payload"]["mass"] == 0.2
+    assert proc.returncode == 0 and "terminated (SIGTERM)" in tail
+
+
+def test_cli_run_reports_an_unreachable_rig_clearly():
+    from click.testing import CliRunner
+
+    from softarm.commands.rig import rig, run
+
+    r = CliRunner().invoke(run, ["--rig", "udp://127.0.0.1:9", "--duration", "1"])
+    assert r.exit_code != 0 and "no ACK from rig" in r.output
+    r = CliRunner().invoke(run, ["--rig", "http://x", "--duration", "1"])
+    assert r.exit_code != 0 and "udp://" in r.output
+    r = CliRunner().invoke(rig, ["serve"])
+    assert r.exit_code != 0 and "--sim" in r.output
+
+
+def test_bench_rig_quick_reports_its_figures():
+    from softarm.rig.experiment import BENCH_UNITS, bench_rig
+
+    f = bench_rig(quick=True, realtime=False)
+    assert set(BENCH_UNITS) <= set(f) and f["rig_stop_reason"] == "completed"
+    assert 0 < f["rig_step_rtt_p50_us"] <= f["rig_step_rtt_p99_us"]
+    assert 0.0 <= f["rig_deadlines_met_pct"] <= 100.0 and math.isfinite(f["rig_jitter_p99_us"])
