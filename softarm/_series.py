@@ -112,3 +112,8 @@ DYN = _dynamics_table()
 KIN = _kinematics_table()
 DYN.setflags(write=False)
 KIN.setflags(write=False)
+
+#: (x upper bound, terms) for truncating each table at float64 resolution (the terms needed
+#: grow with x = phi^2; checked against the full sums in tests/test_dynamics.py)
+DYN_CUTS = np.array([[0.5, 10.0], [2.0, 13.0], [9.0, 18.0], [25.0, 23.0], [np.inf, N_DYN]])
+KIN_CUTS = np.array([[0.5, 9.0], [2.0, 11.0], [9.0, 15.0], [25.0, 18.0], [np.inf, N_KIN]])

@@ -36,7 +36,7 @@ import numba as nb
 import numpy as np
 
 from . import _series
-from .kinematics import _COSB, _SINB, _SQ3, a_matrix, shape_scalars, z_of_q
+from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, z_of_q
 from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
@@ -46,6 +46,7 @@ __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_
 
 _DYN = _series.DYN
 _ND = _series.N_DYN
+_DCUTS = _series.DYN_CUTS
 
 jit = nb.njit(cache=True, error_model="numpy")
 
@@ -56,18 +57,7 @@ NWORK = 14
 @jit
 def _integrals(x, c):
     """A1, A2, A3, A4, B1, F1, F2 and their x-derivatives at x = phi^2, into c (14,)."""
-    # terms needed for float64 resolution grow with x (measured in tests/test_dynamics.py);
-    # the circle of the paper has x ~ 0.3, where 10 of the 36 stored terms suffice
-    if x <= 0.5:
-        n = 10
-    elif x <= 2.0:
-        n = 13
-    elif x <= 9.0:
-        n = 18
-    elif x <= 25.0:
-        n = 23
-    else:
-        n = _ND
+    n = n_terms(x, _DCUTS)
     for j in range(14):
         c[j] = _DYN[n - 1, j]
     for k in range(n - 2, -1, -1):
@@ -82,26 +72,7 @@ def model_z_into(p, z, mz, dmz, gz, c):
     c is a scratch buffer of size `NWORK`. Everything is in z = (u, v, s) coordinates.
     """
     u, v, s = z[0], z[1], z[2]
-    m, ixx, izz = p[P_M], p[P_IXX], p[P_IZZ]
-    x = u * u + v * v
-    _integrals(x, c)
-    a1, a2, a3, a4, b1, F1, F2 = c[0], c[1], c[2], c[3], c[4], c[5], c[6]
-    a1x, a2x, a3x, a4x, b1x, F1x, F2x = c[7], c[8], c[9], c[10], c[11], c[12], c[13]
-    rot = ixx * b1 + izz * a1
-    rotx = ixx * b1x + izz * a1x
-    ms2 = m * s * s
-    a = ms2 * a1 + ixx / 3.0 + x * rot
-    b = ms2 * a2 - rot
-    e = m * s * a3
-    cc = m * a4
-    # d/dx and d/ds of the four scalar coefficients
-    ax = ms2 * a1x + rot + x * rotx
-    bx = ms2 * a2x - rotx
-    ex = m * s * a3x
-    cx = m * a4x
-    as_ = 2.0 * m * s * a1
-    bs = 2.0 * m * s * a2
-    es = m * a3
+    a, b, e, cc, ax, bx, ex, cx, as_, bs, es, gz[0], gz[1], gz[2] = _coefficients(p, u, v, s)
     mz[0, 0] = a + b * u * u
     mz[0, 1] = b * u * v
     mz[1, 0] = mz[0, 1]
@@ -143,11 +114,6 @@ def model_z_into(p, z, mz, dmz, gz, c):
     d[1, 2] = es * v
     d[2, 1] = d[1, 2]
     d[2, 2] = 0.0
-    gx, gy, gzz = p[P_G], p[P_G + 1], p[P_G + 2]
-    gp = gx * u + gy * v
-    gz[0] = -m * s * (2.0 * u * (F1x * gp + F2x * gzz) + F1 * gx)
-    gz[1] = -m * s * (2.0 * v * (F1x * gp + F2x * gzz) + F1 * gy)
-    gz[2] = -m * (F1 * gp + F2 * gzz)
 
 
 @jit
@@ -274,16 +240,7 @@ def _coefficients(p, u, v, s):
     """
     m, ixx, izz = p[P_M], p[P_IXX], p[P_IZZ]
     x = u * u + v * v
-    if x <= 0.5:
-        n = 10
-    elif x <= 2.0:
-        n = 13
-    elif x <= 9.0:
-        n = 18
-    elif x <= 25.0:
-        n = 23
-    else:
-        n = _ND
+    n = n_terms(x, _DCUTS)
     k = n - 1
     a1, a2, a3, a4, b1, F1, F2 = (_DYN[k, 0], _DYN[k, 1], _DYN[k, 2], _DYN[k, 3], _DYN[k, 4],
                                   _DYN[k, 5], _DYN[k, 6])

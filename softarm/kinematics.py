@@ -33,6 +33,7 @@ __all__ = ["configuration", "transform", "tip_position", "jacobian", "inverse_ki
            "reference_from_task", "tip_positions"]
 
 _KIN = _series.KIN
+_KCUTS = _series.KIN_CUTS
 _SQ3 = math.sqrt(3.0)
 _NK = _series.N_KIN
 # actuator azimuths b_i = 2 pi (i - 1) / 3
@@ -70,41 +71,21 @@ def a_matrix(p, a):
 
 
 @jit
-def shape_functions(y, out):
-    """F1, F2, F3, F1', F2', F3', F1'', F2'' at xi = 1 as functions of y = phi^2.
-
-    Written into out (8,); ' = d/dy. Evaluated by Horner on the exact Taylor series.
-    """
-    if y <= 0.5:
-        n = 9
-    elif y <= 2.0:
-        n = 11
-    elif y <= 9.0:
-        n = 15
-    elif y <= 25.0:
-        n = 18
-    else:
-        n = _NK
-    for j in range(8):
-        out[j] = _KIN[n - 1, j]
-    for k in range(n - 2, -1, -1):
-        for j in range(8):
-            out[j] = out[j] * y + _KIN[k, j]
+def n_terms(x, cuts):
+    """Number of series terms needed at x (rows of cuts: x upper bound, terms)."""
+    for i in range(cuts.shape[0]):
+        if x <= cuts[i, 0]:
+            return int(cuts[i, 1])
+    return int(cuts[cuts.shape[0] - 1, 1])
 
 
 @jit
 def shape_scalars(y):
-    """`shape_functions` as a tuple of 8 scalars (no array: for the hot paths)."""
-    if y <= 0.5:
-        n = 9
-    elif y <= 2.0:
-        n = 11
-    elif y <= 9.0:
-        n = 15
-    elif y <= 25.0:
-        n = 18
-    else:
-        n = _NK
+    """F1, F2, F3, F1', F2', F3', F1'', F2'' at xi = 1 as functions of y = phi^2.
+
+    A tuple of 8 scalars (' = d/dy), by Horner on the exact Taylor series.
+    """
+    n = n_terms(y, _KCUTS)
     k = n - 1
     f0, f1, f2, f3 = _KIN[k, 0], _KIN[k, 1], _KIN[k, 2], _KIN[k, 3]
     f4, f5, f6, f7 = _KIN[k, 4], _KIN[k, 5], _KIN[k, 6], _KIN[k, 7]
@@ -118,6 +99,12 @@ def shape_scalars(y):
         f6 = f6 * y + _KIN[k, 6]
         f7 = f7 * y + _KIN[k, 7]
     return f0, f1, f2, f3, f4, f5, f6, f7
+
+
+@jit
+def shape_functions(y, out):
+    """`shape_scalars` written into out (8,)."""
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = shape_scalars(y)
 
 
 @jit
