@@ -101,16 +101,14 @@ def _print_summary(results):
     from rich.console import Console
     from rich.table import Table
 
-    from .study import PAPER_TABLE_II
+    from .reports import _paper_text
 
     table = Table(title="mean task-space L2 error after the transient [mm]")
     for col in ("data ID", "simulated", "paper", "actuator", "saturated ticks", "status"):
         table.add_column(col, justify="right" if col not in ("data ID", "status") else "left")
     for r in results:
         m = r.metrics()
-        paper = PAPER_TABLE_II.get(r.label)
-        table.add_row(r.label, f"{m['mean_task_mm']:.2f}",
-                      "unstable" if r.label == "PDFL-L5-3" else ("" if paper is None else f"{paper:.2f}"),
+        table.add_row(r.label, f"{m['mean_task_mm']:.2f}", _paper_text(r.label),
                       f"{m['mean_actuator_mm']:.2f}", str(m["saturated_ticks"]),
                       "ok" if r.stable else r.message)
     Console().print(table)

@@ -147,6 +147,16 @@ def study_table(results: Sequence):
     return pd.DataFrame(rows, columns=_TABLE_COLUMNS)
 
 
+def _paper_text(label: str) -> str:
+    """The paper's Table II entry for a data ID: a number, 'unstable', or '' (not in the paper)."""
+    from .study import PAPER_TABLE_II
+
+    if label not in PAPER_TABLE_II:
+        return ""
+    value = PAPER_TABLE_II[label]
+    return "unstable" if value is None else f"{value:.2f}"
+
+
 def _markdown(df) -> str:
     cols = ["label", "mean_task_mm", "paper_mean_task_mm", "std_task_mm", "rms_task_mm",
             "max_task_mm", "mean_actuator_mm", "saturated_ticks", "stable"]
@@ -154,9 +164,7 @@ def _markdown(df) -> str:
             "mean actuator [mm] | saturated ticks | stable |")
     lines = [head, "|" + "---|" * len(cols)]
     for _, row in df.iterrows():
-        paper = row["paper_mean_task_mm"]
-        ptxt = "unstable" if row["label"] in ("PDFL-L5-3",) and paper is None else (
-            "" if paper is None or paper != paper else f"{paper:.2f}")
+        ptxt = _paper_text(row["label"])
         vals = [row["label"], f"{row['mean_task_mm']:.2f}", ptxt, f"{row['std_task_mm']:.2f}",
                 f"{row['rms_task_mm']:.2f}", f"{row['max_task_mm']:.2f}",
                 f"{row['mean_actuator_mm']:.2f}", str(row["saturated_ticks"]),
@@ -304,8 +312,7 @@ def _html(results, images, box, df, checks, settings, path: Path) -> Path:
     rows = "".join(
         "<tr>" + "".join(f"<td>{esc(str(v))}</td>" for v in (
             r["label"], f"{r['mean_task_mm']:.2f}",
-            "unstable" if r["paper_mean_task_mm"] is None and r["label"] == "PDFL-L5-3"
-            else ("" if r["paper_mean_task_mm"] is None else f"{r['paper_mean_task_mm']:.2f}"),
+            _paper_text(r["label"]),
             f"{r['std_task_mm']:.2f}", f"{r['rms_task_mm']:.2f}", f"{r['max_task_mm']:.2f}",
             f"{r['mean_actuator_mm']:.2f}", r["saturated_ticks"],
             "yes" if r["stable"] else "NO")) + "</tr>"

@@ -29,6 +29,8 @@ def test_paper_command_writes_every_file(tmp_path):
     assert list(df["label"]) == list(PAPER_TABLE_II)
     assert df.loc[df.label == "AP-F-1", "paper_mean_task_mm"].item() == 6.81
     assert len(list((out / "runs").glob("*.csv"))) == 12
+    md = (out / "table.md").read_text()
+    assert "| PDFL-L5-3 |" in md and "unstable" in md.split("| PDFL-L5-3 |")[1].splitlines()[0]
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "PDFL-L5-3" in html
 
