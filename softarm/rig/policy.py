@@ -61,6 +61,39 @@ def _control(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr, qdr, qddr
     return force_to_pressure(tau, area, p_lo, p_hi, p_cmd)
 
 
+@jit
+def _step(sense, arm, enc, alpha, gap, counts, q_meas, qd_meas, q_prev, first, kind, cparams,
+          model, cstate, t, dt, ref_q, ref_qd, ref_qdd, k, tau, area, p_lo, p_hi, p_cmd, cwork,
+          logv):
+    """One whole compiled tick: :func:`_sense` (if ``sense``), :func:`_control` on reference
+    row ``k``, NaN pressures when the forces are not finite, and the log row (as
+    :meth:`TrackingPolicy._fill_log`). Returns the number of saturated actuators, -1 if the
+    forces are not finite."""
+    if sense:
+        encoder_elongations(arm, enc, counts, q_meas)
+        velocity_update(alpha[gap], q_meas, q_prev, qd_meas, first)
+    qr = ref_q[k]
+    qdr = ref_qd[k]
+    controller_step(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr, qdr, ref_qdd[k],
+                    tau, cwork)
+    if math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2]):
+        n = force_to_pressure(tau, area, p_lo, p_hi, p_cmd)
+    else:
+        n = -1
+        for i in range(3):
+            p_cmd[i] = math.nan
+    for i in range(3):
+        logv[i] = qr[i]
+        logv[3 + i] = qdr[i]
+        logv[6 + i] = qd_meas[i]
+        v = tau[i]
+        logv[9 + i] = v if math.isfinite(v) else 0.0
+    logv[12] = n if n > 0 else 0
+    for i in range(cstate.shape[0]):
+        logv[13 + i] = cstate[i]
+    return n
+
+
 class TrackingPolicy:
     """Run a softarm controller on a rig through :func:`~softarm.rig.loop.run_loop`.
 
@@ -201,40 +234,46 @@ class TrackingPolicy:
         """
         k = min(int(round(t * self.rate_hz)), self.n_ticks - 1)
         self._k = k
-        if sample.fresh or self._first:
-            counts = self._counts
-            counts[:] = sample.counts
-            if self._first:
-                gap = 1
-            else:
+        first = self._first
+        sense = sample.fresh or first
+        gap = 1
+        if sense:
+            self._counts[:] = sample.counts
+            if not first:
                 gap = max(seq_diff(sample.seq, self._last_seq),
                           int(round((sample.t - self._last_t) * self.rate_hz)))
                 gap = min(max(gap, 1), _MAX_GAP)
-            _sense(self._arm, self._enc, self._alpha[gap], counts, self.q_meas, self.qd_meas,
-                   self._q_prev, self._first)
-            self._first = False
             self._last_seq, self._last_t = sample.seq, sample.t
         else:
             self.stale_holds += 1
         ref = self.ref
         if self._compiled:
+            # sense + control + log row in one compiled call
             c = self.controller
-            n = _control(c.kind, c.params, c.model.vector, self.cstate, t, self.dt, self.q_meas,
-                         self.qd_meas, ref.q[k], ref.qd[k], ref.qdd[k], self.tau, self._area,
-                         self._p_lo, self._p_hi, self.p_cmd, self._cwork)
+            n = _step(sense, self._arm, self._enc, self._alpha, gap, self._counts, self.q_meas,
+                      self.qd_meas, self._q_prev, first, c.kind, c.params, c.model.vector,
+                      self.cstate, t, self.dt, ref.q, ref.qd, ref.qdd, k, self.tau, self._area,
+                      self._p_lo, self._p_hi, self.p_cmd, self._cwork, self._logv)
+            self._first = False
+            self.ticks += 1
+            self.n_saturated = n if n > 0 else 0
+            return self.p_cmd
+        if sense:
+            _sense(self._arm, self._enc, self._alpha[gap], self._counts, self.q_meas,
+                   self.qd_meas, self._q_prev, first)
+            self._first = False
+        tau = np.asarray(self.controller.step(self.cstate, t, self.dt, self.q_meas.copy(),
+                                              self.qd_meas.copy(), ref.q[k], ref.qd[k],
+                                              ref.qdd[k]), dtype=float)
+        if tau.shape != (3,):
+            raise ValueError(f"{type(self.controller).__name__}.step must return 3 forces "
+                             f"(got shape {tau.shape})")
+        self.tau[:] = tau
+        if np.all(np.isfinite(tau)):
+            p, n = self.controller.pressures(tau)
+            self.p_cmd[:] = p
         else:
-            tau = np.asarray(self.controller.step(self.cstate, t, self.dt, self.q_meas.copy(),
-                                                  self.qd_meas.copy(), ref.q[k], ref.qd[k],
-                                                  ref.qdd[k]), dtype=float)
-            if tau.shape != (3,):
-                raise ValueError(f"{type(self.controller).__name__}.step must return 3 forces "
-                                 f"(got shape {tau.shape})")
-            self.tau[:] = tau
-            if np.all(np.isfinite(tau)):
-                p, n = self.controller.pressures(tau)
-                self.p_cmd[:] = p
-            else:
-                n = -1
+            n = -1
         self.ticks += 1
         if n < 0:
             self.p_cmd[:] = math.nan
@@ -250,7 +289,10 @@ class TrackingPolicy:
         v[3:6] = ref.qd[k]
         v[6:9] = self.qd_meas
         # a non-finite tau would make the log unwritable; the stop reason tells the story
-        v[9:12] = np.where(np.isfinite(self.tau), self.tau, 0.0)
+        tau = self.tau
+        for i in range(3):
+            x = float(tau[i])
+            v[9 + i] = x if math.isfinite(x) else 0.0
         v[12] = self.n_saturated
         v[13:] = self.cstate
 

@@ -249,15 +249,86 @@ PACKET_SIZE = {t: s.size + CRC_SIZE for t, s in _PACKET.items()}
 _TYPE_BY_VALUE = {int(t): t for t in MsgType}
 
 
+_crc32 = zlib.crc32
+_tnew = tuple.__new__
+#: per type value: (MsgType, payload size, allowed flag bits, payload-only struct, whole-packet
+#: struct without CRC); int keys, so the receive path never hashes an Enum member
+_INFO = {
+    int(t): (t, _PAYLOAD_SIZE[t], _ALLOWED_FLAGS[t], struct.Struct("<" + _PAYLOAD_FMT[t]), _PACKET[t])
+    for t in MsgType
+}
+_HDR_UNPACK = HEADER.unpack_from
+_CRC_UNPACK = CRC.unpack_from
+_CRC_PACK = CRC.pack_into
+_MIN_SIZE = HEADER_SIZE + CRC_SIZE
+_T_HELLO, _T_ACK, _T_COMMAND, _T_STATE, _T_STOP, _T_PING, _T_PONG = (
+    MsgType.HELLO, MsgType.ACK, MsgType.COMMAND, MsgType.STATE, MsgType.STOP, MsgType.PING, MsgType.PONG)
+
+
 def _finish(t: MsgType, flags: int, seq: int, t_ns: int, *payload) -> bytes:
-    st = _PACKET[t]
-    buf = bytearray(st.size + CRC_SIZE)
+    _, psize, _, _, st = _INFO[int(t)]
+    size = st.size
+    buf = bytearray(size + CRC_SIZE)
     try:
-        st.pack_into(buf, 0, MAGIC, VERSION, int(t), flags, _PAYLOAD_SIZE[t], 0, seq, t_ns, *payload)
+        st.pack_into(buf, 0, MAGIC, VERSION, int(t), flags, psize, 0, seq, t_ns, *payload)
     except struct.error as exc:
         raise ValueError(f"cannot encode {t.name}: {exc} (seq/t_ns/fields out of range?)") from None
-    CRC.pack_into(buf, st.size, zlib.crc32(memoryview(buf)[: st.size]))
+    _CRC_PACK(buf, size, _crc32(memoryview(buf)[:size]))
     return bytes(buf)
+
+
+# --- preallocated fast packers (internal) ------------------------------------------------------
+#
+# For a sender's own, already validated values on its hot path: pack straight into a reusable
+# bytearray of PACKET_SIZE[type] bytes, no per-call checks beyond what struct itself enforces
+# (out-of-range integers still raise struct.error). Same bytes as the public encoders.
+
+_CMD_ST = _PACKET[MsgType.COMMAND]
+_CMD_SIZE = _CMD_ST.size
+_CMD_PLEN = _PAYLOAD_SIZE[MsgType.COMMAND]
+_PING_ST = _PACKET[MsgType.PING]
+_PING_SIZE = _PING_ST.size
+_PONG_ST = _PACKET[MsgType.PONG]
+_PONG_SIZE = _PONG_ST.size
+_PONG_PLEN = _PAYLOAD_SIZE[MsgType.PONG]
+
+
+def _pack_command_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, s0: float, s1: float,
+                       s2: float, ack_seq: int, echo_rig_t_ns: int, flags: int) -> None:
+    """COMMAND into ``buf`` (52 bytes; ``mv`` = memoryview(buf)); values must be valid."""
+    _CMD_ST.pack_into(buf, 0, MAGIC, VERSION, 3, flags, _CMD_PLEN, 0, seq, t_ns, s0, s1, s2,
+                      ack_seq, echo_rig_t_ns)
+    _CRC_PACK(buf, _CMD_SIZE, _crc32(mv[:_CMD_SIZE]))
+
+
+_STATE_ST = _PACKET[MsgType.STATE]
+_STATE_SIZE = _STATE_ST.size
+_STATE_PLEN = _PAYLOAD_SIZE[MsgType.STATE]
+
+
+def _pack_state_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, status: int,
+                     c0: int, c1: int, c2: int, p0: float, p1: float, p2: float,
+                     a0: float, a1: float, a2: float, cmd_seq: int, cmd_host_t_ns: int,
+                     cmd_latency_ns: int, rig_overruns: int) -> None:
+    """STATE into ``buf`` (84 bytes); values must be valid (as :func:`encode_state` checks)."""
+    _STATE_ST.pack_into(buf, 0, MAGIC, VERSION, 4, status, _STATE_PLEN, 0, seq, t_ns, c0, c1, c2,
+                        p0, p1, p2, a0, a1, a2, cmd_seq, cmd_host_t_ns,
+                        cmd_latency_ns if cmd_latency_ns < NO_LATENCY else NO_LATENCY,
+                        rig_overruns & _SEQ_MASK)
+    _CRC_PACK(buf, _STATE_SIZE, _crc32(mv[:_STATE_SIZE]))
+
+
+def _pack_ping_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int) -> None:
+    """PING into ``buf`` (28 bytes)."""
+    _PING_ST.pack_into(buf, 0, MAGIC, VERSION, 6, 0, 0, 0, seq, t_ns)
+    _CRC_PACK(buf, _PING_SIZE, _crc32(mv[:_PING_SIZE]))
+
+
+def _pack_pong_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, echo_seq: int,
+                    echo_t_ns: int) -> None:
+    """PONG into ``buf`` (44 bytes)."""
+    _PONG_ST.pack_into(buf, 0, MAGIC, VERSION, 7, 0, _PONG_PLEN, 0, seq, t_ns, echo_seq, 0, echo_t_ns)
+    _CRC_PACK(buf, _PONG_SIZE, _crc32(mv[:_PONG_SIZE]))
 
 
 def _check_common(seq: int, t_ns: int) -> None:
@@ -403,64 +474,73 @@ def decode(data) -> Packet:
         With ``kind`` in :data:`ERROR_KINDS`.
     """
     n = len(data)
-    if n < HEADER_SIZE + CRC_SIZE:
+    if n < _MIN_SIZE:
         k = min(n, len(MAGIC))
         if bytes(data[:k]) != MAGIC[:k]:
             raise ProtocolError("bad_magic", f"{n}-byte datagram does not start with {MAGIC!r}")
         raise ProtocolError("truncated", f"{n} bytes, a packet has at least {HEADER_SIZE + CRC_SIZE}")
-    magic, version, mtype, flags, plen, reserved, seq, t_ns = HEADER.unpack_from(data, 0)
+    magic, version, mtype, flags, plen, reserved, seq, t_ns = _HDR_UNPACK(data, 0)
     if magic != MAGIC:
         raise ProtocolError("bad_magic", f"magic {magic!r}, expected {MAGIC!r}")
     if version != VERSION:
         raise ProtocolError("wrong_version", f"version {version}, this end speaks {VERSION}")
-    expected = HEADER_SIZE + plen + CRC_SIZE
-    if n < expected:
-        raise ProtocolError("truncated", f"{n} bytes, header declares {expected}")
-    if n > expected:
+    expected = _MIN_SIZE + plen
+    if n != expected:
+        if n < expected:
+            raise ProtocolError("truncated", f"{n} bytes, header declares {expected}")
         raise ProtocolError("malformed", f"{n} bytes, header declares {expected} (trailing bytes)")
-    (crc,) = CRC.unpack_from(data, n - CRC_SIZE)
-    calc = zlib.crc32(data[: n - CRC_SIZE])
+    end = n - CRC_SIZE
+    (crc,) = _CRC_UNPACK(data, end)
+    calc = _crc32(data[:end])
     if crc != calc:
         raise ProtocolError("bad_checksum", f"CRC-32 0x{crc:08x}, computed 0x{calc:08x}")
-    t = _TYPE_BY_VALUE.get(mtype)
-    if t is None:
+    info = _INFO.get(mtype)
+    if info is None:
         raise ProtocolError("unknown_type", f"message type {mtype}")
-    if plen != _PAYLOAD_SIZE[t]:
-        raise ProtocolError("malformed", f"{t.name} payload is {_PAYLOAD_SIZE[t]} bytes, header says {plen}")
+    t, psize, allowed, pst, _ = info
+    if plen != psize:
+        raise ProtocolError("malformed", f"{t.name} payload is {psize} bytes, header says {plen}")
     if reserved != 0:
         raise ProtocolError("malformed", f"reserved header field is 0x{reserved:04x}, must be 0")
-    if flags & ~_ALLOWED_FLAGS[t]:
+    if flags & ~allowed:
         raise ProtocolError("malformed", f"{t.name} has undefined flag bits 0x{flags:04x}")
-    f = _PACKET[t].unpack_from(data, 0)[8:]
-    if t is MsgType.STATE:
-        body = State(f[0:3], f[3:6], f[6:9], f[9], f[10], f[11], f[12])
-        if not all(map(math.isfinite, f[3:9])):
+    f = pst.unpack_from(data, HEADER_SIZE)
+    if mtype == 4:  # STATE
+        p0, p1, p2, a0, a1, a2 = f[3:9]
+        if not (_isfinite(p0) and _isfinite(p1) and _isfinite(p2)
+                and _isfinite(a0) and _isfinite(a1) and _isfinite(a2)):
             raise ProtocolError("malformed", "STATE carries a non-finite pressure")
-    elif t is MsgType.COMMAND:
-        body = Command(f[0:3], f[3], f[4])
-        if not all(map(math.isfinite, f[0:3])):
+        body = _tnew(State, (f[0:3], (p0, p1, p2), (a0, a1, a2), f[9], f[10], f[11], f[12]))
+    elif mtype == 7:  # PONG
+        if f[1] != 0:
+            raise ProtocolError("malformed", "PONG reserved field must be 0")
+        body = _tnew(Pong, (f[0], f[2]))
+    elif mtype == 3:  # COMMAND
+        sp = f[0:3]
+        if not (_isfinite(sp[0]) and _isfinite(sp[1]) and _isfinite(sp[2])):
             raise ProtocolError("malformed", "COMMAND carries a non-finite setpoint")
-    elif t is MsgType.HELLO:
+        body = _tnew(Command, (sp, f[3], f[4]))
+    elif mtype == 6:  # PING
+        body = _PING_BODY
+    elif mtype == 1:  # HELLO
         if f[3] != 0:
             raise ProtocolError("malformed", "HELLO reserved field must be 0")
         body = Hello(f[0], f[1], f[2])
-    elif t is MsgType.ACK:
+    elif mtype == 2:  # ACK
         body = Ack(*f)
         if not all(map(math.isfinite, f[4:7])):
             raise ProtocolError("malformed", "ACK carries a non-finite pressure")
         if (body.reason != AckReason.OK) != bool(flags & AckFlag.REJECTED):
             raise ProtocolError("malformed", "ACK REJECTED flag disagrees with its reason code")
-    elif t is MsgType.STOP:
+    else:  # STOP
         if f[1] != 0:
             raise ProtocolError("malformed", "STOP reserved field must be 0")
         body = Stop(f[0])
-    elif t is MsgType.PING:
-        body = Ping()
-    else:  # PONG
-        if f[1] != 0:
-            raise ProtocolError("malformed", "PONG reserved field must be 0")
-        body = Pong(f[0], f[2])
-    return Packet(t, flags, seq, t_ns, body)
+    return _tnew(Packet, (t, flags, seq, t_ns, body))
+
+
+_isfinite = math.isfinite
+_PING_BODY = Ping()
 
 
 # --- sequence numbers ------------------------------------------------------------------------

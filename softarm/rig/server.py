@@ -51,6 +51,14 @@ _RATE_RANGE_HZ = (1, 10_000)
 #: tick wake-up lateness histogram bin edges [ns]: <50 µs, <100, <200, <500, <1000, >= 1 ms
 _LATE_EDGES_NS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
 _WATCHDOG_RANGE_US = (1_000, 10_000_000)
+_perf_ns = time.perf_counter_ns
+_T_COMMAND, _T_PING, _T_HELLO, _T_STOP = P.MsgType.COMMAND, P.MsgType.PING, P.MsgType.HELLO, P.MsgType.STOP
+_isfinite = math.isfinite
+_I32 = 2**31
+_ST_ARMED, _ST_WATCHDOG, _ST_CLAMPED, _ST_FAULT, _ST_OVERRUN = (
+    int(P.Status.ARMED), int(P.Status.WATCHDOG_TRIPPED), int(P.Status.CLAMPED),
+    int(P.Status.FAULT), int(P.Status.OVERRUN))
+_CF_ARM, _CF_CLEAR = int(P.CommandFlag.ARM), int(P.CommandFlag.CLEAR)
 
 
 class LoopbackPlant:
@@ -186,6 +194,10 @@ class RigServer:
         self.host, self.port = self._sock.getsockname()[:2]
         self._rx_buf = bytearray(2048)
         self._rx_mv = memoryview(self._rx_buf)
+        self._pong_buf = bytearray(P.PACKET_SIZE[P.MsgType.PONG])
+        self._pong_mv = memoryview(self._pong_buf)
+        self._state_buf = bytearray(P.PACKET_SIZE[P.MsgType.STATE])
+        self._state_mv = memoryview(self._state_buf)
 
         self.link = P.LinkCounters()
         self.cmd_tracker = P.SeqTracker()
@@ -375,6 +387,7 @@ class RigServer:
 
     def _drain(self) -> None:
         sock, buf, mv, c = self._sock, self._rx_buf, self._rx_mv, self.link
+        decode, PErr = P.decode, P.ProtocolError
         while True:
             try:
                 nbytes, addr = sock.recvfrom_into(buf)
@@ -383,22 +396,27 @@ class RigServer:
             except OSError:
                 c.rx_errors += 1
                 return
-            rx_ns = time.perf_counter_ns()
+            rx_ns = _perf_ns()
             c.received += 1
             try:
-                pkt = P.decode(mv[:nbytes])
-            except P.ProtocolError as exc:
+                pkt = decode(mv[:nbytes])
+            except PErr as exc:
                 c.malformed[exc.kind] += 1
                 continue
-            t = pkt.type
-            if t is P.MsgType.COMMAND:
+            t = pkt[0]
+            if t is _T_COMMAND:
                 self._on_command(pkt, addr, rx_ns)
-            elif t is P.MsgType.PING:
+            elif t is _T_PING:
+                # answer at once, from a preallocated buffer (our own, valid values)
                 self.pings += 1
-                self._send(P.encode_pong(self._next_tx(), self._rig_ns(), pkt.seq, pkt.t_ns), addr)
-            elif t is P.MsgType.HELLO:
+                tx = self._tx_seq
+                self._tx_seq = (tx + 1) & 0xFFFFFFFF
+                P._pack_pong_into(self._pong_buf, self._pong_mv, tx, _perf_ns() - self._epoch_ns,
+                                  pkt[2], pkt[3])
+                self._send(self._pong_buf, addr)
+            elif t is _T_HELLO:
                 self._on_hello(pkt, addr, rx_ns)
-            elif t is P.MsgType.STOP:
+            elif t is _T_STOP:
                 if addr == self._client:
                     self.stops += 1
                     self._client = None
@@ -413,7 +431,7 @@ class RigServer:
             self.link.unexpected += 1
             return
         self._client_last_rx_ns = rx_ns
-        if self.cmd_tracker.classify(pkt.seq) == P.SeqTracker.NEW:
+        if self.cmd_tracker.classify(pkt.seq) == 0:  # SeqTracker.NEW
             if self._pending is not None:
                 self.link.flooded += 1
             self._pending = pkt
@@ -456,42 +474,57 @@ class RigServer:
     # -- tick ---------------------------------------------------------------------------------
 
     def _tick(self, n: int) -> None:
-        now = self._rig_ns()
+        now = _perf_ns() - self._epoch_ns
         cmd = self._pending
         if cmd is not None:
             self._pending = None
             self._last_cmd_rx_ns = self._pending_rx_ns
-            if cmd.flags & P.CommandFlag.CLEAR:
+            flags = cmd[1]
+            if flags & _CF_CLEAR:
                 self._latched = 0
-            if cmd.flags & P.CommandFlag.ARM:
+            if flags & _CF_ARM:
                 if not self._latched:
                     self._armed = True
             else:
                 self._armed = False
-            body: P.Command = cmd.body
-            self._cmd_sp = body.setpoints
-            self._cmd_seq = cmd.seq
-            self._cmd_host_t_ns = cmd.t_ns
-            if body.echo_rig_t_ns:
-                self._cmd_latency_ns = max(0, now - body.echo_rig_t_ns)
+            body = cmd[4]  # P.Command
+            self._cmd_sp = body[0]
+            self._cmd_seq = cmd[2]
+            self._cmd_host_t_ns = cmd[3]
+            echo = body[2]
+            if echo:
+                self._cmd_latency_ns = max(0, now - echo)
             self.commands_applied += 1
         status = 0
-        if self._armed and time.perf_counter_ns() - self._last_cmd_rx_ns > self._watchdog_ns:
+        if self._armed and _perf_ns() - self._last_cmd_rx_ns > self._watchdog_ns:
             self._armed = False
-            self._latched |= P.Status.WATCHDOG_TRIPPED
+            self._latched |= _ST_WATCHDOG
             self.watchdog_trips += 1
         applied = self._applied
         if self._armed:
-            sp = self._cmd_sp
-            for i in range(N_ACTUATORS):
-                v = sp[i]
-                if v < self.p_min:
-                    v = self.p_min
-                    status |= P.Status.CLAMPED
-                elif v > self.p_max:
-                    v = self.p_max
-                    status |= P.Status.CLAMPED
-                applied[i] = v
+            lo, hi = self.p_min, self.p_max
+            a0, a1, a2 = self._cmd_sp
+            if a0 < lo:
+                a0 = lo
+                status = _ST_CLAMPED
+            elif a0 > hi:
+                a0 = hi
+                status = _ST_CLAMPED
+            if a1 < lo:
+                a1 = lo
+                status = _ST_CLAMPED
+            elif a1 > hi:
+                a1 = hi
+                status = _ST_CLAMPED
+            if a2 < lo:
+                a2 = lo
+                status = _ST_CLAMPED
+            elif a2 > hi:
+                a2 = hi
+                status = _ST_CLAMPED
+            applied[0] = a0
+            applied[1] = a1
+            applied[2] = a2
             if status:
                 self.clamped_ticks += 1
         else:
@@ -503,9 +536,11 @@ class RigServer:
             pressure = np.asarray(pressure, dtype=float)
             if counts.shape != (N_ACTUATORS,) or pressure.shape != (N_ACTUATORS,):
                 raise ValueError(f"plant.read() shapes {counts.shape}, {pressure.shape}, expected (3,), (3,)")
-            if not np.all(np.isfinite(pressure)):
+            q0, q1, q2 = pressure.tolist()
+            if not (_isfinite(q0) and _isfinite(q1) and _isfinite(q2)):
                 raise ValueError(f"plant.read() returned non-finite pressure {pressure}")
-            if np.any(np.abs(counts) >= 2**31):
+            k0, k1, k2 = counts.tolist()
+            if abs(k0) >= _I32 or abs(k1) >= _I32 or abs(k2) >= _I32:
                 raise ValueError(f"plant.read() counts {counts} do not fit int32")
             self._counts[:] = counts
             self._pressure[:] = pressure
@@ -513,24 +548,27 @@ class RigServer:
             self.faults += 1
             self.last_fault = f"{type(exc).__name__}: {exc}"
             self._armed = False
-            self._latched |= P.Status.FAULT
+            self._latched |= _ST_FAULT
             applied[:] = self.safe_pressure
         self.ticks += 1
         if self._armed:
-            status |= P.Status.ARMED
+            status |= _ST_ARMED
         status |= self._latched
         if self._overrun_flag:
-            status |= P.Status.OVERRUN
+            status |= _ST_OVERRUN
             self._overrun_flag = False
         if self._client is not None:
             seq = self._state_seq
             self._state_seq = (seq + 1) & 0xFFFFFFFF
-            pkt = P.encode_state(
-                seq, self._rig_ns(), self._counts, self._pressure, applied,
-                status=int(status), cmd_seq=self._cmd_seq, cmd_host_t_ns=self._cmd_host_t_ns,
-                cmd_latency_ns=self._cmd_latency_ns, rig_overruns=self.overruns,
+            c0, c1, c2 = self._counts.tolist()
+            p0, p1, p2 = self._pressure.tolist()
+            a0, a1, a2 = applied.tolist()
+            P._pack_state_into(
+                self._state_buf, self._state_mv, seq, _perf_ns() - self._epoch_ns, int(status),
+                c0, c1, c2, p0, p1, p2, a0, a1, a2, self._cmd_seq, self._cmd_host_t_ns,
+                self._cmd_latency_ns, self.overruns,
             )
-            self._send(pkt, self._client)
+            self._send(self._state_buf, self._client)
 
     def _next_tx(self) -> int:
         s = self._tx_seq

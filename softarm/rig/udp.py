@@ -6,6 +6,7 @@ import math
 import random
 import select
 import socket
+import struct
 import time
 import urllib.parse
 from typing import Callable
@@ -28,6 +29,15 @@ from .base import (
 __all__ = ["UdpRig", "parse_url", "bench_round_trip"]
 
 _NS = 1_000_000_000
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+_perf_ns = time.perf_counter_ns
+_isfinite = math.isfinite
+_T_STATE, _T_PONG, _T_ACK, _T_STOP = P.MsgType.STATE, P.MsgType.PONG, P.MsgType.ACK, P.MsgType.STOP
+_ARM = int(P.CommandFlag.ARM)
+_F64 = np.dtype(np.float64)
+_SO_RCVTIMEO = getattr(socket, "SO_RCVTIMEO", None)
+#: SO_RCVTIMEO is set this much [µs] short of a ping deadline (kernel timer granularity)
+_RCVTIMEO_MARGIN_US = 5_000
 
 
 def parse_url(url: str) -> tuple[str, int]:
@@ -114,6 +124,11 @@ class UdpRig(AbstractRig):
         self._sock: socket.socket | None = None
         self._rx_buf = bytearray(2048)
         self._rx_mv = memoryview(self._rx_buf)
+        self._cmd_buf = bytearray(P.PACKET_SIZE[P.MsgType.COMMAND])
+        self._cmd_mv = memoryview(self._cmd_buf)
+        self._ping_buf = bytearray(P.PACKET_SIZE[P.MsgType.PING])
+        self._ping_mv = memoryview(self._ping_buf)
+        self._rcvtimeo_us = -1  # SO_RCVTIMEO in force on the socket (-1: unknown)
         self._armed = False
         self._connected = False
         self._rig_stop: int | None = None
@@ -149,7 +164,11 @@ class UdpRig(AbstractRig):
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             # connect() filters datagrams to the rig's address and lets send() skip the lookup
             self._sock.connect((self.host, self.port))
-            self._sock.setblocking(False)
+            # Blocking fd: ping() waits in recv() itself (one syscall instead of select + recv);
+            # every other receive and every send passes MSG_DONTWAIT, so nothing else blocks.
+            self._blocking_rx = bool(_DONTWAIT) and _SO_RCVTIMEO is not None
+            self._sock.setblocking(self._blocking_rx)
+            self._rcvtimeo_us = -1
         self._session = random.getrandbits(32)
         self._ack = None
         self._rig_stop = None
@@ -323,24 +342,64 @@ class UdpRig(AbstractRig):
         ValueError
             Wrong shape or a non-finite value.
         """
-        self._require_connected()
-        sp = np.asarray(setpoints_pa, dtype=float)
-        if sp.shape != (N_ACTUATORS,):
-            raise ValueError(f"setpoints must have shape (3,), got {sp.shape}")
-        if not np.all(np.isfinite(sp)):
-            raise ValueError(f"setpoints must be finite, got {sp}")
-        sp = np.clip(sp, self.p_min, self.p_max)
-        self._send_command(sp, P.CommandFlag.ARM if self._armed else 0)
-        return sp
+        if not self._connected or self._sock is None:
+            self._require_connected()
+        if type(setpoints_pa) is np.ndarray and setpoints_pa.dtype == _F64 and setpoints_pa.shape == (3,):
+            a, b, c = setpoints_pa.tolist()  # the common case, without numpy calls on 3 values
+        else:
+            sp = np.asarray(setpoints_pa, dtype=float)
+            if sp.shape != (N_ACTUATORS,):
+                raise ValueError(f"setpoints must have shape (3,), got {sp.shape}")
+            a, b, c = sp.tolist()
+        if not (_isfinite(a) and _isfinite(b) and _isfinite(c)):
+            raise ValueError(f"setpoints must be finite, got {np.array((a, b, c))}")
+        lo, hi = self.p_min, self.p_max
+        a = lo if a < lo else hi if a > hi else a
+        b = lo if b < lo else hi if b > hi else b
+        c = lo if c < lo else hi if c > hi else c
+        self._send_command3(a, b, c, _ARM if self._armed else 0)
+        return np.array((a, b, c))
 
     def ping(self, timeout: float = 0.1) -> float | None:
         """Link round trip [s] of one PING/PONG (no rig tick involved); None if lost."""
-        self._require_connected()
-        seq = self._next_tx()
-        t0 = time.perf_counter_ns()
-        self._send(P.encode_ping(seq, t0))
-        if self._wait(lambda: seq in self._pong, timeout):
-            return (self._pong.pop(seq) - t0) * 1e-9
+        if not self._connected or self._sock is None:
+            self._require_connected()
+        seq = self._tx_seq
+        self._tx_seq = (seq + 1) & 0xFFFFFFFF
+        pong = self._pong
+        t0 = _perf_ns()
+        P._pack_ping_into(self._ping_buf, self._ping_mv, seq, t0)
+        self._send(self._ping_buf)
+        if not self._blocking_rx:
+            if self._wait(lambda: seq in pong, timeout):
+                return (pong.pop(seq) - t0) * 1e-9
+            return None
+        # Wait in recv() itself, bounded by SO_RCVTIMEO. The kernel rounds that timer up to its
+        # tick (a few ms), so it is set well short of the deadline and the last few ms (only
+        # reached when the PONG is late or lost) are waited in select() as everywhere else.
+        sock, buf, c = self._sock, self._rx_buf, self.link
+        deadline = t0 + int(timeout * _NS)
+        while seq not in pong:
+            rem_us = (deadline - _perf_ns()) // 1000
+            if rem_us <= _RCVTIMEO_MARGIN_US * 2:
+                self._wait(lambda: seq in pong, max(rem_us, 0) * 1e-6)
+                break
+            target = rem_us - _RCVTIMEO_MARGIN_US
+            if not (target // 2 <= self._rcvtimeo_us <= target):  # else: still good, no syscall
+                v = target * 9 // 10
+                sock.setsockopt(socket.SOL_SOCKET, _SO_RCVTIMEO,
+                                struct.pack("ll", v // 1_000_000, v % 1_000_000))
+                self._rcvtimeo_us = v
+            try:
+                nbytes = sock.recv_into(buf)
+            except (BlockingIOError, InterruptedError, TimeoutError):
+                continue
+            except OSError:  # ICMP port unreachable surfaces here on a connected socket
+                c.rx_errors += 1
+                continue
+            self._handle(nbytes, _perf_ns())
+        if seq in pong:
+            return (pong.pop(seq) - t0) * 1e-9
         return None
 
     def counters(self) -> dict:
@@ -356,23 +415,27 @@ class UdpRig(AbstractRig):
         self._tx_seq = (s + 1) & 0xFFFFFFFF
         return s
 
-    def _send(self, pkt: bytes) -> None:
+    def _send(self, pkt) -> None:
         try:
-            self._sock.send(pkt)
+            self._sock.send(pkt, _DONTWAIT)
             self.link.sent += 1
         except OSError:  # e.g. ECONNREFUSED after the rig vanished: keep going, counted
             self.link.send_errors += 1
 
     def _send_command(self, sp: np.ndarray, flags: int) -> None:
+        self._send_command3(float(sp[0]), float(sp[1]), float(sp[2]), int(flags))
+
+    def _send_command3(self, a: float, b: float, c: float, flags: int) -> None:
+        """COMMAND with finite, clamped setpoints (validated by the caller)."""
         seq = self._cmd_seq
         self._cmd_seq = (seq + 1) & 0xFFFFFFFF
         last = self._latest
-        self._send(P.encode_command(
-            seq, time.perf_counter_ns(), (float(sp[0]), float(sp[1]), float(sp[2])),
-            ack_seq=last.seq if last is not None else 0,
-            echo_rig_t_ns=last.t_ns if last is not None else 0,
-            flags=int(flags),
-        ))
+        if last is not None:
+            ack_seq, echo = last.seq, last.t_ns
+        else:
+            ack_seq = echo = 0
+        P._pack_command_into(self._cmd_buf, self._cmd_mv, seq, _perf_ns(), a, b, c, ack_seq, echo, flags)
+        self._send(self._cmd_buf)
 
     def _wait(self, pred: Callable[[], bool], timeout: float) -> bool:
         """Drain packets until ``pred()`` or ``timeout`` [s] elapsed; returns ``pred()``."""
@@ -391,45 +454,50 @@ class UdpRig(AbstractRig):
                     return True
 
     def _drain(self) -> None:
-        sock, buf, mv, c = self._sock, self._rx_buf, self._rx_mv, self.link
+        sock, buf, c, handle = self._sock, self._rx_buf, self.link, self._handle
         while True:
             try:
-                nbytes = sock.recv_into(buf)
+                nbytes = sock.recv_into(buf, 0, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # ICMP port unreachable surfaces here on a connected socket
                 c.rx_errors += 1
                 return
-            rx_ns = time.perf_counter_ns()
-            c.received += 1
-            try:
-                pkt = P.decode(mv[:nbytes])
-            except P.ProtocolError as exc:
-                c.malformed[exc.kind] += 1
-                continue
-            t = pkt.type
-            if t is P.MsgType.STATE:
-                self._on_state(pkt, rx_ns)
-            elif t is P.MsgType.PONG:
-                self._pong[pkt.body.echo_seq] = rx_ns
-                if len(self._pong) > 64:  # answers nobody waits for any more
-                    self._pong.clear()
-            elif t is P.MsgType.ACK:
-                if pkt.body.session == self._session and self._ack is None:
-                    self._ack = pkt
-                else:
-                    c.unexpected += 1
-            elif t is P.MsgType.STOP:
-                if self._connected:
-                    self._rig_stop = pkt.body.reason
+            handle(nbytes, _perf_ns())
+
+    def _handle(self, nbytes: int, rx_ns: int) -> None:
+        """Validate and dispatch one received datagram of ``nbytes`` in the receive buffer."""
+        c = self.link
+        c.received += 1
+        try:
+            pkt = P.decode(self._rx_mv[:nbytes])
+        except P.ProtocolError as exc:
+            c.malformed[exc.kind] += 1
+            return
+        t = pkt[0]
+        if t is _T_STATE:
+            self._on_state(pkt, rx_ns)
+        elif t is _T_PONG:
+            pong = self._pong
+            pong[pkt[4][0]] = rx_ns
+            if len(pong) > 64:  # answers nobody waits for any more
+                pong.clear()
+        elif t is _T_ACK:
+            if pkt.body.session == self._session and self._ack is None:
+                self._ack = pkt
             else:
                 c.unexpected += 1
+        elif t is _T_STOP:
+            if self._connected:
+                self._rig_stop = pkt.body.reason
+        else:
+            c.unexpected += 1
 
     def _on_state(self, pkt: P.Packet, rx_ns: int) -> None:
         if not self._connected:
             self.link.unexpected += 1
             return
-        if self.state_tracker.classify(pkt.seq) != P.SeqTracker.NEW:
+        if self.state_tracker.classify(pkt.seq) != 0:  # not SeqTracker.NEW
             return
         # Late: transit beyond the fastest seen (the min absorbs the host/rig clock offset).
         transit = rx_ns - pkt.t_ns
