@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import json
 import math
 import re
@@ -466,6 +467,29 @@ def timing_line(timing: dict) -> str:
             f"{pk.get('lost', 0)}, late {pk.get('late', 0)}")
 
 
+def _pin_apart(server_pid: int):
+    """Pin this process to CPU 0 and every thread of the server to the last CPU.
+
+    As a real rig target runs on its own hardware, the simulated one should not share a core
+    with the host loop (on this 2-core machine it trims ~5-10 µs off the p99 round trip).
+    Returns the previous affinity of this process (None if pinning is not possible).
+    """
+    if not hasattr(os, "sched_setaffinity") or (os.cpu_count() or 1) < 2:
+        return None
+    try:
+        before = os.sched_getaffinity(0)
+        last = max(before)
+        first = min(before)
+        if first == last:
+            return None
+        for tid in os.listdir(f"/proc/{server_pid}/task"):
+            os.sched_setaffinity(int(tid), {last})
+        os.sched_setaffinity(0, {first})
+        return before
+    except OSError:
+        return None
+
+
 def bench_rig(quick: bool = False, *, realtime: bool = True,
               print_fn: Callable[[str], None] | None = None) -> dict:
     """Benchmark the rig link with the AP controller against a SimPlant server process.
@@ -501,6 +525,7 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
     path = Circle(omega=1.0)
     proc = spawn_server(functools.partial(SimPlant, "paper-rig"), rate_hz=rate,
                         realtime=realtime)
+    restore = _pin_apart(proc.pid)
     try:
         policy = TrackingPolicy(make_controller("ap"), path, "paper-rig",
                                 duration=(n_rtt + 100) * dt).prepare()
@@ -526,6 +551,8 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
                              stop=StopConditions(max_consecutive_stale=1000, max_stale_fraction=1.0))
     finally:
         proc.stop()
+        if restore is not None:
+            os.sched_setaffinity(0, restore)
     sim = simulate(make_controller("ap"), "paper-rig", path, duration=duration)
     a = np.asarray(rtt)
     t = res.timing
