@@ -55,8 +55,10 @@ def rig() -> None:
               help="RK4 step of the simulated plant [s].")
 @click.option("--realtime/--no-realtime", default=True, show_default=True,
               help="Ask for SCHED_FIFO for the server thread.")
+@click.option("--cpu", default=None, type=click.IntRange(min=0),
+              help="Pin the server to this CPU (keep it apart from the host loop's).")
 def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, rate_hz,
-          watchdog_s, seed, dt, realtime):
+          watchdog_s, seed, dt, realtime, cpu):
     """Serve a rig over UDP until Ctrl-C or SIGTERM; prints its URL first.
 
     The payload lives here, on the rig: give `softarm run` the same --payload and
@@ -85,10 +87,14 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
         if not described:  # right after the URL line, which scripts read first
             described.append(True)
             click.echo(f"softarm rig: {plant.describe()}")
+            if cpu is not None:
+                click.echo(f"softarm rig: pinned to CPU {cpu}")
             if payload_kg > 0:
                 click.echo(f"softarm rig: label runs with: softarm run --payload {payload_kg:g} "
                            f"--{'loose' if loose else 'rigid'}")
 
+    if cpu is not None:
+        _pin(cpu)
     try:
         stats = serve_plant(plant, port=port, host=host, rate_hz=rate_hz, watchdog_s=watchdog_s,
                             realtime=realtime, allow_remote=allow_remote, print_fn=say)
@@ -126,8 +132,10 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
               help="Rig watchdog to request [s].")
 @click.option("--label", default=None, help="Run name [default: the paper's code, e.g. AP-L2-1].")
+@click.option("--cpu", default=None, type=click.IntRange(min=0),
+              help="Pin the control loop to this CPU (keep it apart from the rig server's).")
 def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
-        rig_model, rate_hz, ramp, watchdog_s, label):
+        rig_model, rate_hz, ramp, watchdog_s, label, cpu):
     """Track the paper's circle on a rig over UDP; writes what `softarm track` writes plus timing.json.
 
     Stops safely (vent, disarm, log flushed) on Ctrl-C, SIGTERM, an encoder jump, an
@@ -161,12 +169,21 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
                                 _payload(payload_kg, loose), duration, out_dir,
                                 rig_model=sensing, rate_hz=rate_hz, ramp=ramp,
                                 watchdog_s=watchdog_s, label=label, realtime=realtime,
-                                print_fn=click.echo)
+                                print_fn=click.echo, cpu=cpu)
     except (RigError, OSError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if not result.stable:
         click.echo(f"softarm run: {result.message}", err=True)
         sys.exit(1)
+
+
+def _pin(cpu: int) -> None:
+    import os
+
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (AttributeError, OSError) as exc:
+        raise click.BadParameter(f"cannot pin to CPU {cpu}: {exc}", param_hint="--cpu") from None
 
 
 @click.group("softarm")

@@ -351,6 +351,7 @@ def run_experiment(
     connect_timeout: float = 2.0,
     meta: dict | None = None,
     print_fn: Callable[[str], None] | None = print,
+    cpu: int | None = None,
 ) -> RigTrackingResult:
     """Run a tracking experiment on the rig at ``url`` and save what ``softarm track`` saves.
 
@@ -429,7 +430,7 @@ def run_experiment(
             raise RigError(f"rig at {url} runs at {rig.rate_hz:g} Hz, not the requested {rate_hz:g} Hz")
         loop = run_loop(rig, policy, rate_hz=rate_hz, duration_s=duration, log_path=log_path,
                         stop=stop, q_from_counts=policy.elongations, realtime=realtime,
-                        stop_event=stop_event, meta=run_meta, print_fn=print_fn)
+                        stop_event=stop_event, meta=run_meta, print_fn=print_fn, cpu=cpu)
     result = result_from_loop(loop, policy, label=label,
                               meta={"rig": {"name": url, "url": url,
                                             "rig_model": policy.rig_model.to_dict()},
