@@ -68,12 +68,12 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     for run in runs:
         ax.plot(run.tip_meas[:, 0] * 1e3, run.tip_meas[:, 1] * 1e3, color=_color(run), lw=0.9,
                 label=_name(run))
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
     ax.set_title("(d) position tracking in XY plane")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax = fig.add_subplot(gs[1, 3:6], projection="3d")
     ax.plot(ref.p_ref[:, 0] * 1e3, ref.p_ref[:, 1] * 1e3, ref.p_ref[:, 2] * 1e3, color="black",
             ls="--", lw=1.6)
@@ -84,6 +84,7 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     ax.set_ylabel("Y [mm]")
     ax.set_zlabel("Z [mm]")
     ax.invert_zaxis()   # the arm hangs: z points down
+    ax.set_box_aspect((1, 1, 0.6))
     ax.set_title("(e) position tracking in XYZ")
     if title:
         fig.suptitle(title)
