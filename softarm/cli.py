@@ -54,6 +54,17 @@ def _progress():
                     TimeElapsedColumn(), transient=False)
 
 
+#: start-up ramp + settling excluded from the statistics [s]
+_TRANSIENT = 3.0
+
+
+def _check_duration(duration: float) -> None:
+    if duration <= _TRANSIENT:
+        raise click.BadParameter(
+            f"must exceed the {_TRANSIENT:g} s transient (2 s start-up ramp + 1 s settling) that "
+            f"the error statistics leave out (got {duration:g})", param_hint="--duration")
+
+
 def _load_rig_option(value):
     from .plant import load_rig
     try:
@@ -79,6 +90,7 @@ def paper(out_dir, duration, seed, jobs, rig):
     from .reports import orderings, write_study
     from .study import paper_scenarios, run_study
 
+    _check_duration(duration)
     rig_model = _load_rig_option(rig)
     t0 = time.perf_counter()
     scenarios = paper_scenarios()
@@ -127,7 +139,8 @@ def _print_summary(results):
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
               help="Truth plant: preset or TOML file (values over paper-rig).")
 @click.option("--model", "model", default="nominal", show_default=True,
-              help="Controllers' model: preset or TOML file (e.g. an identified.toml).")
+              help="Controllers' model: a preset, or an Arm TOML file (flat Arm keys, e.g. an "
+                   "identified.toml; missing keys from the nominal preset).")
 @click.option("--out", "out_dir", default="track-out", show_default=True,
               type=click.Path(file_okay=False))
 def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir):
@@ -137,6 +150,7 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
     from .reports import write_study
     from .study import Scenario, run_study
 
+    _check_duration(duration)
     rig_model = _load_rig_option(rig)
     if model in ("nominal", "paper-rig"):
         arm = RigModel.preset(model).arm
@@ -177,6 +191,7 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
     from .robustness import run_robustness
 
+    _check_duration(duration)
     rig_model = _load_rig_option(rig)
     with _progress() as bar:
         task = bar.add_task("simulating", total=2 * samples)

@@ -52,6 +52,11 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
     if transient is None:
         transient = result.meta.get("ramp", 0.0) + DEFAULT_SETTLE
     keep = result.t >= transient
+    if not keep.any():
+        import warnings
+        warnings.warn(f"{result.meta.get('label', 'run')}: no samples after the {transient:g} s "
+                      f"transient (the run lasts {result.t[-1] if result.t.size else 0:g} s); "
+                      "the statistics are NaN", RuntimeWarning, stacklevel=2)
     out = {"transient_s": float(transient), "samples": int(keep.sum())}
     for name, e in error_series(result).items():
         out.update(_stats(e[keep] * 1e3, name))

@@ -5,7 +5,8 @@ actuator space by the closed-form IK (Eq. 16-17 with MODEL.md's repairs). qd_d a
 analytic (`kinematics.reference_from_task`), not finite differences. A run starts from rest:
 the reference is blended from the starting elongations onto the path by a quintic smoothstep
 over `ramp` seconds, in actuator space, so q_d, qd_d and qdd_d are continuous and start at
-(q_start, 0, 0).
+(q_start, 0, 0). The simulator and the rig loop both start the blend from the first measured
+elongations, as a controller on a real rig would.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import numpy as np
 from .kinematics import reference_from_task
 from .parameters import Arm
 
-__all__ = ["TaskPath", "Circle", "FigureEight", "ActuatorReference", "actuator_reference"]
+__all__ = ["TaskPath", "Circle", "FigureEight", "ActuatorReference", "PathReference",
+           "path_reference", "blend_reference", "actuator_reference"]
 
 
 class TaskPath(abc.ABC):
@@ -111,7 +113,7 @@ class ActuatorReference:
     q: np.ndarray
     qd: np.ndarray
     qdd: np.ndarray
-    p: np.ndarray          # task-space reference FK(q_d) (equals the path after the ramp)
+    p: np.ndarray | None   # task-space reference FK(q_d) (equals the path after the ramp)
 
 
 @nb.njit(cache=True)
@@ -123,17 +125,24 @@ def _ik_batch(arm, p, pd, pdd, q, qd, qdd):
     return -1, 0
 
 
-def actuator_reference(arm: Arm, path: TaskPath, t: np.ndarray, q_start=None,
-                       ramp: float = 2.0) -> ActuatorReference:
-    """Actuator-space reference of `path` at times t, blended from q_start over `ramp` s.
+@dataclass
+class PathReference:
+    """Actuator-space image of a task-space path, before the smooth start (all (N, 3))."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+
+
+def path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
+    """Closed-form IK of `path` at times t (N,) with analytic rates and accelerations.
 
     Raises
     ------
     ValueError
         If a point of the path is out of reach (with its time and position).
     """
-    from .kinematics import tip_positions
-
     t = np.ascontiguousarray(t, dtype=float)
     p, pd, pdd = (np.ascontiguousarray(a) for a in path.sample(t))
     n = t.size
@@ -144,6 +153,20 @@ def actuator_reference(arm: Arm, path: TaskPath, t: np.ndarray, q_start=None,
                else "needing an actuator length <= 0")
         raise ValueError(f"reference point at t = {t[k]:.3f} s, p = {p[k].tolist()} m is "
                          f"unreachable ({why})")
+    return PathReference(t=t, q=q, qd=qd, qdd=qdd)
+
+
+def blend_reference(arm: Arm, ref: PathReference, q_start=None, ramp: float = 2.0,
+                    task: bool = True) -> ActuatorReference:
+    """Start `ref` smoothly from rest at q_start (3,) [m]: quintic blend over `ramp` s.
+
+    q_d = q0 + s(t)(q_c - q0) with s(0) = s'(0) = s''(0) = 0 and s = 1 from t = ramp on, so
+    q_d, qd_d, qdd_d are continuous and start at (q0, 0, 0). With ``task=False`` the task-space
+    reference FK(q_d) is not computed (``p`` is None; the rig loop computes it afterwards).
+    """
+    from .kinematics import tip_positions
+
+    t, q, qd, qdd = ref.t, ref.q, ref.qd, ref.qdd
     if ramp > 0:
         q0 = np.zeros(3) if q_start is None else np.asarray(q_start, dtype=float)
         tau = np.clip(t / ramp, 0.0, 1.0)[:, None]
@@ -155,6 +178,18 @@ def actuator_reference(arm: Arm, path: TaskPath, t: np.ndarray, q_start=None,
         qdd = sdd * dq + 2 * sd * qd + s * qdd
         qd = sd * dq + s * qd
         q = q0 + s * dq
-    pref = tip_positions(arm.vector, np.ascontiguousarray(q)) if ramp > 0 else p
-    return ActuatorReference(t=t, q=np.ascontiguousarray(q), qd=np.ascontiguousarray(qd),
-                             qdd=np.ascontiguousarray(qdd), p=np.ascontiguousarray(pref))
+    q, qd, qdd = (np.ascontiguousarray(a) for a in (q, qd, qdd))
+    pref = tip_positions(arm.vector, q) if task else None
+    return ActuatorReference(t=t, q=q, qd=qd, qdd=qdd, p=pref)
+
+
+def actuator_reference(arm: Arm, path: TaskPath, t: np.ndarray, q_start=None,
+                       ramp: float = 2.0) -> ActuatorReference:
+    """Actuator-space reference of `path` at times t, blended from q_start over `ramp` s.
+
+    Raises
+    ------
+    ValueError
+        If a point of the path is out of reach (with its time and position).
+    """
+    return blend_reference(arm, path_reference(arm, path, t), q_start, ramp)

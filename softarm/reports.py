@@ -325,10 +325,22 @@ def _html(results, images, box, df, checks, settings, path: Path) -> Path:
     unstable = [r for r in results if not r.stable]
     unstable_html = "".join(f"<li><b>{esc(r.label)}</b>: {esc(r.message)}</li>" for r in unstable) \
         or "<li>none</li>"
+    controllers = {}
+    for r in results:   # one entry per distinct controller set-up (gains + model)
+        c = r.meta.get("controller", {})
+        key = json.dumps(c, sort_keys=True, default=str)
+        controllers.setdefault(key, {"runs": [], **c})["runs"].append(r.label)
     params = json.dumps({"settings": settings, "rig (truth plant)": first.meta.get("rig"),
-                         "controllers": {r.label: r.meta.get("controller") for r in results
-                                         if r.label.endswith("-F-1")}},
+                         "controllers": list(controllers.values())},
                         indent=2, default=str)
+    omegas = sorted({r.meta.get("path", {}).get("omega") for r in results} - {None})
+    loads = sorted({(r.meta.get("payload", {}).get("mass", 0.0)
+                     if r.meta.get("payload", {}).get("mode") != "none" else 0.0,
+                     r.meta.get("payload", {}).get("mode", "none")) for r in results})
+    load_txt = ", ".join("no load" if m == "none" or kg == 0 else
+                         f"{kg * 1e3:.0f} g {'loosely attached' if m == 'loose' else 'rigid'}"
+                         for kg, m in loads)
+    ctrl_txt = " and ".join(sorted({_name(r) for r in results}))
     doc = f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>softarm: the paper's tracking study</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:2em auto;color:#222}}
@@ -337,9 +349,9 @@ td:first-child{{text-align:left}}.ok{{color:#060}}.no{{color:#a00}}img{{max-widt
 pre{{background:#f6f6f6;padding:1em;overflow:auto;max-height:40em}}</style></head><body>
 <h1>Dynamic control of a soft robotic arm: the experimental study, simulated</h1>
 <p>softarm {esc(__version__)} — circle tracking (X = 0.05 sin ωt, Y = 0.05 cos ωt, Z = 0.19 m) at
-ω = 1 and 3 rad/s with no load and with 200 g and 500 g loosely attached payloads, adaptive
-passivity (AP, red) against PD + feedback linearisation (PDFL, blue). The controllers use the
-nominal model; the plant is the simulated rig (its parameters are listed at the end).
+ω = {esc(", ".join(f"{w:g}" for w in omegas))} rad/s ({esc(load_txt)}); {esc(ctrl_txt)}
+(AP red, PDFL blue). The controllers use their own (nominal or identified) model; the plant is
+the simulated rig. All parameters are listed at the end.
 Errors are per-sample L2 norms after the transient of {first.metrics()['transient_s']:.1f} s;
 task-space errors use the forward kinematics of the encoder-measured elongations, as the paper
 does.</p>

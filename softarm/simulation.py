@@ -35,8 +35,7 @@ from .controllers import CompiledController, Controller
 from .controllers._kernels import controller_step, ctrl_workspace
 from .kinematics import tip_positions
 from .payloads import Payload
-from .plant import (NX, RigModel, initial_state, load_rig, plant_workspace, rest_state, rk4_step,
-                    static_equilibrium)
+from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state, rk4_step
 from .references import Circle, TaskPath, actuator_reference
 from .sensing import encoder_counts, encoder_elongations, pressure_reading, velocity_update
 
@@ -164,7 +163,8 @@ class TrackingResult:
     (N, 3) what the controller saw; ``counts`` (N, 3) encoder counts; ``p_meas`` (N, 3)
     pressure readings [Pa]; ``tau`` (N, 3) commanded forces [N]; ``p_cmd`` (N, 3) commanded
     pressures [Pa]; ``p_set`` (N, 3) regulator setpoints [Pa]; ``saturated`` (N,) actuators
-    saturated per tick; ``ctrl_state`` (N, n) controller state; ``q_ref``, ``qd_ref`` (N, 3),
+    saturated per tick; ``ctrl_state`` (N, n) controller state after the tick's update (the
+    forces of tick k used the state of row k - 1); ``q_ref``, ``qd_ref`` (N, 3),
     ``p_ref`` (N, 3) task-space reference [m]; ``tip_meas`` (N, 3) FK of the measured q (as
     the paper reports); ``tip_true`` (N, 3) FK of the true q.
     """
@@ -201,7 +201,10 @@ class TrackingResult:
     def message(self) -> str:
         if self.status == 0:
             return STATUS[0]
-        t = self.t[-1] if self.t.size else 0.0
+        # the check that failed ran on the state after the last logged tick's period
+        t = (self.t[-1] + self.meta.get("dt", 0.0)) if self.t.size else 0.0
+        if self.status == 4:   # the controller output of the last logged tick itself
+            t = self.t[-1] if self.t.size else 0.0
         return f"unstable: {STATUS[self.status]} at t = {t:.3f} s (log kept up to there)"
 
     @property
@@ -313,8 +316,8 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         Standard deviation of the loose payload's initial horizontal offset [m] (seeded).
     q0 : (3,) float, optional
         Start the plant at rest at these elongations [m], held by the pressures that balance
-        them (default: at rest under the lowest pressure the controller can command). The
-        reference then starts from q0 too.
+        them (default: at rest under the lowest pressure the controller can command). Either
+        way the reference starts from the elongations the encoders read at t = 0.
 
     Returns
     -------
@@ -339,16 +342,15 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         # start at rest under the lowest pressure the controller can command
         p0 = np.full(3, max(p_lo, rig.regulator.p_min))
         x = initial_state(rig, payload, p0)
-        q_start = static_equilibrium(model, p0)
     else:
         q0 = np.ascontiguousarray(q0, dtype=float)
         if q0.shape != (3,) or not np.all(np.isfinite(q0)):
             raise ValueError(f"q0 must be 3 finite elongations [m] (got {q0!r})")
         x, p0 = rest_state(rig, payload, q0)
-        q_start = q0
     if payload.mode == "loose" and payload.mass > 0 and payload_jitter > 0:
         x[12:14] += rng.normal(0.0, payload_jitter, 2)
-    ref = actuator_reference(model, path, t, q_start=q_start, ramp=ramp)
+    # the reference starts from what the encoders read at t = 0, as on a rig
+    ref = actuator_reference(model, path, t, q_start=first_measurement(rig, x), ramp=ramp)
 
     noise = np.ascontiguousarray(rng.normal(0.0, rig.pressure_sensor.noise_std, (n, 3)))
     if disturbance is None:
@@ -414,6 +416,19 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         tip_meas=tip_positions(model.vector, np.ascontiguousarray(qm)),
         tip_true=tip_positions(arm_r, np.ascontiguousarray(xs[:, 0:3])),
         status=int(status), meta=meta)
+
+
+def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
+    """Elongations (3,) [m] the host reads from the encoders at plant state x (NX,)."""
+    enc = rig.encoder.vector
+    q = np.ascontiguousarray(x[0:3], dtype=float)
+    if enc[0] <= 0.0:
+        return q.copy()
+    counts = np.zeros(3, dtype=np.int64)
+    encoder_counts(rig.arm.vector, enc, q, counts)
+    out = np.empty(3)
+    encoder_elongations(rig.arm.vector, enc, counts, out)
+    return out
 
 
 def _fmt(x: float) -> str:
@@ -558,6 +573,8 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
     t = np.ascontiguousarray(t, dtype=float)
     p_cmd = np.ascontiguousarray(p_cmd, dtype=float)
     n = t.size
+    if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
+        raise ValueError(f"substeps must be an integer >= 1 (got {substeps!r})")
     if n < 2 or p_cmd.shape != (n, 3):
         raise ValueError(f"need t (N,) with N >= 2 and p_cmd (N, 3) [Pa] (got {t.shape}, "
                          f"{p_cmd.shape})")
@@ -569,7 +586,10 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
                     np.clip(p_cmd[0], rig.regulator.p_min, rig.regulator.p_max), dtype=float)
     x = initial_state(rig, payload, p0)
     noise = np.ascontiguousarray(rng.normal(0.0, rig.pressure_sensor.noise_std, (n, 3)))
-    fdist = np.zeros((n, 3)) if disturbance is None else np.ascontiguousarray(disturbance)
+    fdist = (np.zeros((n, 3)) if disturbance is None
+             else np.ascontiguousarray(disturbance, dtype=float))
+    if fdist.shape != (n, 3):
+        raise ValueError(f"disturbance must have shape ({n}, 3) [N] (got {fdist.shape})")
     h_sub = dt / substeps
     ndelay = int(round(rig.regulator.dead_time / h_sub))
     # commanded pressures are clipped by the chain itself, not by a controller

@@ -20,6 +20,9 @@ import warnings
 import numpy as np
 import pytest
 
+# several runs here are shorter than the 3 s transient on purpose: their statistics are NaN
+pytestmark = pytest.mark.filterwarnings("ignore:.*no samples after the:RuntimeWarning")
+
 from softarm import Arm
 from softarm.controllers import PythonController, make_controller
 from softarm.logs import ExperimentLog
@@ -207,6 +210,7 @@ def test_watchdog_vents_when_the_controller_stalls_mid_run():
     assert not after.status & Status.ARMED and np.all(after.p_applied == rig.safe_pressure)
     res = result_from_loop(loop, policy, label="stall")
     assert not res.stable and "rig_fault" in res.message and res.t.size == loop.ticks_logged
+
 
 
 def test_injected_encoder_jump_stops_safely_and_flushes_the_partial_log(tmp_path):

@@ -126,7 +126,8 @@ def test_divergence_stops_with_message_and_keeps_partial_log(tmp_path):
     assert not res.stable
     assert res.t.size < 10000
     assert "unstable" in res.message and "t =" in res.message
-    files = res.save(tmp_path)
+    with pytest.warns(RuntimeWarning, match="no samples after"):
+        files = res.save(tmp_path)      # the statistics of a 0.1 s run are NaN, and say so
     lines = files["csv"].read_text().splitlines()
     assert len(lines) == res.t.size + 1          # header + every tick up to the stop
     metrics = json.loads(files["metrics"].read_text())
@@ -202,3 +203,18 @@ def test_bad_arguments_are_named():
         Payload.loose(-0.2)
     with pytest.raises(ValueError, match="unreachable"):
         simulate(PDFL(), path=Circle(radius=0.02, height=0.001), duration=0.1)
+
+
+def test_open_loop_inputs_are_checked():
+    t = np.arange(10) * 1e-3
+    p = np.full((10, 3), 5e4)
+    with pytest.raises(ValueError, match="disturbance must have shape"):
+        simulate_open_loop("paper-rig", t, p, disturbance=np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="substeps must be an integer"):
+        simulate_open_loop("paper-rig", t, p, substeps=0)
+
+
+def test_reference_starts_at_the_first_measured_pose():
+    res = simulate(PDFL(), "paper-rig", payload=Payload.loose(0.5), duration=0.2)
+    np.testing.assert_allclose(res.q_ref[0], res.q_meas[0], atol=1e-15)
+    assert np.abs(res.q_meas[0] - res.q[0]).max() < 2e-5   # within the encoder quantisation

@@ -38,7 +38,7 @@ def test_paper_command_writes_every_file(tmp_path):
 def test_track_command_one_scenario(tmp_path):
     out = tmp_path / "track"
     result = CliRunner().invoke(main, ["track", "--controller", "pdfl", "--omega", "3",
-                                       "--payload", "0.2", "--rigid", "--duration", "2",
+                                       "--payload", "0.2", "--rigid", "--duration", "3.5",
                                        "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert (out / "fig-R2-3.png").exists() and (out / "runs" / "PDFL-R2-3.csv").exists()
@@ -64,3 +64,18 @@ def test_orderings_detect_violations():
     bad = [Fake("AP-F-1", 3.0), Fake("PDFL-F-1", 2.0)]
     checks = {c: h for c, h, _ in orderings(bad)}
     assert not checks["AP better than PDFL in every scenario"]
+
+
+def test_durations_inside_the_transient_are_refused():
+    result = CliRunner().invoke(main, ["track", "--duration", "1"])
+    assert result.exit_code != 0 and "must exceed the 3 s transient" in result.output
+
+
+def test_report_lists_every_controller_setup(tmp_path):
+    out = tmp_path / "t"
+    result = CliRunner().invoke(main, ["track", "--omega", "3", "--payload", "0.2",
+                                       "--duration", "3.5", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    html = (out / "report.html").read_text()
+    assert "AP-L2-3" in html and "&quot;runs&quot;" in html and "Lambda" in html
+    assert "ω = 3 rad/s" in html and "200 g loosely attached" in html

@@ -6,8 +6,8 @@ Per tick, exactly the host half of :func:`softarm.simulation.simulate`'s chain:
     reference sample k (precomputed) --controller.step--> tau --controller.pressures--> p_cmd
 
 with the same kernels, the same filter constants (``alpha = dt / (dt + 1 / (2 pi f_c))``) and
-the same reference (``actuator_reference`` from ``q_start = static_equilibrium(model, p0)``,
-``p0`` the controller's lowest pressure, blended over ``ramp``). Fed the same measurements, it
+the same reference (the path's IK, blended over ``ramp`` from the first measured elongations,
+as ``simulate`` does). Fed the same measurements, it
 returns the same pressures as ``simulate`` to the last bit (``tests/test_rig_sim.py``).
 
 What a link adds, and how it is handled:
@@ -29,7 +29,8 @@ from ..actuation import force_to_pressure
 from ..controllers import CompiledController, Controller
 from ..controllers._kernels import controller_step, ctrl_workspace
 from ..plant import RigModel, load_rig, static_equilibrium
-from ..references import Circle, TaskPath, actuator_reference
+from ..references import Circle, TaskPath, blend_reference, path_reference
+from ..sensing import encoder_elongations
 from ..sensing import encoder_elongations, velocity_update
 from .base import Sample
 from .protocol import seq_diff
@@ -191,8 +192,10 @@ class TrackingPolicy:
         if self._prepared:
             return self
         t = np.arange(self.n_ticks) * self.dt
-        self.ref = actuator_reference(self.controller.model, self.path, t, q_start=self.q_start,
-                                      ramp=self.ramp)
+        self._path_ref = path_reference(self.controller.model, self.path, t)
+        # until the first sample arrives, blend from the model's rest pose (the dry tick)
+        self.ref = blend_reference(self.controller.model, self._path_ref, self.q_start,
+                                   self.ramp, task=False)
         self._cwork = ctrl_workspace()
         self._prepared = True
         # one dry tick from the start pose, on throw-away state, compiles every kernel
@@ -239,6 +242,12 @@ class TrackingPolicy:
         gap = 1
         if sense:
             self._counts[:] = sample.counts
+            if first:
+                # start the reference from the first measured pose, as simulate() does
+                q0 = np.empty(3)
+                encoder_elongations(self._arm, self._enc, self._counts, q0)
+                self.ref = blend_reference(self.controller.model, self._path_ref, q0, self.ramp,
+                                           task=False)
             if not first:
                 gap = max(seq_diff(sample.seq, self._last_seq),
                           int(round((sample.t - self._last_t) * self.rate_hz)))
