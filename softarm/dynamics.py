@@ -306,6 +306,21 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
 
 
 @jit
+def _state_terms(p, q, qd):
+    """z = (u, v, s), the inertia coefficients a, b, e, c, dV/dz and C_z zd at (q, qd)."""
+    ir = 1.0 / p[P_R]
+    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
+    v = (q[2] - q[1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
+    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
+    vd = (qd[2] - qd[1]) * (ir / _SQ3)
+    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
+    a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = _coefficients(p, u, v, s)
+    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
+    return u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs
+
+
+@jit
 def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     """qdd (3,) [m/s^2] of the equation of motion; allocation-free, scalars only.
 
@@ -325,15 +340,7 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     qdd = A^-1 zdd, with M_z = [[a I + b rho rho^T, e rho], [e rho^T, c]].
     """
     r = p[P_R]
-    ir = 1.0 / r
-    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
-    v = (q[2] - q[1]) * (ir / _SQ3)
-    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
-    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
-    vd = (qd[2] - qd[1]) * (ir / _SQ3)
-    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
-    a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = _coefficients(p, u, v, s)
-    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
+    u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd)
     # generalised non-conservative forces in q, pulled back to z by A^-T
     fu, fv, fs = -gu - hu, -gv - hv, -gs - hs
     for i in range(3):
@@ -403,15 +410,7 @@ def mass_gravity_into(p, q, mq, gq):
 def velocity_product_into(p, q, qd, out):
     """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
     ir = 1.0 / p[P_R]
-    r = p[P_R]
-    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
-    v = (q[2] - q[1]) * (ir / _SQ3)
-    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
-    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
-    vd = (qd[2] - qd[1]) * (ir / _SQ3)
-    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
-    a, b, e, c, ax, bx, ex, cx, as_, bs, es, _, _, _ = _coefficients(p, u, v, s)
-    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
+    _, _, _, _, _, _, _, _, _, _, hu, hv, hs = _state_terms(p, q, qd)
     # generalised forces pull back by A^T
     ku, kv = ir / 3.0, ir / _SQ3
     out[0] = -2.0 * ku * hu + hs / 3.0
