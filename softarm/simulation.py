@@ -32,7 +32,7 @@ import numpy as np
 from . import __version__
 from .actuation import R_TD, force_to_pressure, regulator_setpoint
 from .controllers import CompiledController, Controller
-from .controllers._kernels import controller_step, ctrl_workspace
+from .controllers._kernels import FEEDFORWARD_KIND, controller_step, ctrl_workspace
 from .kinematics import tip_positions
 from .payloads import Payload
 from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state, rk4_step
@@ -473,39 +473,6 @@ def _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise, csta
     return 0, n
 
 
-@jit
-def _open_loop(arm, reg, enc, pay, limits, vel, cfg, noise, p_cmd_in, fdist, x, ring, p_set0,
-               log_x, log_qm, log_qdm, log_counts, log_pm, log_pcmd, log_pset):
-    n = p_cmd_in.shape[0]
-    q_meas = np.zeros(3)
-    qd_meas = np.zeros(3)
-    q_prev = np.zeros(3)
-    counts = np.zeros(3, dtype=np.int64)
-    p_meas = np.zeros(3)
-    tau = np.zeros(3)
-    p_cmd = np.zeros(3)
-    p_set = np.zeros(3)
-    work = plant_workspace()
-    area = cfg[C_AREA]
-    for k in range(n):
-        _sense(arm, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
-        log_x[k] = x
-        log_qm[k] = q_meas
-        log_qdm[k] = qd_meas
-        log_counts[k] = counts
-        log_pm[k] = p_meas
-        for i in range(3):
-            tau[i] = area * p_cmd_in[k, i]
-        _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, fdist[k], p_cmd, p_set,
-                         work)
-        log_pcmd[k] = p_cmd
-        log_pset[k] = p_set
-        status = _check(x, limits)
-        if status != 0:
-            return status, k + 1
-    return 0, n
-
-
 @dataclass
 class OpenLoopResult:
     """An open-loop (pressure-programme) run on the simulated rig; arrays as in TrackingResult."""
@@ -600,10 +567,16 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
     ring = np.zeros((ndelay // substeps + 2, 3))
     logs = [np.zeros((n, NX)), np.zeros((n, 3)), np.zeros((n, 3)),
             np.zeros((n, 3), dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 3)),
-            np.zeros((n, 3))]
-    status, k = _open_loop(rig.arm.vector, rig.regulator.vector, rig.encoder.vector,
-                           payload.vector, rig.limits_vector, vel, cfg, noise, p_cmd, fdist, x,
-                           ring, p0.copy(), *logs)
+            np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=np.int64), np.zeros((n, 0))]
+    zeros = np.zeros((n, 3))
+    # the closed loop with the pressure programme as a feed-forward "controller"
+    status, k = _closed_loop(rig.arm.vector, rig.regulator.vector, rig.encoder.vector,
+                             payload.vector, rig.limits_vector, vel, cfg, noise,
+                             FEEDFORWARD_KIND, np.array([rig.arm.piston_area]), rig.arm.vector,
+                             np.zeros(0), p_cmd, zeros, zeros, fdist, x, ring, p0.copy(),
+                             logs[0], logs[1], logs[2], logs[3], logs[4], logs[5], logs[6],
+                             logs[7], logs[8], logs[9])
+    logs = [logs[0], logs[1], logs[2], logs[3], logs[4], logs[6], logs[7]]
     xs = logs[0][:k]
     meta = {"rig": rig.to_dict(), "payload": payload.to_dict(), "dt": dt, "seed": seed,
             "substeps": substeps, "softarm_version": __version__, "status": STATUS[status]}

@@ -12,7 +12,10 @@ import numpy as np
 from .adaptive_passivity import AP_KIND, ap_step
 from .pdfl import PDFL_KIND, pdfl_step
 
-__all__ = ["controller_step", "ctrl_workspace"]
+__all__ = ["controller_step", "ctrl_workspace", "FEEDFORWARD_KIND"]
+
+#: open-loop pressure programme (used by `simulation.simulate_open_loop`); params = (A_eff,)
+FEEDFORWARD_KIND = 2
 
 
 @nb.njit(cache=True)
@@ -29,6 +32,10 @@ def controller_step(kind, params, model, state, t, dt, q, qd, qr, qdr, qddr, tau
         pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
     elif kind == AP_KIND:
         ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
+    elif kind == FEEDFORWARD_KIND:
+        # a pressure programme played open loop: the "reference" row holds pressures [Pa]
+        for i in range(3):
+            tau[i] = params[0] * qr[i]
     else:
         for i in range(3):
             tau[i] = 0.0
