@@ -153,8 +153,26 @@ def _closed_loop(arm, reg, enc, pay, limits, vel, cfg, noise, kind, cparams, mod
     return 0, n
 
 
+class _RunStatus:
+    """`stable` and `message` from ``status``, ``t`` and ``meta["dt"]`` (shared by results)."""
+
+    @property
+    def stable(self) -> bool:
+        return self.status == 0
+
+    @property
+    def message(self) -> str:
+        if self.status == 0:
+            return STATUS[0]
+        # the check that failed ran on the state after the last logged tick's period
+        t = (self.t[-1] + self.meta.get("dt", 0.0)) if self.t.size else 0.0
+        if self.status == 4:   # the controller output of the last logged tick itself
+            t = self.t[-1] if self.t.size else 0.0
+        return f"unstable: {STATUS[self.status]} at t = {t:.3f} s (log kept up to there)"
+
+
 @dataclass
-class TrackingResult:
+class TrackingResult(_RunStatus):
     """One closed-loop run: logged signals per control tick plus metadata.
 
     Arrays have one row per logged tick (N <= the planned number when the run stopped early):
@@ -192,20 +210,6 @@ class TrackingResult:
     tip_true: np.ndarray
     status: int
     meta: dict = field(default_factory=dict)
-
-    @property
-    def stable(self) -> bool:
-        return self.status == 0
-
-    @property
-    def message(self) -> str:
-        if self.status == 0:
-            return STATUS[0]
-        # the check that failed ran on the state after the last logged tick's period
-        t = (self.t[-1] + self.meta.get("dt", 0.0)) if self.t.size else 0.0
-        if self.status == 4:   # the controller output of the last logged tick itself
-            t = self.t[-1] if self.t.size else 0.0
-        return f"unstable: {STATUS[self.status]} at t = {t:.3f} s (log kept up to there)"
 
     @property
     def label(self) -> str:
@@ -474,7 +478,7 @@ def _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise, csta
 
 
 @dataclass
-class OpenLoopResult:
+class OpenLoopResult(_RunStatus):
     """An open-loop (pressure-programme) run on the simulated rig; arrays as in TrackingResult."""
 
     t: np.ndarray
@@ -491,16 +495,6 @@ class OpenLoopResult:
     tip_true: np.ndarray
     status: int
     meta: dict = field(default_factory=dict)
-
-    @property
-    def stable(self) -> bool:
-        return self.status == 0
-
-    @property
-    def message(self) -> str:
-        if self.status == 0:
-            return STATUS[0]
-        return f"unstable: {STATUS[self.status]} at t = {self.t[-1]:.3f} s (log kept up to there)"
 
     def to_log(self, camera_xyz=None):
         """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""
