@@ -24,3 +24,15 @@ def test_stiffer_rig_example_overrides_only_what_it_says():
     assert rig.arm.stiffness == (640.0, 620.0, 655.0)
     assert rig.regulator.time_constant == 0.05
     assert rig.arm.mass == base.arm.mass and rig.encoder == base.encoder
+
+
+def test_readme_python_snippets_run(tmp_path, monkeypatch):
+    import re
+
+    text = (EXAMPLES.parent / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks
+    monkeypatch.chdir(tmp_path)          # the snippets write into out/
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), {})
+    assert (tmp_path / "out").is_dir()
