@@ -218,3 +218,20 @@ def test_reference_starts_at_the_first_measured_pose():
     res = simulate(PDFL(), "paper-rig", payload=Payload.loose(0.5), duration=0.2)
     np.testing.assert_allclose(res.q_ref[0], res.q_meas[0], atol=1e-15)
     assert np.abs(res.q_meas[0] - res.q[0]).max() < 2e-5   # within the encoder quantisation
+
+
+def test_pdfl_runs_away_when_the_rig_pushes_harder_than_its_model_ap_adapts():
+    # PDFL feeds back +K_nom q; with (A_rig / A_nom) K_nom > K_rig + M k_p the loop's net
+    # stiffness is negative (README, "The study, simulated"). AP's Khat adapts that term.
+    base = RigModel.preset("paper-rig")
+    nominal = RigModel.preset("nominal").arm
+    rig = base.replace(arm=base.arm.replace(piston_area=1.2 * nominal.piston_area))
+    kw = dict(payload=Payload.loose(0.5), duration=12.0, seed=0)
+    pdfl = simulate(PDFL(nominal), rig, Circle(omega=3.0), **kw)
+    ap = simulate(AdaptivePassivity(nominal), rig, Circle(omega=3.0), **kw)
+    assert not pdfl.stable and "elongation outside its physical range" in pdfl.message
+    assert ap.stable and ap.metrics()["mean_task_mm"] < 15.0
+    # with the model's own area PDFL is stable on the same rig
+    ok = simulate(PDFL(nominal), base.replace(arm=base.arm.replace(
+        piston_area=nominal.piston_area)), Circle(omega=3.0), **kw)
+    assert ok.stable
