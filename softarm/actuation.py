@@ -16,10 +16,12 @@ property of this chain.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+
+from .parameters import Section
 
 __all__ = ["Regulator", "regulator_setpoint", "force_to_pressure",
            "R_VMAX", "R_PFULL", "R_PMIN", "R_PMAX", "R_DAC", "R_SET", "R_TD", "R_TAU", "N_REG"]
@@ -32,7 +34,7 @@ jit = nb.njit(cache=True, error_model="numpy")
 
 
 @dataclass(frozen=True)
-class Regulator:
+class Regulator(Section):
     """Analog output + proportional pressure regulator, identical for the three actuators.
 
     Parameters
@@ -52,6 +54,8 @@ class Regulator:
     time_constant : float
         First-order lag of the pressure response [s] (assumed 30 ms); 0 means instantaneous.
     """
+
+    section = "regulator"
 
     v_max: float = 5.0
     p_full_scale: float = 0.5e6
@@ -88,18 +92,6 @@ class Regulator:
         return np.array([self.v_max, self.p_full_scale, self.p_min, self.p_max,
                          float(self.dac_bits), float(self.setpoint_bits), self.dead_time,
                          self.time_constant])
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict, source: str = "regulator") -> "Regulator":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"{source}: unknown regulator key(s) {sorted(unknown)}; "
-                             f"known: {sorted(names)}")
-        return cls(**d)
 
 
 @jit

@@ -36,7 +36,7 @@ import numba as nb
 import numpy as np
 
 from . import _series
-from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, z_of_q
+from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, solve3_scalars, z_of_q
 from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
@@ -355,19 +355,10 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
         fv += s * (2.0 * u * v * f1p * f_tip[0] + (f1 + 2.0 * v * v * f1p) * f_tip[1]
                    + 2.0 * v * f2p * f_tip[2])
         fs += f1 * u * f_tip[0] + f1 * v * f_tip[1] + f2 * f_tip[2]
-    # M_z zdd = f by the adjugate (one division; M_z is far from singular)
+    # M_z zdd = f, M_z symmetric
     m00, m01, m02 = a + b * u * u, b * u * v, e * u
     m11, m12, m22 = a + b * v * v, e * v, c
-    c00 = m11 * m22 - m12 * m12
-    c01 = m02 * m12 - m01 * m22
-    c02 = m01 * m12 - m02 * m11
-    c11 = m00 * m22 - m02 * m02
-    c12 = m01 * m02 - m00 * m12
-    c22 = m00 * m11 - m01 * m01
-    inv = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
-    uu = (c00 * fu + c01 * fv + c02 * fs) * inv
-    vv = (c01 * fu + c11 * fv + c12 * fs) * inv
-    ss = (c02 * fu + c12 * fv + c22 * fs) * inv
+    uu, vv, ss = solve3_scalars(m00, m01, m02, m01, m11, m12, m02, m12, m22, fu, fv, fs)
     for i in range(3):
         qdd[i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
 

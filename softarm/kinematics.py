@@ -108,14 +108,13 @@ def shape_functions(y, out):
 
 
 @jit
-def solve3(m, b0, b1, b2):
-    """x = m^-1 b for a general 3x3 m (3, 3) by the adjugate; returns 3 scalars.
+def solve3_scalars(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
+    """x = A^-1 b for a 3x3 A given entry by entry, by the adjugate; returns 3 scalars.
 
-    Used for the tip Jacobian in z, which is far from singular away from phi = 2 pi.
+    One division and independent products (a Cholesky or LU factorisation's chain of
+    dependent divisions costs more latency at this size). Used where A is far from singular:
+    the inertia M_z and the tip Jacobian away from phi = 2 pi.
     """
-    a00, a01, a02 = m[0, 0], m[0, 1], m[0, 2]
-    a10, a11, a12 = m[1, 0], m[1, 1], m[1, 2]
-    a20, a21, a22 = m[2, 0], m[2, 1], m[2, 2]
     c00 = a11 * a22 - a12 * a21
     c01 = a02 * a21 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -128,6 +127,13 @@ def solve3(m, b0, b1, b2):
     inv = 1.0 / (a00 * c00 + a01 * c10 + a02 * c20)
     return ((c00 * b0 + c01 * b1 + c02 * b2) * inv, (c10 * b0 + c11 * b1 + c12 * b2) * inv,
             (c20 * b0 + c21 * b1 + c22 * b2) * inv)
+
+
+@jit
+def solve3(m, b0, b1, b2):
+    """`solve3_scalars` for a (3, 3) array m."""
+    return solve3_scalars(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0],
+                          m[2, 1], m[2, 2], b0, b1, b2)
 
 
 # --------------------------------------------------------------------------- configuration

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Arm", "P_L0", "P_R", "P_M", "P_IXX", "P_IZZ", "P_K", "P_D", "P_G", "P_HA", "P_HB",
+__all__ = ["Arm", "Section", "P_L0", "P_R", "P_M", "P_IXX", "P_IZZ", "P_K", "P_D", "P_G", "P_HA", "P_HB",
            "P_HG", "P_AEFF", "N_PARAMS"]
 
 # Layout of Arm.vector (one section). An N-section arm stacks N such rows.
@@ -56,6 +56,27 @@ def _as_scalar(name: str, value: Any) -> float:
     if not math.isfinite(x):
         raise ValueError(f"{name} must be finite (got {value!r})")
     return x
+
+
+class Section:
+    """`to_dict` / `from_dict` for the small frozen dataclasses a rig is made of.
+
+    Each is one TOML table (``[regulator]``, ``[encoder]``, ...); `section` names it in errors.
+    """
+
+    section = "section"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str | None = None):
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"{source or cls.section}: unknown {cls.section} key(s) "
+                             f"{sorted(unknown)}; known: {sorted(names)}")
+        return cls(**d)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,7 @@ import numpy as np
 from .actuation import R_TAU, Regulator
 from .dynamics import forward_dynamics, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
-from .parameters import P_AEFF, P_G, P_L0, Arm
+from .parameters import P_AEFF, P_G, P_L0, Arm, Section
 from .payloads import MODE_LOOSE, MODE_RIGID, Payload, loose_payload_force
 from .sensing import Camera, Encoder, PressureSensor, VelocityFilter
 
@@ -40,7 +40,7 @@ jit = nb.njit(cache=True, error_model="numpy")
 
 
 @dataclass(frozen=True)
-class Limits:
+class Limits(Section):
     """Physical range of the rig; leaving it stops a run as unstable.
 
     Parameters
@@ -52,6 +52,8 @@ class Limits:
         actuator force, 0.5 MPa x A_eff = 130 N).
     """
 
+    section = "limits"
+
     elongation_min: float = -0.05
     elongation_max: float = 0.15
     hysteresis_max: float = 150.0
@@ -62,17 +64,6 @@ class Limits:
                              f"{self.elongation_min!r}, {self.elongation_max!r})")
         if not self.hysteresis_max > 0:
             raise ValueError(f"limits.hysteresis_max must be > 0 [N] (got {self.hysteresis_max!r})")
-
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d, source="limits"):
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
-        return cls(**d)
 
 
 _SECTIONS = {

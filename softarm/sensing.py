@@ -14,25 +14,17 @@ simulator and in the rig loop.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
 
-from .parameters import P_R
+from .parameters import P_R, Section
 
 __all__ = ["Encoder", "PressureSensor", "VelocityFilter", "Camera", "encoder_counts",
            "encoder_elongations", "velocity_update", "pressure_reading"]
 
 jit = nb.njit(cache=True, error_model="numpy")
-
-
-def _from_dict(cls, d, source):
-    names = {f.name for f in fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
-    return cls(**d)
 
 
 def _check_nonneg(obj, prefix, *names):
@@ -43,7 +35,7 @@ def _check_nonneg(obj, prefix, *names):
 
 
 @dataclass(frozen=True)
-class Encoder:
+class Encoder(Section):
     """String encoder geometry and resolution.
 
     Parameters
@@ -55,6 +47,8 @@ class Encoder:
     string_radius : float
         r_s, distance of the string from the backbone axis [m] (assumed 35 mm).
     """
+
+    section = "encoder"
 
     pulses_per_rev: int = 600
     rotor_radius: float = 5e-3
@@ -76,16 +70,9 @@ class Encoder:
     def vector(self) -> np.ndarray:
         return np.array([self.resolution, self.string_radius])
 
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d, source="encoder"):
-        return _from_dict(cls, d, source)
-
 
 @dataclass(frozen=True)
-class PressureSensor:
+class PressureSensor(Section):
     """Regulator pressure monitor: Gaussian noise, then quantisation.
 
     Parameters
@@ -96,22 +83,17 @@ class PressureSensor:
         Quantisation step [Pa] (0 = none); 0.5 MPa / 4096 for a 12-bit monitor output.
     """
 
+    section = "pressure_sensor"
+
     noise_std: float = 500.0
     resolution: float = 0.5e6 / 4096
 
     def __post_init__(self):
         _check_nonneg(self, "pressure_sensor", "noise_std", "resolution")
 
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d, source="pressure_sensor"):
-        return _from_dict(cls, d, source)
-
 
 @dataclass(frozen=True)
-class VelocityFilter:
+class VelocityFilter(Section):
     """Host-side velocity estimate: backward difference, then a first-order low-pass.
 
     Parameters
@@ -121,21 +103,16 @@ class VelocityFilter:
         sensor for perfect-model studies).
     """
 
+    section = "velocity_filter"
+
     cutoff_hz: float = 40.0
 
     def __post_init__(self):
         _check_nonneg(self, "velocity_filter", "cutoff_hz")
 
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d, source="velocity_filter"):
-        return _from_dict(cls, d, source)
-
 
 @dataclass(frozen=True)
-class Camera:
+class Camera(Section):
     """External tracker for kinematic validation (MicronTracker class, too slow for feedback).
 
     Parameters
@@ -148,6 +125,8 @@ class Camera:
         Delay of each sample [s].
     """
 
+    section = "camera"
+
     rate_hz: float = 16.0
     noise_std: float = 0.25e-3
     latency: float = 0.03
@@ -156,13 +135,6 @@ class Camera:
         _check_nonneg(self, "camera", "rate_hz", "noise_std", "latency")
         if self.rate_hz <= 0:
             raise ValueError(f"camera.rate_hz must be > 0 (got {self.rate_hz!r})")
-
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d, source="camera"):
-        return _from_dict(cls, d, source)
 
 
 # --------------------------------------------------------------------------- kernels

@@ -758,19 +758,12 @@ def bench_loop(
     dict
         :meth:`LoopResult.figures` (``loop_deadline_met_fraction``, ``loop_jitter_p99_us``, ...).
     """
-    from .server import LoopbackPlant, spawn_server
+    from .server import served
     from .udp import UdpRig
 
-    proc = None
-    if url is None:
-        proc = spawn_server(plant_factory or LoopbackPlant, rate_hz=rate_hz)
-        url = proc.url
-    try:
+    with served(url, plant_factory, rate_hz) as url:
         with UdpRig(url, rate_hz=rate_hz, watchdog_s=0.2) as rig:
             res = run_loop(rig, HoldPolicy(2e4), rate_hz=rate_hz, duration_s=duration_s,
                            realtime=realtime, print_fn=print_fn,
                            stop=StopConditions(max_consecutive_stale=1000, max_stale_fraction=1.0))
-    finally:
-        if proc is not None:
-            proc.stop()
     return res.figures()

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import pickle
+import contextlib
 import select
 import signal
 import socket
@@ -735,6 +736,23 @@ def spawn_server(
 
 class _Terminate(Exception):
     pass
+
+
+@contextlib.contextmanager
+def served(url: str | None = None, plant_factory=None, rate_hz: float = 1000.0, **kw):
+    """Yield `url`, or the URL of a rig server spawned for the block (stopped after it).
+
+    For benchmarks and examples: ``with served() as url: UdpRig(url) ...``; the default plant
+    is `LoopbackPlant`.
+    """
+    if url is not None:
+        yield url
+        return
+    proc = spawn_server(plant_factory or LoopbackPlant, rate_hz=rate_hz, **kw)
+    try:
+        yield proc.url
+    finally:
+        proc.stop()
 
 
 def serve(

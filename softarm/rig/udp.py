@@ -551,13 +551,9 @@ def bench_round_trip(
         ``p50_us``, ``p99_us``, ``max_us``, ``mean_us``, ``lost`` (ping), ``cmd_p50_us``,
         ``cmd_p99_us``, ``cmd_lost`` and ``n``.
     """
-    from .server import LoopbackPlant, spawn_server
+    from .server import served
 
-    proc = None
-    if url is None:
-        proc = spawn_server(plant_factory or LoopbackPlant, rate_hz=rate_hz)
-        url = proc.url
-    try:
+    with served(url, plant_factory, rate_hz) as url:
         with UdpRig(url, rate_hz=rate_hz, watchdog_s=1.0) as rig:
             for _ in range(min(50, n)):  # warm-up (caches, lazy imports)
                 rig.ping()
@@ -585,9 +581,6 @@ def bench_round_trip(
                 else:
                     cmd_lost += 1
             rig.disarm()
-    finally:
-        if proc is not None:
-            proc.stop()
     a = np.array(rtts) * 1e6
     c = np.array(cmd) * 1e6
     pct = (lambda x, q: float(np.percentile(x, q)) if x.size else math.nan)
