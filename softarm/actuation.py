@@ -23,12 +23,25 @@ import numpy as np
 
 from .parameters import Section
 
-__all__ = ["Regulator", "regulator_setpoint", "force_to_pressure",
-           "R_VMAX", "R_PFULL", "R_PMIN", "R_PMAX", "R_DAC", "R_SET", "R_TD", "R_TAU", "N_REG"]
+__all__ = ["Regulator", "Actuator", "regulator_setpoint", "regulator_static", "force_to_pressure",
+           "R_VMAX", "R_PFULL", "R_PMIN", "R_PMAX", "R_DAC", "R_SET", "R_TD", "R_TAU", "R_GAIN",
+           "R_OFFSET", "R_LIN", "R_HYST", "R_REP", "R_REPT", "R_FLOW", "N_REG",
+           "A_AREA", "A_V0", "A_FC", "A_FV", "A_VS", "N_ACT", "P_ATM"]
 
-# layout of Regulator.vector
+# layout of Regulator.vector: the ideal chain first, then the static and dynamic errors
 R_VMAX, R_PFULL, R_PMIN, R_PMAX, R_DAC, R_SET, R_TD, R_TAU = range(8)
-N_REG = 8
+R_GAIN = 8        # 8, 9, 10: per-valve gain error [% FS at full-scale input]
+R_OFFSET = 11     # 11, 12, 13: per-valve offset [% FS]
+R_LIN, R_HYST, R_REP, R_REPT, R_FLOW = 14, 15, 16, 17, 18
+N_REG = 19
+
+# layout of Actuator.vector
+A_AREA = 0        # 0, 1, 2: effective-area ratio of each actuator to Arm.piston_area [-]
+A_V0, A_FC, A_FV, A_VS = 3, 4, 5, 6
+N_ACT = 7
+
+#: atmospheric pressure [Pa] (gauge pressures throughout; absolute only in the flow model)
+P_ATM = 101325.0
 
 jit = nb.njit(cache=True, error_model="numpy")
 
@@ -53,6 +66,30 @@ class Regulator(Section):
         Transport delay of the regulator and tubing [s] (assumed 5 ms).
     time_constant : float
         First-order lag of the pressure response [s] (assumed 30 ms); 0 means instantaneous.
+    gain_error : (3,) float
+        Per-valve gain error [% FS at full-scale input]: p_out = (1 + g/100) p_set. 0 = off.
+    offset : (3,) float
+        Per-valve zero offset [% FS]. 0 = off.
+    linearity : float
+        Bow-shaped non-linearity [% FS]: + linearity/100 FS sin(pi p_set / FS), largest at
+        mid-scale (ITV1000 datasheet class: within +-1 % FS). 0 = off.
+    hysteresis : float
+        Full width of the valve's hysteresis (play) band [% FS]: the output moves only once the
+        setpoint has moved beyond it, so it is also the regulator's sensitivity (ITV1000
+        datasheet class: 0.5 % FS hysteresis, 0.2 % FS sensitivity). 0 = off.
+    repeatability : float
+        +-2 sigma of a slowly wandering output error [% FS] (ITV1000 class: +-0.5 % FS), an
+        Ornstein-Uhlenbeck process of correlation time `repeatability_time`, seeded. 0 = off.
+    repeatability_time : float
+        Correlation time of the repeatability error [s] (assumed 0.5 s).
+    flow_max : float
+        Largest flow the valve delivers [m^3/s at normal conditions, ANR] (ITV1000 class:
+        200 L/min ANR = 3.3e-3 m^3/s; less when tubing restricts it). > 0 turns on the
+        volume-aware pressure model: the valve's flow ``V (p_set - p) / time_constant`` is
+        limited to +-`flow_max` (smoothly), and the chamber's pressure falls as its volume
+        ``V = actuator.dead_volume + A_eff (L0 + l)`` grows (isothermal:
+        ``V dP/dt = P_atm Q - P A_eff dl/dt``). 0 = off (pure lag, the pressure held against
+        volume changes).
     """
 
     section = "regulator"
@@ -65,8 +102,27 @@ class Regulator(Section):
     setpoint_bits: int = 12
     dead_time: float = 5e-3
     time_constant: float = 30e-3
+    gain_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    linearity: float = 0.0
+    hysteresis: float = 0.0
+    repeatability: float = 0.0
+    repeatability_time: float = 0.5
+    flow_max: float = 0.0
 
     def __post_init__(self):
+        for f in ("gain_error", "offset"):
+            object.__setattr__(self, f, _vec3(f"regulator.{f}", getattr(self, f), "% FS", 50.0))
+        for f, hi in (("linearity", 50.0), ("hysteresis", 50.0), ("repeatability", 50.0)):
+            v = getattr(self, f)
+            if not (_isnum(v) and abs(v) <= hi and (f == "linearity" or v >= 0)):
+                raise ValueError(f"regulator.{f} must be a number in "
+                                 f"[{-hi if f == 'linearity' else 0:g}, {hi:g}] [% FS] (got {v!r})")
+        if not (_isnum(self.repeatability_time) and self.repeatability_time > 0):
+            raise ValueError("regulator.repeatability_time must be > 0 [s] "
+                             f"(got {self.repeatability_time!r})")
+        if not (_isnum(self.flow_max) and self.flow_max >= 0):
+            raise ValueError(f"regulator.flow_max must be >= 0 [m^3/s ANR] (got {self.flow_max!r})")
         for f in ("v_max", "p_full_scale", "p_max"):
             if not getattr(self, f) > 0:
                 raise ValueError(f"regulator.{f} must be > 0 (got {getattr(self, f)!r})")
@@ -91,7 +147,98 @@ class Regulator(Section):
         """float64 packing (layout ``R_*``) for the compiled kernels."""
         return np.array([self.v_max, self.p_full_scale, self.p_min, self.p_max,
                          float(self.dac_bits), float(self.setpoint_bits), self.dead_time,
-                         self.time_constant])
+                         self.time_constant, *self.gain_error, *self.offset, self.linearity,
+                         self.hysteresis, self.repeatability, self.repeatability_time,
+                         self.flow_max])
+
+    @property
+    def has_static_errors(self) -> bool:
+        """True if any of gain, offset, linearity, hysteresis or repeatability is on."""
+        return bool(any(self.gain_error) or any(self.offset) or self.linearity
+                    or self.hysteresis or self.repeatability)
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        for f in ("gain_error", "offset"):
+            d[f] = list(d[f])
+        return d
+
+
+def _isnum(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _vec3(name, value, unit, bound):
+    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    if arr is None or arr.ndim > 1 or arr.size not in (1, 3) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers [{unit}] (got {value!r})")
+    arr = np.broadcast_to(arr, (3,))
+    if np.any(np.abs(arr) > bound):
+        raise ValueError(f"{name} must lie within +-{bound:g} [{unit}] (got {value!r})")
+    return tuple(float(x) for x in arr)
+
+
+@dataclass(frozen=True)
+class Actuator(Section):
+    """Per-actuator differences between the rig's three actuators and the lumped model.
+
+    Everything defaults to "as the model": a rig file without an ``[actuator]`` table runs
+    exactly as before these effects existed.
+
+    Parameters
+    ----------
+    area_ratio : (3,) float
+        Effective area of actuator i relative to ``Arm.piston_area`` [-] (a reinforced pair's
+        force per pressure differs from actuator to actuator; 1 = as the arm's).
+    dead_volume : float
+        Air volume of the tubing and fittings of each actuator [m^3] (assumed 1e-5: ~1 m of
+        4 mm tube); used only by the regulator's flow model (``regulator.flow_max > 0``).
+    friction_coulomb : float
+        Coulomb friction of each actuator (sleeve and string guides) [N]; smoothed as
+        ``F_c tanh(l' / friction_velocity)``. 0 = off.
+    friction_viscous : float
+        Viscous friction on top of the arm's damping [N s/m]. 0 = off.
+    friction_velocity : float
+        Velocity scale of the Coulomb smoothing [m/s] (assumed 1 mm/s).
+    """
+
+    section = "actuator"
+
+    area_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    dead_volume: float = 1e-5
+    friction_coulomb: float = 0.0
+    friction_viscous: float = 0.0
+    friction_velocity: float = 1e-3
+
+    def __post_init__(self):
+        arr = _vec3("actuator.area_ratio", self.area_ratio, "-", 10.0)
+        if min(arr) <= 0:
+            raise ValueError(f"actuator.area_ratio must be > 0 (got {self.area_ratio!r})")
+        object.__setattr__(self, "area_ratio", arr)
+        for f, unit in (("dead_volume", "m^3"), ("friction_coulomb", "N"),
+                        ("friction_viscous", "N s/m")):
+            v = getattr(self, f)
+            if not (_isnum(v) and v >= 0):
+                raise ValueError(f"actuator.{f} must be a finite number >= 0 [{unit}] (got {v!r})")
+        if not (_isnum(self.friction_velocity) and self.friction_velocity > 0):
+            raise ValueError("actuator.friction_velocity must be > 0 [m/s] "
+                             f"(got {self.friction_velocity!r})")
+
+    @property
+    def vector(self) -> np.ndarray:
+        """float64 packing (layout ``A_*``) for the compiled kernels."""
+        return np.array([*self.area_ratio, self.dead_volume, self.friction_coulomb,
+                         self.friction_viscous, self.friction_velocity])
+
+    @property
+    def is_nominal(self) -> bool:
+        return (self.area_ratio == (1.0, 1.0, 1.0) and self.friction_coulomb == 0
+                and self.friction_viscous == 0)
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        d["area_ratio"] = list(d["area_ratio"])
+        return d
 
 
 @jit
@@ -116,6 +263,50 @@ def regulator_setpoint(reg, p_cmd, p_set):
         v = _quantise(v, vmax, reg[R_DAC])
         ps = _quantise(v / vmax * pfs, pfs, reg[R_SET])
         p_set[i] = min(max(ps, reg[R_PMIN]), reg[R_PMAX])
+
+
+@jit
+def regulator_static(reg, p_set, hs, rep, out):
+    """The valve's static errors: the pressure out (3,) [Pa] it regulates to for p_set (3,).
+
+    hs (3,) [Pa] is the state of the hysteresis (play) operator, rep (3,) [Pa] the current
+    repeatability error (advanced by the caller); both are updated/used in place. With every
+    error off, out = p_set exactly.
+    """
+    pfs = reg[R_PFULL]
+    w = 0.5e-2 * reg[R_HYST] * pfs
+    for i in range(3):
+        p = p_set[i]
+        if w > 0.0:
+            # play operator: the output follows only once the input leaves the band
+            if p > hs[i] + w:
+                hs[i] = p - w
+            elif p < hs[i] - w:
+                hs[i] = p + w
+            p = hs[i]
+        else:
+            hs[i] = p
+        p = p * (1.0 + 1e-2 * reg[R_GAIN + i]) + 1e-2 * pfs * reg[R_OFFSET + i]
+        if reg[R_LIN] != 0.0:
+            p += 1e-2 * reg[R_LIN] * pfs * math.sin(math.pi * min(max(p_set[i] / pfs, 0.0), 1.0))
+        p += rep[i]
+        out[i] = min(max(p, 0.0), reg[R_PMAX])
+
+
+@jit
+def repeatability_step(reg, dt, xi, rep):
+    """Advance the repeatability error rep (3,) [Pa] by dt [s] with standard normals xi (3,).
+
+    Ornstein-Uhlenbeck with stationary std = repeatability / 2 [% FS] (the datasheet's +-
+    bound read as 2 sigma) and correlation time ``repeatability_time``.
+    """
+    sig = 0.5e-2 * reg[R_REP] * reg[R_PFULL]
+    if sig <= 0.0:
+        return
+    a = math.exp(-dt / reg[R_REPT])
+    b = sig * math.sqrt(1.0 - a * a)
+    for i in range(3):
+        rep[i] = a * rep[i] + b * xi[i]
 
 
 @jit

@@ -54,12 +54,12 @@ import scipy.fft
 import scipy.optimize
 
 from ._version import __version__
-from .actuation import R_TAU, R_TD, Regulator, regulator_setpoint
-from .dynamics import gravity_vector
+from .actuation import R_TAU, R_TD, Actuator, Regulator, regulator_setpoint
 from .logs import ExperimentLog, LogFormatError
 from .parameters import N_PARAMS, P_AEFF, P_D, P_HA, P_HB, P_HG, P_K, P_L0, P_M, Arm
 from .payloads import Payload
-from .plant import NX, RigModel, plant_workspace, rk4_step
+from .plant import NX, RigModel, equilibrium, plant_workspace, rk4_step
+from .tick import Plant, apply, check, new_valves
 
 __all__ = ["identify", "IdentificationResult", "Experiment", "ParameterSpec", "parameter_specs",
            "rig_from_metadata",
@@ -385,135 +385,48 @@ def _setpoints(reg, p_cmd, out):
 
 
 @jit
-def _solve3(a, b, x):
-    """x = a^-1 b for a 3x3 a (Gaussian elimination with partial pivoting); False if singular."""
-    m = a.copy()
-    r = b.copy()
-    for c in range(3):
-        piv = c
-        for i in range(c + 1, 3):
-            if abs(m[i, c]) > abs(m[piv, c]):
-                piv = i
-        if m[piv, c] == 0.0:
-            return False
-        if piv != c:
-            for j in range(3):
-                m[c, j], m[piv, j] = m[piv, j], m[c, j]
-            r[c], r[piv] = r[piv], r[c]
-        for i in range(c + 1, 3):
-            f = m[i, c] / m[c, c]
-            for j in range(c, 3):
-                m[i, j] -= f * m[c, j]
-            r[i] -= f * r[c]
-    for i in range(2, -1, -1):
-        acc = r[i]
-        for j in range(i + 1, 3):
-            acc -= m[i, j] * x[j]
-        x[i] = acc / m[i, i]
-    return True
-
-
-@jit
-def _eq_residual(arm, p0, q, out):
-    gq = gravity_vector(arm, q)
-    for i in range(3):
-        out[i] = arm[P_K + i] * q[i] + gq[i] - arm[P_AEFF] * p0[i]
-
-
-@jit
-def _equilibrium(arm, p0, q):
-    """Static equilibrium K q + G(q) = A_eff p0 by Newton (as `plant.static_equilibrium`).
-
-    q (3,) holds the start and receives the solution; returns False if it did not converge.
-    """
-    r = np.empty(3)
-    rp = np.empty(3)
-    qp = np.empty(3)
-    jac = np.empty((3, 3))
-    dq = np.empty(3)
-    for _ in range(50):
-        _eq_residual(arm, p0, q, r)
-        if max(abs(r[0]), abs(r[1]), abs(r[2])) < 1e-10:
-            return True
-        for j in range(3):
-            for i in range(3):
-                qp[i] = q[i]
-            qp[j] += 1e-7
-            _eq_residual(arm, p0, qp, rp)
-            for i in range(3):
-                jac[i, j] = (rp[i] - r[i]) / 1e-7
-        if not _solve3(jac, r, dq):
-            return False
-        bad = False
-        for i in range(3):
-            q[i] -= dq[i]
-            if not math.isfinite(q[i]) or abs(q[i]) > arm[P_L0]:
-                bad = True
-        if bad:
-            return False
-    return False
-
-
-@jit
-def _simulate(arm, reg, td, mode, dt, u, p0, q0, use_q0, pay, limits, out):
+def _simulate(plant, td, mode, dt, u, p0, q0, use_q0, out):
     """Model elongations out (N, 3) [m] at the log samples; returns a status (0 = ok).
 
-    mode 0: u (N, 3) are regulator setpoints, delayed by td [s] (a fractional delay blends
-    the two neighbouring samples, exact at whole samples) and lagged by the regulator ODE.
+    The rig side of the shared tick (`softarm.tick`), one plant step per log sample:
+    mode 0: u (N, 3) are the commanded pressures, through `tick.apply` (DAC and regulator,
+    the valves' deterministic static errors, dead time td [s] -- a fractional delay blends
+    the two neighbouring samples exactly as the simulator does -- and the regulator lag).
     mode 1: u are the actual pressures, applied as their mean over each sample interval.
     out[k] is the state before the step from t_k, as the rig samples its encoders.
     """
     n = u.shape[0]
     x = np.zeros(NX)
-    work = plant_workspace()
+    x_good = np.zeros(NX)
+    ws = plant_workspace()
     f_tip = np.zeros(3)
+    xi = np.zeros(3)
+    p_set = np.zeros(3)
     ps = np.zeros(3)
     q = np.zeros(3)
     status = 0
     if use_q0:
         for i in range(3):
             q[i] = q0[i]
-    elif not _equilibrium(arm, p0, q):
+    elif not equilibrium(plant.arm, plant.act, plant.pay, p0, q):
         status = 4
     for i in range(3):
         x[i] = q[i]
         x[9 + i] = p0[i]
-    nd = 0
-    frac = 0.0
-    if mode == 0:
-        ratio = td / dt
-        nd = int(math.floor(ratio + 1e-9))
-        frac = max(ratio - nd, 0.0)
-        if frac < 1e-9:
-            frac = 0.0
+    valves = new_valves(p0, td if mode == 0 else 0.0, dt)
     k = 0
     if status == 0:
         for k in range(n):
             for i in range(3):
                 out[k, i] = x[i]
             if mode == 0:
-                src = k - nd
-                for i in range(3):
-                    a = u[src, i] if src >= 0 else p0[i]
-                    if frac > 0.0:
-                        b = u[src - 1, i] if src - 1 >= 0 else p0[i]
-                        ps[i] = (1.0 - frac) * a + frac * b
-                    else:
-                        ps[i] = a
+                status, _ = apply(plant, valves, x, x_good, k, 1, dt, u[k], xi, f_tip, p_set, ws)
             else:
                 kn = k + 1 if k + 1 < n else k
                 for i in range(3):
                     ps[i] = 0.5 * (u[k, i] + u[kn, i])
-            rk4_step(arm, reg, pay, x, ps, f_tip, dt, work)
-            for i in range(NX):
-                if not math.isfinite(x[i]):
-                    status = 1
-            if status == 0:
-                for i in range(3):
-                    if abs(x[6 + i]) > limits[2]:
-                        status = 2
-                    elif x[i] < limits[0] or x[i] > limits[1]:
-                        status = 3
+                rk4_step(plant.arm, plant.reg, plant.act, plant.pay, x, ps, f_tip, dt, ws)
+                status = check(x, plant.limits)
             if status != 0:
                 break
     if status != 0:
@@ -525,8 +438,8 @@ def _simulate(arm, reg, td, mode, dt, u, p0, q0, use_q0, pay, limits, out):
 
 
 @nb.njit(cache=True, error_model="numpy", parallel=True)
-def _simulate_batch(arms, regs, tds, modes, dts, u, offsets, p0, q0, use_q0, pay, limits, out,
-                    status):
+def _simulate_batch(arms, regs, tds, modes, dts, u, offsets, p0, q0, use_q0, act, pay, limits,
+                    out, status):
     """All (parameter column c, experiment e) simulations, in parallel.
 
     arms (C, N_PARAMS), regs (C, E, N_REG), tds (C, E) [s], modes (E,), dts (E,) [s],
@@ -540,8 +453,9 @@ def _simulate_batch(arms, regs, tds, modes, dts, u, offsets, p0, q0, use_q0, pay
         e = idx % n_e
         a = offsets[e]
         b = offsets[e + 1]
-        status[c, e] = _simulate(arms[c], regs[c, e], tds[c, e], modes[e], dts[e], u[a:b],
-                                 p0[e], q0[e], use_q0, pay, limits, out[c, a:b])
+        plant = Plant(arms[c], regs[c, e], act, pay, limits)
+        status[c, e] = _simulate(plant, tds[c, e], modes[e], dts[e], u[a:b], p0[e], q0[e],
+                                 use_q0, out[c, a:b])
 
 
 # --------------------------------------------------------------------------- the problem
@@ -558,7 +472,8 @@ class _Problem:
         self.base_vec = base_vec
         lens = [e.t.size for e in self.experiments]
         self.offsets = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-        self.u = np.ascontiguousarray(np.vstack([e.u for e in self.experiments]))
+        # the model input: the commands (through the shared regulator stage) or the pressures
+        self.u = np.ascontiguousarray(np.vstack([e.input_pressure for e in self.experiments]))
         self.y = np.ascontiguousarray(np.vstack([e.q for e in self.experiments]))
         self.modes = np.array([_MODE_PRESSURE if e.input == "p_meas" else _MODE_REGULATED
                                for e in self.experiments], dtype=np.int64)
@@ -574,13 +489,15 @@ class _Problem:
                 r[R_TAU] = 0.0      # the pressure is the input: no regulator state
                 td = 0.0
             else:
-                # the rig delays by whole samples (simulate_open_loop rounds dead_time / dt)
-                td = round(e.regulator.dead_time / e.dt) * e.dt
+                # a fractional dead time blends neighbouring samples, as the simulator does
+                td = e.regulator.dead_time
             regs.append(r)
             tds.append(td)
         self.regs_base = np.array(regs)
         self.tds_base = np.array(tds)
         self.pay = Payload.none().vector
+        # the model's actuators are the arm's (per-actuator K, D are fitted parameters)
+        self.act = Actuator().vector
         self.n_exp = len(self.experiments)
         self.nfev = 0
         self.njev = 0
@@ -618,7 +535,7 @@ class _Problem:
         out = np.empty((n_c, self.y.shape[0], 3))
         status = np.zeros((n_c, self.n_exp), dtype=np.int64)
         _simulate_batch(arms, regs, tds, self.modes, self.dts, self.u, self.offsets, self.p0,
-                        self.q0, self.use_q0, self.pay, _LIMITS, out, status)
+                        self.q0, self.use_q0, self.act, self.pay, _LIMITS, out, status)
         return out, status
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:

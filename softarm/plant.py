@@ -23,12 +23,14 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from .actuation import R_TAU, Regulator
-from .dynamics import forward_dynamics, hysteresis_rate_into, mass_gravity_into
+from collections import namedtuple
+
+from .actuation import A_AREA, A_FC, A_FV, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
+from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
-from .parameters import P_AEFF, P_G, P_L0, Arm, Section
-from .payloads import MODE_LOOSE, MODE_RIGID, Payload, loose_payload_force
-from .sensing import Camera, Encoder, PressureSensor, VelocityFilter
+from .parameters import P_AEFF, P_G, P_K, P_L0, Arm, Section
+from .payloads import MODE_LOOSE, MODE_NONE, MODE_RIGID, Payload, loose_payload_force
+from .sensing import Camera, Encoder, PressureSensor, Sensing, VelocityFilter
 
 __all__ = ["Limits", "RigModel", "NX", "plant_rhs", "rk4_step", "PRESETS", "load_rig",
            "static_equilibrium"]
@@ -68,6 +70,7 @@ class Limits(Section):
 
 _SECTIONS = {
     "regulator": Regulator,
+    "actuator": Actuator,
     "encoder": Encoder,
     "pressure_sensor": PressureSensor,
     "velocity_filter": VelocityFilter,
@@ -76,12 +79,17 @@ _SECTIONS = {
 }
 
 
+#: tables a rig file may leave out (their defaults are "as the model": the effect is off)
+_OPTIONAL_SECTIONS = ("actuator",)
+
+
 @dataclass(frozen=True)
 class RigModel:
     """Everything the simulated rig is made of (see module docstring)."""
 
     arm: Arm = field(default_factory=Arm)
     regulator: Regulator = field(default_factory=Regulator)
+    actuator: Actuator = field(default_factory=Actuator)
     encoder: Encoder = field(default_factory=Encoder)
     pressure_sensor: PressureSensor = field(default_factory=PressureSensor)
     velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
@@ -119,6 +127,9 @@ class RigModel:
         parts: dict[str, Any] = {}
         for key, kind in _SECTIONS.items():
             section = data.pop(key, None)
+            if section is None and key in _OPTIONAL_SECTIONS:
+                parts[key] = getattr(base, key) if base is not None else kind()
+                continue
             if section is None:
                 if base is None:
                     raise ValueError(f"{source}: missing [{key}] table")
@@ -160,6 +171,13 @@ class RigModel:
                        velocity_filter=VelocityFilter(cutoff_hz=0.0), name=self.name + "-ideal")
 
     @property
+    def sensing(self) -> Sensing:
+        """The sensing description (encoders, pressure monitor, velocity filter, r): what the
+        host side may know of this rig."""
+        return Sensing(self.encoder, self.pressure_sensor, self.velocity_filter,
+                       self.arm.actuator_radius)
+
+    @property
     def limits_vector(self) -> np.ndarray:
         lim = self.limits
         return np.array([lim.elongation_min, lim.elongation_max, lim.hysteresis_max])
@@ -178,12 +196,32 @@ def load_rig(spec: "str | Path | RigModel") -> RigModel:
 
 
 # --------------------------------------------------------------------------- kernels
+#: scratch of `plant_rhs` / `rk4_step`, one array per name (a namedtuple: names, not slots)
+PlantWork = namedtuple("PlantWork", [
+    "mq",     # (3, 3) mass matrix (+ rigid payload)
+    "qtmp",   # (3,) perturbed q / gravity scratch
+    "k1", "k2", "k3", "k4", "xs",   # (NX,) RK4 stages and stage state
+    "tau",    # (3,) actuator forces
+    "qdd",    # (3,) accelerations
+    "f",      # (3,) loose payload string force
+    "hd",     # (3,) Bouc-Wen rates
+    "jc",     # (3, 3) attachment point Jacobian
+    "pos",    # (3,) attachment point position
+    "jp", "jm",   # (3, 3) Jacobians at q +- eps qd (rigid payload)
+    "qdd0",   # (3,) accelerations without the rigid payload's inertia
+    "tot",    # (3,) forces including the rigid payload's load
+    "ps",     # (3,) delayed valve pressure the RK4 step sees (softarm.tick)
+    "target", # (3,) pressure the valves regulate to this tick (softarm.tick)
+])
+
+
 @jit
 def plant_workspace():
-    """Scratch for `plant_rhs` / `rk4_step` (a tuple; make one per loop, reuse it)."""
-    return (np.zeros((3, 3)), np.zeros(3), np.zeros(NX), np.zeros(NX), np.zeros(NX),
-            np.zeros(NX), np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
-            np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3))
+    """Scratch for `plant_rhs` / `rk4_step` (a `PlantWork`; make one per loop, reuse it)."""
+    return PlantWork(np.zeros((3, 3)), np.zeros(3), np.zeros(NX), np.zeros(NX), np.zeros(NX),
+                     np.zeros(NX), np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3),
+                     np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)),
+                     np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
 
 
 @jit
@@ -193,7 +231,7 @@ def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
     The velocity-product term Jcdot qd is taken by a central difference of J_c along qd, whose
     error (~1e-10 relative) is far below the model's.
     """
-    pos, jc, jp, jm, qdd0, qtmp, mq = ws[12], ws[11], ws[13], ws[14], ws[15], ws[1], ws[0]
+    pos, jc, jp, jm, qdd0, qtmp, mq = ws.pos, ws.jc, ws.jp, ws.jm, ws.qdd0, ws.qtmp, ws.mq
     m = pay[1]
     c = pay[2:5]
     point_jacobian_into(arm, q, c, pos, jc)
@@ -215,7 +253,7 @@ def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
         b2 = k * ((jp[2, 0] - jm[2, 0]) * qd[0] + (jp[2, 1] - jm[2, 1]) * qd[1]
                   + (jp[2, 2] - jm[2, 2]) * qd[2])
     g0, g1, g2 = m * (arm[P_G] - b0), m * (arm[P_G + 1] - b1), m * (arm[P_G + 2] - b2)
-    tot = ws[10]
+    tot = ws.tot
     for i in range(3):
         tot[i] = tau[i] + jc[0, i] * g0 + jc[1, i] * g1 + jc[2, i] * g2
     forward_dynamics(arm, q, qd, tot, h, f_tip, qdd0)
@@ -231,20 +269,26 @@ def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
 
 
 @jit
-def plant_rhs(arm, reg, pay, x, p_set, f_tip, dx, ws):
+def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
     """Time derivative dx (NX,) of the plant state x (NX,).
 
-    p_set (3,) [Pa] is the (delayed) regulator setpoint, f_tip (3,) [N] an external force at
-    the tip in the base frame; ws from `plant_workspace()`.
+    arm, reg, act, pay are the `Arm`, `Regulator`, `Actuator` and `Payload` vectors; p_set (3,)
+    [Pa] is the (delayed) pressure the regulators act on, f_tip (3,) [N] an external force at
+    the tip in the base frame; ws a `PlantWork`.
     """
     q = x[0:3]
     qd = x[3:6]
     h = x[6:9]
     p = x[9:12]
-    tau, qdd, f, hd, jc, pos = ws[7], ws[8], ws[9], ws[10], ws[11], ws[12]
+    tau, qdd, f, hd, jc, pos = ws.tau, ws.qdd, ws.f, ws.hd, ws.jc, ws.pos
     area = arm[P_AEFF]
     for i in range(3):
-        tau[i] = area * p[i]
+        tau[i] = area * act[A_AREA + i] * p[i]
+    fc, fv = act[A_FC], act[A_FV]
+    if fc > 0.0 or fv > 0.0:
+        # actuator friction (sleeves, string guides): smoothed Coulomb + viscous
+        for i in range(3):
+            tau[i] -= fc * math.tanh(qd[i] / act[A_VS]) + fv * qd[i]
     mode = int(pay[0])
     for i in range(12, NX):
         dx[i] = 0.0
@@ -263,76 +307,133 @@ def plant_rhs(arm, reg, pay, x, p_set, f_tip, dx, ws):
         forward_dynamics(arm, q, qd, tau, h, f_tip, qdd)
     hysteresis_rate_into(arm, qd, h, hd)
     tp = reg[R_TAU]
+    qmax = reg[R_FLOW]
     for i in range(3):
         dx[i] = qd[i]
         dx[3 + i] = qdd[i]
         dx[6 + i] = hd[i]
-        dx[9 + i] = (p_set[i] - p[i]) / tp if tp > 0.0 else 0.0
+        if tp <= 0.0:
+            dx[9 + i] = 0.0
+        elif qmax > 0.0:
+            dx[9 + i] = _pressure_rate(arm, act, i, qmax, tp, q[i], qd[i], p[i], p_set[i])
+        else:
+            dx[9 + i] = (p_set[i] - p[i]) / tp
 
 
 @jit
-def rk4_step(arm, reg, pay, x, p_set, f_tip, dt, ws):
+def _pressure_rate(arm, act, i, qmax, tp, l, ld, p, ps):
+    """dp/dt [Pa/s] of chamber i with the valve's flow limit and the chamber's volume change.
+
+    Isothermal filling: V dP/dt = P_atm Q - P A_i dl/dt with V = V_dead + A_i (L0 + l). The
+    valve's flow Q = V (p_set - p) / (P_atm tau_p), i.e. the pure lag while the volume is
+    constant, is limited smoothly to +-qmax [m^3/s ANR].
+    """
+    a = arm[P_AEFF] * act[A_AREA + i]
+    v = act[A_V0] + a * (arm[P_L0] + l)
+    smax = P_ATM * qmax
+    w = v * (ps - p) / tp
+    w = smax * math.tanh(w / smax)
+    return (w - (p + P_ATM) * a * ld) / v
+
+
+@jit
+def rk4_step(arm, reg, act, pay, x, p_set, f_tip, dt, ws):
     """Advance x (NX,) in place by one classical Runge–Kutta step of dt [s]."""
-    k1, k2, k3, k4, xs = ws[2], ws[3], ws[4], ws[5], ws[6]
+    k1, k2, k3, k4, xs = ws.k1, ws.k2, ws.k3, ws.k4, ws.xs
     if reg[R_TAU] <= 0.0:
         # ideal regulator: the pressure is the setpoint, no state
         for i in range(3):
             x[9 + i] = p_set[i]
-    plant_rhs(arm, reg, pay, x, p_set, f_tip, k1, ws)
+    plant_rhs(arm, reg, act, pay, x, p_set, f_tip, k1, ws)
     for i in range(NX):
         xs[i] = x[i] + 0.5 * dt * k1[i]
-    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k2, ws)
+    plant_rhs(arm, reg, act, pay, xs, p_set, f_tip, k2, ws)
     for i in range(NX):
         xs[i] = x[i] + 0.5 * dt * k2[i]
-    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k3, ws)
+    plant_rhs(arm, reg, act, pay, xs, p_set, f_tip, k3, ws)
     for i in range(NX):
         xs[i] = x[i] + dt * k3[i]
-    plant_rhs(arm, reg, pay, xs, p_set, f_tip, k4, ws)
+    plant_rhs(arm, reg, act, pay, xs, p_set, f_tip, k4, ws)
     for i in range(NX):
         x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
-                       q0=None) -> np.ndarray:
+                       q0=None, area_ratio=(1.0, 1.0, 1.0)) -> np.ndarray:
     """Elongations q (3,) [m] at rest under constant pressures (3,) [Pa] (and a payload).
 
-    Solves K q + G(q) = A_eff p + J_c^T m_p g by Newton's method with a finite-difference
-    Jacobian (hysteresis at zero). Raises ValueError if it does not converge.
+    Solves K q + G(q) = A_eff a_i p + J_c^T m_p g (a_i = `area_ratio`, hysteresis at zero)
+    by Newton's method with a finite-difference Jacobian, in compiled code
+    (:func:`equilibrium`, which identification's model shares).
+
+    Raises
+    ------
+    ValueError
+        If it does not converge (no equilibrium within the arm's length), naming the pressures.
     """
-    from .kinematics import point_jacobian as pj
-
-    p = np.asarray(pressures, dtype=float) * np.ones(3)
-    k = np.asarray(arm.stiffness)
+    p = np.ascontiguousarray(np.asarray(pressures, dtype=float) * np.ones(3))
     q = np.zeros(3) if q0 is None else np.array(q0, dtype=float)
-    g = np.asarray(arm.gravity)
+    act = Actuator(area_ratio=tuple(area_ratio)).vector
+    pay = (payload if payload is not None else Payload.none()).vector
+    if not np.all(np.isfinite(p)) or not equilibrium(arm.vector, act, pay, p, q):
+        raise ValueError(f"no static equilibrium found for pressures {p.tolist()} Pa "
+                         f"(stiffness {list(arm.stiffness)} N/m, mass {arm.mass} kg, "
+                         f"piston_area {arm.piston_area} m^2)")
+    return q
 
-    def residual(q):
-        r = k * q + arm.gravity_vector(q) - arm.piston_area * p
-        if payload is not None and payload.mass > 0 and payload.mode != "none":
-            pos, jc = np.empty(3), np.empty((3, 3))
-            pj(arm.vector, q, np.asarray(payload.offset, dtype=float), pos, jc)
-            r -= jc.T @ (payload.mass * g)
-        return r
 
+@jit
+def _static_residual(arm, act, pay, p, q, out, pos, jc):
+    """out (3,) = K q + G(q) - A_eff a_i p_i - J_c^T m_p g (the payload hanging still)."""
+    gq = gravity_vector(arm, q)
+    for i in range(3):
+        out[i] = arm[P_K + i] * q[i] + gq[i] - arm[P_AEFF] * act[A_AREA + i] * p[i]
+    if int(pay[0]) != MODE_NONE and pay[1] > 0.0:
+        point_jacobian_into(arm, q, pay[2:5], pos, jc)
+        m = pay[1]
+        for i in range(3):
+            out[i] -= m * (jc[0, i] * arm[P_G] + jc[1, i] * arm[P_G + 1] + jc[2, i] * arm[P_G + 2])
+
+
+@jit
+def equilibrium(arm, act, pay, p, q):
+    """Static equilibrium of the plant under pressures p (3,) [Pa] by Newton's method.
+
+    q (3,) holds the start and receives the solution (residual < 1e-10 N); the Jacobian is a
+    forward difference of step 1e-7 m. Returns False if it did not converge within 50
+    iterations or left |q| < L0.
+    """
+    r = np.empty(3)
+    rp = np.empty(3)
+    qp = np.empty(3)
+    jac = np.empty((3, 3))
+    pos = np.empty(3)
+    jc = np.empty((3, 3))
     for _ in range(50):
-        r = residual(q)
-        if np.max(np.abs(r)) < 1e-10:
-            return q
-        jac = np.empty((3, 3))
+        _static_residual(arm, act, pay, p, q, r, pos, jc)
+        if max(abs(r[0]), abs(r[1]), abs(r[2])) < 1e-10:
+            return True
         for j in range(3):
-            e = np.zeros(3)
-            e[j] = 1e-7
-            jac[:, j] = (residual(q + e) - r) / 1e-7
-        q = q - np.linalg.solve(jac, r)
-        if not np.all(np.isfinite(q)) or np.max(np.abs(q)) > arm.length0:
-            break
-    raise ValueError(f"no static equilibrium found for pressures {p.tolist()} Pa")
+            for i in range(3):
+                qp[i] = q[i]
+            qp[j] += 1e-7
+            _static_residual(arm, act, pay, p, qp, rp, pos, jc)
+            for i in range(3):
+                jac[i, j] = (rp[i] - r[i]) / 1e-7
+        d0, d1, d2 = solve3(jac, r[0], r[1], r[2])
+        q[0] -= d0
+        q[1] -= d1
+        q[2] -= d2
+        for i in range(3):
+            if not math.isfinite(q[i]) or abs(q[i]) > arm[P_L0]:
+                return False
+    return False
 
 
 def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
     """Plant state (NX,) at rest under constant pressures p0 (3,) [Pa], payload hanging."""
     x = np.zeros(NX)
-    q = static_equilibrium(rig.arm, p0, payload)
+    q = static_equilibrium(rig.arm, p0, payload, area_ratio=rig.actuator.area_ratio)
     x[0:3] = q
     x[9:12] = p0
     if payload.mode == "loose" and payload.mass > 0:
@@ -353,7 +454,7 @@ def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndar
         pos, jc = np.empty(3), np.empty((3, 3))
         point_jacobian_into(arm.vector, q0, np.asarray(payload.offset, dtype=float), pos, jc)
         f = f - jc.T @ (payload.mass * np.asarray(arm.gravity))
-    p0 = f / arm.piston_area
+    p0 = f / (arm.piston_area * np.asarray(rig.actuator.area_ratio))
     x = np.zeros(NX)
     x[0:3] = q0
     x[9:12] = p0
@@ -362,4 +463,4 @@ def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndar
     return x, p0
 
 
-__all__ += ["initial_state", "plant_workspace", "rest_state"]
+__all__ += ["initial_state", "plant_workspace", "rest_state", "equilibrium", "PlantWork"]

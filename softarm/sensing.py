@@ -21,8 +21,13 @@ import numpy as np
 
 from .parameters import P_R, Section
 
-__all__ = ["Encoder", "PressureSensor", "VelocityFilter", "Camera", "encoder_counts",
-           "encoder_elongations", "velocity_update", "pressure_reading"]
+__all__ = ["Encoder", "PressureSensor", "VelocityFilter", "Camera", "Sensing", "encoder_counts",
+           "encoder_elongations", "velocity_update", "pressure_reading", "sensed_counts",
+           "sensed_elongations", "velocity_gain", "S_RES", "S_RS", "S_R", "S_PRES", "N_SENS"]
+
+# layout of Sensing.vector: what the host must know of the rig's sensors, and nothing else
+S_RES, S_RS, S_R, S_PRES = range(4)
+N_SENS = 4
 
 jit = nb.njit(cache=True, error_model="numpy")
 
@@ -137,36 +142,103 @@ class Camera(Section):
             raise ValueError(f"camera.rate_hz must be > 0 (got {self.rate_hz!r})")
 
 
+def velocity_gain(dt: float, cutoff_hz: float) -> float:
+    """Gain of the velocity low-pass for a step of dt [s]: dt / (dt + 1 / (2 pi f_c)).
+
+    The one place this constant is computed (simulator, rig policy, identification alike);
+    0 for ``cutoff_hz = 0`` (the simulator's "true velocity" flag).
+    """
+    if cutoff_hz <= 0:
+        return 0.0
+    return dt / (dt + 1.0 / (2.0 * math.pi * cutoff_hz))
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """The sensing description of a rig: all the host side (policy, loop) may know of it.
+
+    The truth plant (arm, regulators, payload) stays on the rig side; the host needs only the
+    encoders' geometry and resolution, the actuator radius the linear-ratio compensation
+    uses, the pressure monitor and its own velocity filter. `RigModel.sensing` builds one.
+
+    Parameters
+    ----------
+    encoder : Encoder
+    pressure_sensor : PressureSensor
+    velocity_filter : VelocityFilter
+    actuator_radius : float
+        r, actuator distance from the backbone axis [m] (of the rig description).
+    """
+
+    encoder: Encoder
+    pressure_sensor: PressureSensor
+    velocity_filter: VelocityFilter
+    actuator_radius: float
+
+    @property
+    def vector(self) -> np.ndarray:
+        """float64 packing (layout ``S_*``) for the compiled kernels."""
+        return np.array([self.encoder.resolution, self.encoder.string_radius,
+                         self.actuator_radius, self.pressure_sensor.resolution])
+
+    def alpha(self, dt: float, gap: int = 1) -> np.ndarray:
+        """(dt_gap [s], gain) of a velocity-filter step over ``gap`` periods of dt [s]."""
+        return np.array([gap * dt, velocity_gain(gap * dt, self.velocity_filter.cutoff_hz)])
+
+
 # --------------------------------------------------------------------------- kernels
 @jit
-def encoder_counts(arm, enc, q, counts):
-    """Integer counts (3,) (int64) the string encoders read at true elongations q (3,) [m].
-
-    enc = `Encoder.vector` = (resolution [m/count], r_s [m]). With resolution 0 (ideal)
-    nothing is written: callers use q directly.
-    """
-    res, rs = enc[0], enc[1]
+def _counts(res, rs, r, q, counts):
     if res == 0.0:
         return
     qbar = (q[0] + q[1] + q[2]) / 3.0
-    ratio = rs / arm[P_R]
+    ratio = rs / r
     for i in range(3):
         ls = qbar + ratio * (q[i] - qbar)
         counts[i] = np.int64(math.floor(ls / res + 0.5))
 
 
 @jit
-def encoder_elongations(arm, enc, counts, q):
-    """Compensated actuator elongations q (3,) [m] from string-encoder counts (3,)."""
-    res, rs = enc[0], enc[1]
+def _elongations(res, rs, r, counts, q):
     l0 = counts[0] * res
     l1 = counts[1] * res
     l2 = counts[2] * res
     lbar = (l0 + l1 + l2) / 3.0
-    ratio = arm[P_R] / rs
+    ratio = r / rs
     q[0] = lbar + ratio * (l0 - lbar)
     q[1] = lbar + ratio * (l1 - lbar)
     q[2] = lbar + ratio * (l2 - lbar)
+
+
+@jit
+def sensed_counts(sens, q, counts):
+    """Integer counts (3,) (int64) the string encoders read at true elongations q (3,) [m].
+
+    sens = `Sensing.vector`. With an ideal encoder (resolution 0) nothing is written.
+    """
+    _counts(sens[S_RES], sens[S_RS], sens[S_R], q, counts)
+
+
+@jit
+def sensed_elongations(sens, counts, q):
+    """Compensated actuator elongations q (3,) [m] from counts (3,); sens = `Sensing.vector`."""
+    _elongations(sens[S_RES], sens[S_RS], sens[S_R], counts, q)
+
+
+@jit
+def encoder_counts(arm, enc, q, counts):
+    """`sensed_counts` with the geometry as (`Arm.vector`, `Encoder.vector`).
+
+    enc = (resolution [m/count], r_s [m]). With resolution 0 (ideal) nothing is written:
+    callers use q directly.
+    """
+    _counts(enc[0], enc[1], arm[P_R], q, counts)
+
+
+@jit
+def encoder_elongations(arm, enc, counts, q):
+    """Compensated actuator elongations q (3,) [m] from string-encoder counts (3,)."""
+    _elongations(enc[0], enc[1], arm[P_R], counts, q)
 
 
 @jit

@@ -29,30 +29,34 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
+from collections import namedtuple
+
 from . import __version__
-from .actuation import R_TD, force_to_pressure, regulator_setpoint
 from .controllers import CompiledController, Controller
-from .controllers._kernels import FEEDFORWARD_KIND, controller_step, ctrl_workspace
+from .controllers._kernels import FEEDFORWARD_KIND, ctrl_workspace
 from .kinematics import tip_positions
 from .payloads import Payload
-from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state, rk4_step
+from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state
 from .references import Circle, TaskPath, actuator_reference
-from .sensing import encoder_counts, encoder_elongations, pressure_reading, velocity_update
+from .sensing import S_RES, sensed_counts, sensed_elongations, velocity_update
+from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, check, command, control, estimate,
+                   make_valves, sense)
 
 __all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
 
-STATUS = {
-    0: "completed",
-    1: "non-finite plant state (integration blew up)",
-    2: "runaway hysteresis (|h| above limits.hysteresis_max)",
-    3: "actuator elongation outside its physical range (limits.elongation_min/max)",
-    4: "controller output not finite",
-}
-
-# layout of the cfg vector of the compiled loop
-C_DT, C_NSUB, C_NDELAY, C_AREA, C_PMIN, C_PMAX, C_PRES = range(7)
-
 jit = nb.njit(cache=True, error_model="numpy")
+
+#: what one tick logs, one row per tick (see `TrackingResult` for the fields' meaning)
+Log = namedtuple("Log", ["x", "qm", "qdm", "counts", "pm", "tau", "pcmd", "pset", "sat", "cs"])
+#: per-tick inputs of a run: pressure-sensor noise [Pa], standard normals of the valves'
+#: repeatability error, external tip force [N]; all (N, 3)
+Inputs = namedtuple("Inputs", ["noise", "xi", "fdist"])
+#: the tick's signals between stages: pressure readings, forces, commanded pressures,
+#: setpoints (3,) and the last healthy plant state (NX,)
+Signals = namedtuple("Signals", ["p_meas", "tau", "p_cmd", "p_set", "x_good"])
+
+# _check is kept as the simulator's name of the shared stage
+_check = check
 
 
 class SimulationDiverged(RuntimeError):
@@ -60,94 +64,76 @@ class SimulationDiverged(RuntimeError):
 
 
 @jit
-def _sense(arm, enc, vel, cfg, x, noise_k, first, q_meas, qd_meas, counts, p_meas, q_prev):
-    q = x[0:3]
-    if enc[0] > 0.0:
-        encoder_counts(arm, enc, q, counts)
-        encoder_elongations(arm, enc, counts, q_meas)
-    else:
+def _sim_estimate(sens, alpha, x, noise_k, first, est, p_meas):
+    """`sense` then `estimate`, with the simulator's ideal sensors: an encoder of resolution 0
+    reads the true q, a filter gain of 0 gives the true qd."""
+    sense(sens, x, noise_k, est.counts, p_meas)
+    ideal_q = sens[S_RES] <= 0.0
+    if not ideal_q and alpha[1] > 0.0:
+        estimate(sens, alpha, first, est)
+        return
+    if ideal_q:
         for i in range(3):
-            q_meas[i] = q[i]
-    if vel[1] <= 0.0:
-        for i in range(3):
-            qd_meas[i] = x[3 + i]
+            est.q[i] = x[i]
     else:
-        velocity_update(vel, q_meas, q_prev, qd_meas, first)
-    pressure_reading(x[9:12], noise_k, cfg[C_PRES], p_meas)
+        sensed_elongations(sens, est.counts, est.q)
+    if alpha[1] <= 0.0:
+        for i in range(3):
+            est.qd[i] = x[3 + i]
+    else:
+        velocity_update(alpha, est.q, est.q_prev, est.qd, first)
 
 
 @jit
-def _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, f_k, p_cmd, p_set, work):
-    n_sat = force_to_pressure(tau, cfg[C_AREA], cfg[C_PMIN], cfg[C_PMAX], p_cmd)
-    regulator_setpoint(reg, p_cmd, p_set)
-    nring = ring.shape[0]
-    for i in range(3):
-        ring[k % nring, i] = p_set[i]
-    nsub = int(cfg[C_NSUB])
-    ndelay = int(cfg[C_NDELAY])
-    h = cfg[C_DT] / nsub
-    for j in range(nsub):
-        src = (k * nsub + j - ndelay) // nsub
-        if src < 0:
-            rk4_step(arm, reg, pay, x, p_set0, f_k, h, work)
-        else:
-            rk4_step(arm, reg, pay, x, ring[src % nring], f_k, h, work)
-    return n_sat
+def _tick_begin(sens, alpha, x, noise_k, k, est, sig, log):
+    """Sense and estimate at tick k; log the state and what the host saw."""
+    _sim_estimate(sens, alpha, x, noise_k, k == 0, est, sig.p_meas)
+    log.x[k] = x
+    log.qm[k] = est.q
+    log.qdm[k] = est.qd
+    log.counts[k] = est.counts
+    log.pm[k] = sig.p_meas
 
 
 @jit
-def _check(x, limits):
-    for i in range(NX):
-        if not math.isfinite(x[i]):
-            return 1
-    for i in range(3):
-        if abs(x[6 + i]) > limits[2]:
-            return 2
-    for i in range(3):
-        if x[i] < limits[0] or x[i] > limits[1]:
-            return 3
-    return 0
+def _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log):
+    """Log the control, then actuate and advance the plant over the period; returns a status."""
+    log.tau[k] = sig.tau
+    for i in range(cstate.shape[0]):
+        log.cs[k, i] = cstate[i]
+    if n_sat < 0:
+        return 4
+    nsub = int(cfg[1])
+    status, _ = apply(plant, valves, x, sig.x_good, k * nsub, nsub, cfg[0] / nsub, sig.p_cmd,
+                      inputs.xi[k], inputs.fdist[k], sig.p_set, ws)
+    log.sat[k] = n_sat
+    log.pcmd[k] = sig.p_cmd
+    log.pset[k] = sig.p_set
+    return status
 
 
 @jit
-def _closed_loop(arm, reg, enc, pay, limits, vel, cfg, noise, kind, cparams, model, cstate,
-                 qr, qdr, qddr, fdist, x, ring, p_set0,
-                 log_x, log_qm, log_qdm, log_counts, log_pm, log_tau, log_pcmd, log_pset,
-                 log_sat, log_cs):
-    """The whole run in compiled code; returns (status, number of ticks logged)."""
-    n = qr.shape[0]
-    q_meas = np.zeros(3)
-    qd_meas = np.zeros(3)
-    q_prev = np.zeros(3)
-    counts = np.zeros(3, dtype=np.int64)
-    p_meas = np.zeros(3)
-    tau = np.zeros(3)
-    p_cmd = np.zeros(3)
-    p_set = np.zeros(3)
-    work = plant_workspace()
+def _buffers():
+    est = Estimate(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, dtype=np.int64))
+    sig = Signals(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(NX))
+    return est, sig
+
+
+@jit
+def _closed_loop(plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, log):
+    """The whole run in compiled code; returns (status, number of ticks logged).
+
+    cfg = (dt [s], RK4 substeps per tick).
+    """
+    n = ref.q.shape[0]
+    est, sig = _buffers()
+    ws = plant_workspace()
     cwork = ctrl_workspace()
-    dt = cfg[C_DT]
-    ns = cstate.shape[0]
+    dt = cfg[0]
     for k in range(n):
-        t = k * dt
-        _sense(arm, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
-        controller_step(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr[k], qdr[k],
-                        qddr[k], tau, cwork)
-        log_x[k] = x
-        log_qm[k] = q_meas
-        log_qdm[k] = qd_meas
-        log_counts[k] = counts
-        log_pm[k] = p_meas
-        log_tau[k] = tau
-        for i in range(ns):
-            log_cs[k, i] = cstate[i]
-        if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
-            return 4, k + 1
-        log_sat[k] = _actuate_advance(arm, reg, pay, cfg, x, k, tau, ring, p_set0, fdist[k],
-                                      p_cmd, p_set, work)
-        log_pcmd[k] = p_cmd
-        log_pset[k] = p_set
-        status = _check(x, limits)
+        _tick_begin(sens, alpha, x, inputs.noise[k], k, est, sig, log)
+        n_sat = control(ctrl, cstate, k * dt, dt, est, ref, k, sig.tau, sig.p_cmd, cwork)
+        status = _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log)
         if status != 0:
             return status, k + 1
     return 0, n
@@ -366,39 +352,25 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
     if fdist.shape != (n, 3):
         raise ValueError(f"disturbance must give shape ({n}, 3) [N] (got {fdist.shape})")
 
-    h_sub = dt / substeps
-    ndelay = int(round(rig.regulator.dead_time / h_sub))
-    cfg = np.array([dt, substeps, ndelay, model.piston_area, p_lo, p_hi,
-                    rig.pressure_sensor.resolution])
-    enc = rig.encoder.vector
-    fc = rig.velocity_filter.cutoff_hz
-    vel = np.array([dt, dt / (dt + 1.0 / (2 * math.pi * fc)) if fc > 0 else 0.0])
-    ring = np.zeros((ndelay // substeps + 2, 3))
-    p_set0 = p0.copy()
-    reg = rig.regulator.vector
-    arm_r = rig.arm.vector
-    pay = payload.vector
-    limits = rig.limits_vector
-
+    plant, valves, sens, alpha, cfg, xi = _rig_setup(rig, payload, p0, dt, substeps, n, seed)
+    ctrl = Ctrl(controller.kind if isinstance(controller, CompiledController) else -1,
+                controller.params if isinstance(controller, CompiledController) else np.zeros(0),
+                model.vector, np.array([model.piston_area, p_lo, p_hi]))
+    inputs = Inputs(noise, xi, fdist)
     cstate = np.ascontiguousarray(controller.initial_state(), dtype=float)
-    ns = cstate.size
-    logs = dict(x=np.zeros((n, NX)), qm=np.zeros((n, 3)), qdm=np.zeros((n, 3)),
-                counts=np.zeros((n, 3), dtype=np.int64), pm=np.zeros((n, 3)),
-                tau=np.zeros((n, 3)), pcmd=np.zeros((n, 3)), pset=np.zeros((n, 3)),
-                sat=np.zeros(n, dtype=np.int64), cs=np.zeros((n, ns)))
+    log = _new_log(n, cstate.size)
+    refs = Ref(ref.q, ref.qd, ref.qdd)
     wall = time.perf_counter()
     if isinstance(controller, CompiledController):
-        status, n_done = _closed_loop(
-            arm_r, reg, enc, pay, limits, vel, cfg, noise, controller.kind, controller.params,
-            model.vector, cstate, ref.q, ref.qd, ref.qdd, fdist, x, ring, p_set0,
-            logs["x"], logs["qm"], logs["qdm"], logs["counts"], logs["pm"], logs["tau"],
-            logs["pcmd"], logs["pset"], logs["sat"], logs["cs"])
+        status, n_done = _closed_loop(plant, valves, sens, alpha, ctrl, cfg, refs, inputs, x,
+                                      cstate, log)
     else:
-        status, n_done = _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise,
-                                      cstate, ref, fdist, x, ring, p_set0, logs)
+        status, n_done = _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, refs,
+                                      inputs, x, cstate, log)
     wall = time.perf_counter() - wall
 
     k = n_done
+    logs = log._asdict()
     xs = logs["x"][:k]
     qm = logs["qm"][:k]
     label = label or f"{controller.name}-{payload.label}-{_fmt(getattr(path, 'omega', 0))}"
@@ -418,20 +390,20 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         ctrl_state=logs["cs"][:k].copy(), ctrl_state_names=tuple(controller.state_names),
         q_ref=ref.q[:k].copy(), qd_ref=ref.qd[:k].copy(), p_ref=ref.p[:k].copy(),
         tip_meas=tip_positions(model.vector, np.ascontiguousarray(qm)),
-        tip_true=tip_positions(arm_r, np.ascontiguousarray(xs[:, 0:3])),
+        tip_true=tip_positions(rig.arm.vector, np.ascontiguousarray(xs[:, 0:3])),
         status=int(status), meta=meta)
 
 
 def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
     """Elongations (3,) [m] the host reads from the encoders at plant state x (NX,)."""
-    enc = rig.encoder.vector
+    sens = rig.sensing.vector
     q = np.ascontiguousarray(x[0:3], dtype=float)
-    if enc[0] <= 0.0:
+    if sens[S_RES] <= 0.0:
         return q.copy()
     counts = np.zeros(3, dtype=np.int64)
-    encoder_counts(rig.arm.vector, enc, q, counts)
+    sensed_counts(sens, q, counts)
     out = np.empty(3)
-    encoder_elongations(rig.arm.vector, enc, counts, out)
+    sensed_elongations(sens, counts, out)
     return out
 
 
@@ -439,39 +411,47 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def _python_loop(controller, arm_r, reg, enc, pay, limits, vel, cfg, noise, cstate, ref, fdist,
-                 x, ring, p_set0, logs):
-    """The closed loop with a Python controller: same kernels, one Python call per tick."""
+def _rig_setup(rig: RigModel, payload: Payload, p0, dt: float, substeps: int, n: int, seed: int):
+    """Kernel arguments of the rig side of a run: Plant, Valves, sensing, filter, cfg, xi.
+
+    The valves' repeatability noise comes from its own stream (seed, 1), drawn only when that
+    error is on, so turning it on does not change the pressure-sensor noise.
+    """
+    plant = Plant(rig.arm.vector, rig.regulator.vector, rig.actuator.vector, payload.vector,
+                  rig.limits_vector)
+    valves = make_valves(rig.regulator, p0, dt / substeps)
+    sensing = rig.sensing
+    if rig.regulator.repeatability > 0:
+        xi = np.random.default_rng([seed, 1]).standard_normal((n, 3))
+    else:
+        xi = np.zeros((n, 3))
+    return (plant, valves, sensing.vector, sensing.alpha(dt), np.array([dt, float(substeps)]),
+            xi)
+
+
+def _new_log(n: int, ns: int):
+    return Log(np.zeros((n, NX)), np.zeros((n, 3)), np.zeros((n, 3)),
+               np.zeros((n, 3), dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 3)),
+               np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=np.int64), np.zeros((n, ns)))
+
+
+def _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, log):
+    """The closed loop with a Python controller: the same compiled tick stages, one Python
+    call per tick for the control law."""
     n = ref.q.shape[0]
-    q_meas, qd_meas, q_prev, p_meas = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-    counts = np.zeros(3, dtype=np.int64)
-    p_cmd, p_set = np.zeros(3), np.zeros(3)
-    work = plant_workspace()
-    dt = cfg[C_DT]
-    ns = cstate.shape[0]
+    est, sig = _buffers()
+    ws = plant_workspace()
+    dt = cfg[0]
     for k in range(n):
-        t = k * dt
-        _sense(arm_r, enc, vel, cfg, x, noise[k], k == 0, q_meas, qd_meas, counts, p_meas, q_prev)
-        tau = np.ascontiguousarray(controller.step(cstate, t, dt, q_meas.copy(), qd_meas.copy(),
+        _tick_begin(sens, alpha, x, inputs.noise[k], k, est, sig, log)
+        tau = np.ascontiguousarray(controller.step(cstate, k * dt, dt, est.q.copy(), est.qd.copy(),
                                                    ref.q[k], ref.qd[k], ref.qdd[k]), dtype=float)
-        logs["x"][k] = x
-        logs["qm"][k] = q_meas
-        logs["qdm"][k] = qd_meas
-        logs["counts"][k] = counts
-        logs["pm"][k] = p_meas
         if tau.shape != (3,):
             raise ValueError(f"{type(controller).__name__}.step must return 3 forces "
                              f"(got shape {tau.shape})")
-        logs["tau"][k] = tau
-        if ns:
-            logs["cs"][k] = cstate
-        if not np.all(np.isfinite(tau)):
-            return 4, k + 1
-        logs["sat"][k] = _actuate_advance(arm_r, reg, pay, cfg, x, k, tau, ring, p_set0,
-                                          fdist[k], p_cmd, p_set, work)
-        logs["pcmd"][k] = p_cmd
-        logs["pset"][k] = p_set
-        status = _check(x, limits)
+        sig.tau[:] = tau
+        n_sat = command(ctrl, sig.tau, sig.p_cmd)
+        status = _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log)
         if status != 0:
             return status, k + 1
     return 0, n
@@ -551,26 +531,17 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
              else np.ascontiguousarray(disturbance, dtype=float))
     if fdist.shape != (n, 3):
         raise ValueError(f"disturbance must have shape ({n}, 3) [N] (got {fdist.shape})")
-    h_sub = dt / substeps
-    ndelay = int(round(rig.regulator.dead_time / h_sub))
-    # commanded pressures are clipped by the chain itself, not by a controller
-    cfg = np.array([dt, substeps, ndelay, rig.arm.piston_area, -np.inf, np.inf,
-                    rig.pressure_sensor.resolution])
-    fc = rig.velocity_filter.cutoff_hz
-    vel = np.array([dt, dt / (dt + 1.0 / (2 * math.pi * fc)) if fc > 0 else 0.0])
-    ring = np.zeros((ndelay // substeps + 2, 3))
-    logs = [np.zeros((n, NX)), np.zeros((n, 3)), np.zeros((n, 3)),
-            np.zeros((n, 3), dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 3)),
-            np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=np.int64), np.zeros((n, 0))]
+    plant, valves, sens, alpha, cfg, xi = _rig_setup(rig, payload, p0, dt, substeps, n, seed)
+    # the closed loop with the pressure programme as a feed-forward "controller"; commanded
+    # pressures are clipped by the chain itself, not by a controller
+    area = rig.arm.piston_area
+    ctrl = Ctrl(FEEDFORWARD_KIND, np.array([area]), rig.arm.vector,
+                np.array([area, -np.inf, np.inf]))
     zeros = np.zeros((n, 3))
-    # the closed loop with the pressure programme as a feed-forward "controller"
-    status, k = _closed_loop(rig.arm.vector, rig.regulator.vector, rig.encoder.vector,
-                             payload.vector, rig.limits_vector, vel, cfg, noise,
-                             FEEDFORWARD_KIND, np.array([rig.arm.piston_area]), rig.arm.vector,
-                             np.zeros(0), p_cmd, zeros, zeros, fdist, x, ring, p0.copy(),
-                             logs[0], logs[1], logs[2], logs[3], logs[4], logs[5], logs[6],
-                             logs[7], logs[8], logs[9])
-    logs = [logs[0], logs[1], logs[2], logs[3], logs[4], logs[6], logs[7]]
+    log = _new_log(n, 0)
+    status, k = _closed_loop(plant, valves, sens, alpha, ctrl, cfg, Ref(p_cmd, zeros, zeros),
+                             Inputs(noise, xi, fdist), x, np.zeros(0), log)
+    logs = [log.x, log.qm, log.qdm, log.counts, log.pm, log.pcmd, log.pset]
     xs = logs[0][:k]
     meta = {"rig": rig.to_dict(), "payload": payload.to_dict(), "dt": dt, "seed": seed,
             "substeps": substeps, "softarm_version": __version__, "status": STATUS[status]}

@@ -25,13 +25,12 @@ import math
 import numba as nb
 import numpy as np
 
-from ..actuation import force_to_pressure
 from ..controllers import CompiledController, Controller
-from ..controllers._kernels import controller_step, ctrl_workspace
+from ..controllers._kernels import ctrl_workspace
 from ..plant import RigModel, load_rig, static_equilibrium
 from ..references import Circle, TaskPath, blend_reference, path_reference
-from ..sensing import encoder_elongations
-from ..sensing import encoder_elongations, velocity_update
+from ..sensing import Sensing, sensed_elongations, velocity_gain
+from ..tick import Ctrl, Estimate, Ref, command, control, estimate
 from .base import Sample
 from .protocol import seq_diff
 
@@ -41,57 +40,37 @@ __all__ = ["TrackingPolicy"]
 #: its gap at the same value)
 _MAX_GAP = 100
 
+#: what a tick's sample brings: nothing new, a fresh sample, the first sample of the run
+HOLD, FRESH, FIRST = 0, 1, 2
+
 jit = nb.njit(cache=True, error_model="numpy")
 
 
 @jit
-def _sense(arm, enc, alpha, counts, q_meas, qd_meas, q_prev, first):
-    """counts (3,) -> q_meas (3,) [m]; velocity estimate qd_meas (3,) [m/s] updated."""
-    encoder_elongations(arm, enc, counts, q_meas)
-    velocity_update(alpha, q_meas, q_prev, qd_meas, first)
-
-
-@jit
-def _control(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr, qdr, qddr, tau, area,
-             p_lo, p_hi, p_cmd, cwork):
-    """Controller step and force -> pressure; returns the number of saturated actuators."""
-    controller_step(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr, qdr, qddr, tau,
-                    cwork)
-    if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
-        return -1
-    return force_to_pressure(tau, area, p_lo, p_hi, p_cmd)
-
-
-@jit
-def _step(sense, arm, enc, alpha, gap, counts, q_meas, qd_meas, q_prev, first, kind, cparams,
-          model, cstate, t, dt, ref_q, ref_qd, ref_qdd, k, tau, area, p_lo, p_hi, p_cmd, cwork,
-          logv):
-    """One whole compiled tick: :func:`_sense` (if ``sense``), :func:`_control` on reference
-    row ``k``, NaN pressures when the forces are not finite, and the log row (as
-    :meth:`TrackingPolicy._fill_log`). Returns the number of saturated actuators, -1 if the
-    forces are not finite."""
-    if sense:
-        encoder_elongations(arm, enc, counts, q_meas)
-        velocity_update(alpha[gap], q_meas, q_prev, qd_meas, first)
-    qr = ref_q[k]
-    qdr = ref_qd[k]
-    controller_step(kind, cparams, model, cstate, t, dt, q_meas, qd_meas, qr, qdr, ref_qdd[k],
-                    tau, cwork)
-    if math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2]):
-        n = force_to_pressure(tau, area, p_lo, p_hi, p_cmd)
-    else:
-        n = -1
-        for i in range(3):
-            p_cmd[i] = math.nan
+def _log_row(ref, k, est, tau, n, cstate, logv):
+    """The policy's log row (`TrackingPolicy.log_columns`) for tick k."""
     for i in range(3):
-        logv[i] = qr[i]
-        logv[3 + i] = qdr[i]
-        logv[6 + i] = qd_meas[i]
+        logv[i] = ref.q[k, i]
+        logv[3 + i] = ref.qd[k, i]
+        logv[6 + i] = est.qd[i]
         v = tau[i]
         logv[9 + i] = v if math.isfinite(v) else 0.0
     logv[12] = n if n > 0 else 0
     for i in range(cstate.shape[0]):
         logv[13 + i] = cstate[i]
+
+
+@jit
+def _step(sens, alpha, mode, est, ctrl, cstate, t, dt, ref, k, io, cwork):
+    """One whole compiled host tick: `estimate` on a fresh sample (mode FRESH or FIRST), then
+    `control` on reference row k (NaN pressures if the forces are not finite), then the log
+    row. io = (tau (3,), p_cmd (3,), log row). Returns the saturation count, -1 if the
+    forces are not finite."""
+    if mode != HOLD:
+        estimate(sens, alpha, mode == FIRST, est)
+    tau, p_cmd, logv = io
+    n = control(ctrl, cstate, t, dt, est, ref, k, tau, p_cmd, cwork)
+    _log_row(ref, k, est, tau, n, cstate, logv)
     return n
 
 
@@ -107,11 +86,11 @@ class TrackingPolicy:
     path : TaskPath or None
         Task-space path (default the paper's circle at 1 rad/s).
     rig_model : str or Path or RigModel
-        The rig's sensing: encoder resolution and string radius (``rig_model.encoder``), the
-        actuator radius the compensation uses (``rig_model.arm.r``) and the velocity filter
-        cutoff (``rig_model.velocity_filter``). For a real rig: a TOML file describing it. A
-        cutoff of 0 (the simulator's "true velocity") is not available on a rig: it gives the
-        unfiltered backward difference instead.
+        The rig description; the policy uses only its sensing part (`RigModel.sensing`:
+        encoder resolution and string radius, the actuator radius the compensation uses, the
+        velocity filter cutoff) and the regulators' lowest pressure. For a real rig: a TOML
+        file describing it. A cutoff of 0 (the simulator's "true velocity") is not available
+        on a rig: it gives the unfiltered backward difference instead.
     ramp : float
         [s] smooth start from rest onto the path.
     duration : float
@@ -159,14 +138,16 @@ class TrackingPolicy:
         self.p0 = np.full(3, max(p_lo, self.rig_model.regulator.p_min))
         self.q_start = static_equilibrium(model, self.p0)
         self._compiled = isinstance(controller, CompiledController)
-        self._area, self._p_lo, self._p_hi = float(model.piston_area), float(p_lo), float(p_hi)
-        self._arm = self.rig_model.arm.vector
-        self._enc = self.rig_model.encoder.vector
-        fc = self.rig_model.velocity_filter.cutoff_hz
-        # alpha for a g-tick step, g = 1.._MAX_GAP; row 1 is simulate()'s constant
-        g = np.arange(_MAX_GAP + 1, dtype=float) * self.dt
-        gain = g / (g + 1.0 / (2 * math.pi * fc)) if fc > 0 else np.ones_like(g)
-        self._alpha = np.ascontiguousarray(np.column_stack([g, gain]))
+        self.sensing: Sensing = self.rig_model.sensing
+        self._sens = self.sensing.vector
+        self._ctrl = Ctrl(controller.kind if self._compiled else -1,
+                          controller.params if self._compiled else np.zeros(0), model.vector,
+                          np.array([model.piston_area, p_lo, p_hi]))
+        # (dt, gain) of a g-tick step, g = 0.._MAX_GAP; row 1 is simulate()'s constant
+        fc = self.sensing.velocity_filter.cutoff_hz
+        self._alpha = np.ascontiguousarray(
+            [[g * self.dt, velocity_gain(g * self.dt, fc) if fc > 0 else 1.0]
+             for g in range(_MAX_GAP + 1)])
         self.state_names = tuple(controller.state_names)
         self.log_columns = (
             *(f"q_ref_{i}" for i in (1, 2, 3)), *(f"qd_ref_{i}" for i in (1, 2, 3)),
@@ -196,6 +177,7 @@ class TrackingPolicy:
         # until the first sample arrives, blend from the model's rest pose (the dry tick)
         self.ref = blend_reference(self.controller.model, self._path_ref, self.q_start,
                                    self.ramp, task=False)
+        self._ref = Ref(self.ref.q, self.ref.qd, self.ref.qdd)
         self._cwork = ctrl_workspace()
         self._prepared = True
         # one dry tick from the start pose, on throw-away state, compiles every kernel
@@ -217,7 +199,9 @@ class TrackingPolicy:
         self.tau = np.zeros(3)
         self.p_cmd = self.p0.copy()
         self.n_saturated = 0
-        self._counts = np.zeros(3, dtype=np.int64)
+        self._est = Estimate(self.q_meas, self.qd_meas, self._q_prev,
+                             np.zeros(3, dtype=np.int64))
+        self._counts = self._est.counts
         self._first = True
         self._last_seq = 0
         self._last_t = 0.0
@@ -245,9 +229,10 @@ class TrackingPolicy:
             if first:
                 # start the reference from the first measured pose, as simulate() does
                 q0 = np.empty(3)
-                encoder_elongations(self._arm, self._enc, self._counts, q0)
+                sensed_elongations(self._sens, self._counts, q0)
                 self.ref = blend_reference(self.controller.model, self._path_ref, q0, self.ramp,
                                            task=False)
+                self._ref = Ref(self.ref.q, self.ref.qd, self.ref.qdd)
             if not first:
                 gap = max(seq_diff(sample.seq, self._last_seq),
                           int(round((sample.t - self._last_t) * self.rate_hz)))
@@ -258,18 +243,15 @@ class TrackingPolicy:
         ref = self.ref
         if self._compiled:
             # sense + control + log row in one compiled call
-            c = self.controller
-            n = _step(sense, self._arm, self._enc, self._alpha, gap, self._counts, self.q_meas,
-                      self.qd_meas, self._q_prev, first, c.kind, c.params, c.model.vector,
-                      self.cstate, t, self.dt, ref.q, ref.qd, ref.qdd, k, self.tau, self._area,
-                      self._p_lo, self._p_hi, self.p_cmd, self._cwork, self._logv)
+            mode = FIRST if first else (FRESH if sense else HOLD)
+            n = _step(self._sens, self._alpha[gap], mode, self._est, self._ctrl, self.cstate, t,
+                      self.dt, self._ref, k, (self.tau, self.p_cmd, self._logv), self._cwork)
             self._first = False
             self.ticks += 1
             self.n_saturated = n if n > 0 else 0
             return self.p_cmd
         if sense:
-            _sense(self._arm, self._enc, self._alpha[gap], self._counts, self.q_meas,
-                   self.qd_meas, self._q_prev, first)
+            estimate(self._sens, self._alpha[gap], first, self._est)
             self._first = False
         tau = np.asarray(self.controller.step(self.cstate, t, self.dt, self.q_meas.copy(),
                                               self.qd_meas.copy(), ref.q[k], ref.qd[k],
@@ -278,17 +260,9 @@ class TrackingPolicy:
             raise ValueError(f"{type(self.controller).__name__}.step must return 3 forces "
                              f"(got shape {tau.shape})")
         self.tau[:] = tau
-        if np.all(np.isfinite(tau)):
-            p, n = self.controller.pressures(tau)
-            self.p_cmd[:] = p
-        else:
-            n = -1
+        n = command(self._ctrl, self.tau, self.p_cmd)
         self.ticks += 1
-        if n < 0:
-            self.p_cmd[:] = math.nan
-            self.n_saturated = 0
-        else:
-            self.n_saturated = int(n)
+        self.n_saturated = int(n) if n > 0 else 0
         self._fill_log()
         return self.p_cmd
 
@@ -318,7 +292,7 @@ class TrackingPolicy:
         check use the same numbers as the controller.
         """
         q = np.empty(3)
-        encoder_elongations(self._arm, self._enc, np.asarray(counts, dtype=np.int64), q)
+        sensed_elongations(self._sens, np.ascontiguousarray(counts, dtype=np.int64), q)
         return q
 
     def describe(self) -> dict:

@@ -3,14 +3,13 @@
 This is the rig side of the sampled-data chain of :func:`softarm.simulation.simulate`, cut at
 the UDP link: what arrives from the host are pressure setpoints [Pa]; each server tick
 
-1. quantises and clamps them as the DAC + regulator do (:func:`~softarm.actuation.regulator_setpoint`),
-2. pushes them into the regulator's dead-time line (``rig.regulator.dead_time``, in time),
-3. advances the truth plant (arm + pneumatic lag + payload, :func:`~softarm.plant.rk4_step`) in
-   RK4 steps of ``dt`` over the elapsed tick time (several periods at once when the server fell
-   behind), checking for divergence after every step,
-4. and :meth:`SimPlant.read` returns what the rig's sensors would: integer string-encoder counts
-   (:func:`~softarm.sensing.encoder_counts`) and noisy, quantised regulator pressure readings
-   (:func:`~softarm.sensing.pressure_reading`).
+1. runs the rig side of the shared tick (:func:`softarm.tick.apply`): DAC + regulator
+   quantisation and clamping, the valves' static errors, the dead-time line
+   (``rig.regulator.dead_time``), and the truth plant (arm + pneumatics + payload) in RK4 steps
+   of ``dt`` over the elapsed tick time (several periods at once when the server fell behind),
+   checking for divergence after every step,
+2. and :meth:`SimPlant.read` returns what the rig's sensors would (:func:`softarm.tick.sense`):
+   integer string-encoder counts and noisy, quantised regulator pressure readings.
 
 The host side of the chain (counts -> elongations -> velocity filter -> controller -> pressures)
 is :class:`softarm.rig.policy.TrackingPolicy`. Driven in lock-step (read, policy, advance one
@@ -30,19 +29,14 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numba as nb
 import numpy as np
 
-from ..actuation import regulator_setpoint
 from ..payloads import Payload
-from ..plant import NX, RigModel, initial_state, load_rig, plant_workspace, rk4_step
-from ..sensing import encoder_counts, pressure_reading
-from ..simulation import STATUS, _check
+from ..plant import NX, RigModel, initial_state, load_rig, plant_workspace
+from ..tick import STATUS, Plant, apply, make_valves, sense
 from .base import N_ACTUATORS, SAFE_PRESSURE_PA
 
 __all__ = ["SimPlant", "PlantFault"]
-
-jit = nb.njit(cache=True, error_model="numpy")
 
 #: noise rows drawn at a time (the generator is called once per block, not once per tick)
 _NOISE_BLOCK = 4096
@@ -50,35 +44,6 @@ _NOISE_BLOCK = 4096
 
 class PlantFault(RuntimeError):
     """The simulated rig diverged (the server latches FAULT and vents)."""
-
-
-@jit
-def _advance(arm, reg, pay, limits, x, x_good, ring, p_set0, sp_in, p_set, f_tip, step0,
-             nsteps, ndelay, h, ws):
-    """Apply setpoints sp_in (3,) [Pa] for nsteps RK4 steps of h [s] from plant step step0.
-
-    ring (ndelay + 1, 3) holds the regulator setpoint of each of the last ndelay + 1 steps
-    (indexed by step modulo its length); the plant at step s sees the setpoint of step
-    s - ndelay (p_set0 before the first one). x_good receives the last state that passed the
-    divergence checks. Returns (status as in simulation.STATUS, steps done).
-    """
-    regulator_setpoint(reg, sp_in, p_set)
-    nring = ring.shape[0]
-    for j in range(nsteps):
-        s = step0 + j
-        for i in range(3):
-            ring[s % nring, i] = p_set[i]
-        src = s - ndelay
-        for i in range(NX):
-            x_good[i] = x[i]
-        if src < 0:
-            rk4_step(arm, reg, pay, x, p_set0, f_tip, h, ws)
-        else:
-            rk4_step(arm, reg, pay, x, ring[src % nring], f_tip, h, ws)
-        status = _check(x, limits)
-        if status != 0:
-            return status, j + 1
-    return 0, nsteps
 
 
 class SimPlant:
@@ -146,15 +111,10 @@ class SimPlant:
             p0 = max(SAFE_PRESSURE_PA, self.rig.regulator.p_min)
         self.p0 = np.broadcast_to(np.asarray(p0, dtype=float), (N_ACTUATORS,)).copy()
         # packed model vectors for the kernels
-        self._arm = self.rig.arm.vector
-        self._reg = self.rig.regulator.vector
-        self._enc = self.rig.encoder.vector
-        self._pay = self.payload.vector
-        self._limits = self.rig.limits_vector
-        self._p_res = float(self.rig.pressure_sensor.resolution)
+        self._plant = Plant(self.rig.arm.vector, self.rig.regulator.vector,
+                            self.rig.actuator.vector, self.payload.vector, self.rig.limits_vector)
+        self._sens = self.rig.sensing.vector
         self._noise_std = float(self.rig.pressure_sensor.noise_std)
-        self._ndelay = int(round(self.rig.regulator.dead_time / self.dt))
-        self._ring = np.zeros((self._ndelay + 1, N_ACTUATORS))
         self._ws = plant_workspace()
         self._sp = np.zeros(N_ACTUATORS)
         self._p_set = np.zeros(N_ACTUATORS)
@@ -179,7 +139,10 @@ class SimPlant:
             self.x[12:14] += self._rng.normal(0.0, self.payload_jitter, 2)
         self._noise = np.empty((0, N_ACTUATORS))
         self._noise_i = 0
-        self._ring[:] = self.p0
+        self._valves = make_valves(self.rig.regulator, self.p0, self.dt)
+        # the valves' repeatability error has its own stream, as in simulate()
+        self._xi_rng = np.random.default_rng([self.seed, 1])
+        self._xi = np.zeros(N_ACTUATORS)
         self._step = 0
         self._carry = 0.0
         self.fault: str | None = None
@@ -202,9 +165,10 @@ class SimPlant:
         self._carry = max(0.0, total - n * self.dt)
         if n <= 0:
             return
-        status, done = _advance(self._arm, self._reg, self._pay, self._limits, self.x,
-                                self._x_good, self._ring, self.p0, sp, self._p_set, self._f_tip,
-                                self._step, n, self._ndelay, self.dt, self._ws)
+        if self.rig.regulator.repeatability > 0:
+            self._xi[:] = self._xi_rng.standard_normal(N_ACTUATORS)
+        status, done = apply(self._plant, self._valves, self.x, self._x_good, self._step, n,
+                             self.dt, sp, self._xi, self._f_tip, self._p_set, self._ws)
         self._step += done
         if status != 0:
             self.x[:] = self._x_good
@@ -221,17 +185,16 @@ class SimPlant:
         pressure : ndarray of float, shape (3,)
             Regulator pressure readings [Pa]: true pressure + Gaussian noise, quantised.
         """
-        encoder_counts(self._arm, self._enc, self.x[0:3], self._counts)
+        if self._noise_i >= self._noise.shape[0]:
+            self._noise = self._rng.normal(0.0, self._noise_std, (_NOISE_BLOCK, N_ACTUATORS))
+            self._noise_i = 0
+        sense(self._sens, self.x, self._noise[self._noise_i], self._counts, self._p_meas)
+        self._noise_i += 1
         if self._jumps:
             t = self.t
             for i, c, at in self._jumps:
                 if t >= at - 1e-12:
                     self._counts[i] += c
-        if self._noise_i >= self._noise.shape[0]:
-            self._noise = self._rng.normal(0.0, self._noise_std, (_NOISE_BLOCK, N_ACTUATORS))
-            self._noise_i = 0
-        pressure_reading(self.x[9:12], self._noise[self._noise_i], self._p_res, self._p_meas)
-        self._noise_i += 1
         return self._counts.copy(), self._p_meas.copy()
 
     # -- extras -------------------------------------------------------------------------------
