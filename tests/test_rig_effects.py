@@ -1,0 +1,183 @@
+"""The optional rig effects of the digital twin (regulator static errors and flow limit,
+per-actuator area, friction): off by default and then exactly the old behaviour; on, each
+shows its documented static or dynamic signature."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from softarm.actuation import P_ATM, Actuator, Regulator
+from softarm.payloads import Payload
+from softarm.plant import NX, RigModel, plant_rhs, plant_workspace, static_equilibrium
+from softarm.simulation import simulate_open_loop
+
+FS = 0.5e6
+
+
+def _rig(**reg):
+    base = RigModel.preset("paper-rig")
+    return base.replace(regulator=dataclasses.replace(base.regulator, **reg))
+
+
+def _hold(rig, p, seconds=0.6, seed=0):
+    """Settled true pressures (3,) under constant commands p (3,)."""
+    t = np.arange(int(seconds * 1000)) * 1e-3
+    res = simulate_open_loop(rig, t, np.tile(p, (t.size, 1)), seed=seed,
+                             initial_pressure=np.asarray(p, float))
+    return res
+
+
+def test_defaults_are_off_and_a_zero_table_changes_nothing(tmp_path):
+    rig = RigModel.preset("paper-rig")
+    assert not rig.regulator.has_static_errors and rig.regulator.flow_max == 0
+    assert rig.actuator.is_nominal
+    # writing the tables out explicitly with their defaults gives the same run, bit for bit
+    f = tmp_path / "explicit.toml"
+    rig.to_toml(f)
+    assert "[actuator]" in f.read_text() and "flow_max" in f.read_text()
+    again = RigModel.from_toml(f)
+    t = np.arange(800) * 1e-3
+    pc = 1e5 + 4e4 * np.sin(np.outer(t, [3.0, 5.0, 7.0]))
+    a = simulate_open_loop(rig, t, pc, payload=Payload.loose(0.2), seed=4)
+    b = simulate_open_loop(again, t, pc, payload=Payload.loose(0.2), seed=4)
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.p_meas, b.p_meas)
+
+
+def test_gain_and_offset_errors_as_percent_of_full_scale():
+    rig = _rig(gain_error=[2.0, -1.0, 0.0], offset=[0.0, 0.5, -0.4], dead_time=0.0)
+    p = np.array([1.0e5, 1.1e5, 1.2e5])
+    got = _hold(rig, p).p[-1]
+    set_ = _hold(RigModel.preset("paper-rig").replace(
+        regulator=dataclasses.replace(rig.regulator, gain_error=(0, 0, 0), offset=(0, 0, 0))), p).p[-1]
+    want = set_ * (1 + np.array([0.02, -0.01, 0.0])) + FS * np.array([0.0, 0.005, -0.004])
+    assert np.allclose(got, want, rtol=0, atol=1.0)
+
+
+def test_linearity_bow_is_largest_at_mid_scale():
+    rig = _rig(linearity=1.0, dead_time=0.0)
+    base = _rig(dead_time=0.0)
+    dev = np.array([_hold(rig, np.full(3, f * FS)).p[-1, 0] - _hold(base, np.full(3, f * FS)).p[-1, 0]
+                    for f in (0.1, 0.25, 0.4)])
+    # + 1 % FS sin(pi p / FS): 5 kPa at mid-scale, less towards the ends (the arm reaches
+    # its length limit above ~0.45 FS, so the bow is sampled on its rising side)
+    want = 0.01 * FS * np.sin(np.pi * np.array([0.1, 0.25, 0.4]))
+    assert np.allclose(dev, want, atol=60.0)
+
+
+def test_hysteresis_band_separates_rising_and_falling_setpoints():
+    rig = _rig(hysteresis=1.0, dead_time=0.0)       # 1 % FS = 5 kPa full width
+    t = np.arange(3000) * 1e-3
+    up_down = np.interp(t, [0, 1.0, 2.0, 3.0], [50e3, 300e3, 300e3, 50e3])
+    pc = np.column_stack([up_down] * 3)
+    res = simulate_open_loop(rig, t, pc, seed=0, initial_pressure=np.full(3, 50e3))
+    ideal = simulate_open_loop(_rig(dead_time=0.0), t, pc, seed=0, initial_pressure=np.full(3, 50e3))
+    k_up, k_dn = int(0.6 * 1000), int(2.4 * 1000)    # both pass 200 kPa, one rising, one falling
+    lag_up = ideal.p[k_up, 0] - res.p[k_up, 0]
+    lag_dn = res.p[k_dn, 0] - ideal.p[k_dn, 0]
+    assert lag_up == pytest.approx(2.5e3, abs=150) and lag_dn == pytest.approx(2.5e3, abs=150)
+    # and a reversal inside the band does not move the output (sensitivity)
+    wiggle = 150e3 + 1e3 * np.sin(2 * np.pi * 2 * t)
+    r2 = simulate_open_loop(rig, t, np.column_stack([wiggle] * 3), seed=0,
+                            initial_pressure=np.full(3, 150e3))
+    assert np.ptp(r2.p[1000:, 0]) < 300.0
+
+
+def test_repeatability_wanders_with_its_std_and_correlation_time():
+    rig = _rig(repeatability=0.5, repeatability_time=0.2, dead_time=0.0, time_constant=1e-3)
+    t = np.arange(40000) * 1e-3
+    p = np.full((t.size, 3), 2e5)
+    res = simulate_open_loop(rig, t, p, seed=3, initial_pressure=p[0])
+    e = res.p[:, 0] - res.p_set[:, 0]
+    sig = 0.5 * 0.005 * FS                     # +-0.5 % FS as 2 sigma
+    assert np.std(e) == pytest.approx(sig, rel=0.3)
+    lag = 200
+    rho = np.corrcoef(e[:-lag], e[lag:])[0, 1]
+    assert rho == pytest.approx(math.exp(-1.0), abs=0.2)
+    # seeded: the same seed repeats, another differs; the sensor noise stream is unchanged
+    again = simulate_open_loop(rig, t[:2000], p[:2000], seed=3, initial_pressure=p[0])
+    assert np.array_equal(again.p, res.p[:2000])
+    other = simulate_open_loop(rig, t[:2000], p[:2000], seed=4, initial_pressure=p[0])
+    assert not np.array_equal(other.p, res.p[:2000])
+
+
+def test_flow_limit_caps_the_pressure_slew_by_the_chamber_volume():
+    qmax = 2e-5                                 # 1.2 L/min ANR: a restrictive line
+    rig = _rig(flow_max=qmax, dead_time=0.0, time_constant=0.01)
+    arm, act = rig.arm, rig.actuator
+    t = np.arange(400) * 1e-3
+    pc = np.zeros((t.size, 3))
+    pc[:] = [50e3, 300e3, 300e3]
+    res = simulate_open_loop(rig, t, pc, seed=0, initial_pressure=np.full(3, 50e3))
+    rate = np.diff(res.p[:, 1]) / 1e-3
+    v = act.dead_volume + arm.piston_area * (arm.length0 + res.q[:-1, 1])
+    bound = P_ATM * qmax / v
+    assert np.all(rate <= bound * 1.0001)
+    assert rate.max() > 0.9 * bound.min()       # it is the binding limit
+    # without the limit the same step rises many times faster
+    fast = simulate_open_loop(_rig(dead_time=0.0, time_constant=0.01), t, pc, seed=0,
+                              initial_pressure=np.full(3, 50e3))
+    assert fast.p[20, 1] - 50e3 > 5 * (res.p[20, 1] - 50e3)
+
+
+def test_flow_model_pressure_drops_as_the_chamber_grows():
+    rig = _rig(flow_max=3.3e-3)
+    x = np.zeros(NX)
+    x[9:12] = 1e5
+    x[3:6] = [0.05, 0.0, -0.05]                 # actuator 1 extending, 3 shortening
+    dx = np.zeros(NX)
+    plant_rhs(rig.arm.vector, rig.regulator.vector, rig.actuator.vector, Payload.none().vector,
+              x, np.full(3, 1e5), np.zeros(3), dx, plant_workspace())
+    a = rig.arm.piston_area
+    v = rig.actuator.dead_volume + a * rig.arm.length0
+    assert dx[9] == pytest.approx(-(1e5 + P_ATM) * a * 0.05 / v, rel=1e-12)
+    assert dx[10] == 0.0 and dx[11] == pytest.approx(-dx[9], rel=1e-12)
+
+
+def test_area_ratio_scales_each_actuators_force():
+    arm = RigModel.preset("nominal").arm
+    p = np.full(3, 1e5)
+    q1 = static_equilibrium(arm, p)
+    q2 = static_equilibrium(arm, p, area_ratio=(1.1, 1.0, 0.9))
+    # more force, more elongation; the straight pose is broken the right way
+    assert q2[0] > q1[0] > q2[2]
+    k = np.asarray(arm.stiffness)
+    r = k * q2 + arm.gravity_vector(q2) - arm.piston_area * np.array([1.1, 1.0, 0.9]) * p
+    assert np.max(np.abs(r)) < 1e-9
+
+
+def test_friction_force_in_the_plant():
+    rig = RigModel.preset("nominal")
+    fric = rig.replace(actuator=Actuator(friction_coulomb=2.0, friction_viscous=5.0,
+                                         friction_velocity=1e-3))
+    x = np.zeros(NX)
+    x[0:3] = [0.01, 0.012, 0.011]
+    x[3:6] = [0.02, -0.01, 0.0]
+    x[9:12] = 1e5
+    ws = plant_workspace()
+    out = []
+    for r in (rig, fric):
+        dx = np.zeros(NX)
+        plant_rhs(r.arm.vector, r.regulator.vector, r.actuator.vector, Payload.none().vector,
+                  x, x[9:12], np.zeros(3), dx, ws)
+        out.append(dx[3:6].copy())
+    m = rig.arm.mass_matrix(x[0:3])
+    f = m @ (out[1] - out[0])
+    want = -(2.0 * np.tanh(x[3:6] / 1e-3) + 5.0 * x[3:6])
+    assert np.allclose(f, want, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("table, key, value, msg", [
+    ("regulator", "gain_error", [1, 2], "regulator.gain_error must be 3 finite numbers"),
+    ("regulator", "hysteresis", -1.0, "regulator.hysteresis must be a number in"),
+    ("regulator", "flow_max", float("nan"), "regulator.flow_max must be >= 0"),
+    ("actuator", "area_ratio", [1.0, 0.0, 1.0], "actuator.area_ratio must be > 0"),
+    ("actuator", "friction_coulomb", -2.0, "actuator.friction_coulomb must be a finite number >= 0"),
+])
+def test_bad_effect_values_name_the_field(tmp_path, table, key, value, msg):
+    import tomli_w
+    f = tmp_path / "bad.toml"
+    f.write_text(tomli_w.dumps({table: {key: value}}))
+    with pytest.raises(ValueError, match=msg):
+        RigModel.from_toml(f)
