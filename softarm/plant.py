@@ -210,8 +210,6 @@ PlantWork = namedtuple("PlantWork", [
     "jp", "jm",   # (3, 3) Jacobians at q +- eps qd (rigid payload)
     "qdd0",   # (3,) accelerations without the rigid payload's inertia
     "tot",    # (3,) forces including the rigid payload's load
-    "ps",     # (3,) delayed valve pressure the RK4 step sees (softarm.tick)
-    "target", # (3,) pressure the valves regulate to this tick (softarm.tick)
 ])
 
 
@@ -221,7 +219,7 @@ def plant_workspace():
     return PlantWork(np.zeros((3, 3)), np.zeros(3), np.zeros(NX), np.zeros(NX), np.zeros(NX),
                      np.zeros(NX), np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3),
                      np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)),
-                     np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+                     np.zeros((3, 3)), np.zeros(3), np.zeros(3))
 
 
 @jit

@@ -45,6 +45,7 @@ from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, check, command, co
 __all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
 
 jit = nb.njit(cache=True, error_model="numpy")
+inline = nb.njit(cache=True, error_model="numpy", inline="always")
 
 #: what one tick logs, one row per tick (see `TrackingResult` for the fields' meaning)
 Log = namedtuple("Log", ["x", "qm", "qdm", "counts", "pm", "tau", "pcmd", "pset", "sat", "cs"])
@@ -63,7 +64,7 @@ class SimulationDiverged(RuntimeError):
     """Raised by `TrackingResult.raise_if_unstable`."""
 
 
-@jit
+@inline
 def _sim_estimate(sens, alpha, x, noise_k, first, est, p_meas):
     """`sense` then `estimate`, with the simulator's ideal sensors: an encoder of resolution 0
     reads the true q, a filter gain of 0 gives the true qd."""
@@ -84,7 +85,7 @@ def _sim_estimate(sens, alpha, x, noise_k, first, est, p_meas):
         velocity_update(alpha, est.q, est.q_prev, est.qd, first)
 
 
-@jit
+@inline
 def _tick_begin(sens, alpha, x, noise_k, k, est, sig, log):
     """Sense and estimate at tick k; log the state and what the host saw."""
     _sim_estimate(sens, alpha, x, noise_k, k == 0, est, sig.p_meas)
@@ -95,7 +96,7 @@ def _tick_begin(sens, alpha, x, noise_k, k, est, sig, log):
     log.pm[k] = sig.p_meas
 
 
-@jit
+@inline
 def _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log):
     """Log the control, then actuate and advance the plant over the period; returns a status."""
     log.tau[k] = sig.tau

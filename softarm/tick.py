@@ -47,6 +47,9 @@ __all__ = ["Plant", "Valves", "Estimate", "Ctrl", "Ref", "sense", "estimate", "c
            "STATUS", "dead_time_steps"]
 
 jit = nb.njit(cache=True, error_model="numpy")
+#: the per-step stages are inlined at numba level into their callers: passing namedtuples of
+#: arrays across a call boundary costs reference counting that shows in the tick
+inline = nb.njit(cache=True, error_model="numpy", inline="always")
 
 #: why a run stopped (the `status` of `check` and of the loops)
 STATUS = {
@@ -62,8 +65,10 @@ STATUS = {
 Plant = namedtuple("Plant", ["arm", "reg", "act", "pay", "limits"])
 #: the valves' discrete state: dead-time line ring (nd + 2, 3) [Pa] of the pressures the valves
 #: regulate to, p0 (3,) [Pa] before the first step, delay (2,) = (whole steps, fraction),
-#: hysteresis operator state hs (3,) [Pa], repeatability error rep (3,) [Pa]
-Valves = namedtuple("Valves", ["ring", "p0", "delay", "hs", "rep"])
+#: hysteresis operator state hs (3,) [Pa], repeatability error rep (3,) [Pa]; and two (3,)
+#: scratch rows [Pa]: target (what they regulate to this tick) and ps (what the plant sees
+#: this step). Kept out of the plant's workspace, which every RHS call passes on.
+Valves = namedtuple("Valves", ["ring", "p0", "delay", "hs", "rep", "target", "ps"])
 #: the host's estimate: q (3,) [m], qd (3,) [m/s], q_prev (3,) [m], counts (3,) int64
 Estimate = namedtuple("Estimate", ["q", "qd", "q_prev", "counts"])
 #: a compiled controller: kind, params, nominal model vector, and (A_eff, p_min, p_max)
@@ -94,7 +99,7 @@ def new_valves(p0, dead_time, h):
     delay = np.empty(2)
     delay[0] = nd
     delay[1] = frac
-    return Valves(ring, p0.copy(), delay, p0.copy(), np.zeros(3))
+    return Valves(ring, p0.copy(), delay, p0.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
 
 
 def make_valves(reg, p0, h: float) -> Valves:
@@ -104,7 +109,7 @@ def make_valves(reg, p0, h: float) -> Valves:
 
 
 # --------------------------------------------------------------------------- stages
-@jit
+@inline
 def sense(sens, x, noise_k, counts, p_meas):
     """Rig side: encoder counts (3,) and pressure readings p_meas (3,) [Pa] at plant state x.
 
@@ -115,7 +120,7 @@ def sense(sens, x, noise_k, counts, p_meas):
     pressure_reading(x[9:12], noise_k, sens[S_PRES], p_meas)
 
 
-@jit
+@inline
 def estimate(sens, alpha, first, est):
     """Host side: est.q from est.counts (linear-ratio compensation), then the velocity filter.
 
@@ -126,7 +131,7 @@ def estimate(sens, alpha, first, est):
     velocity_update(alpha, est.q, est.q_prev, est.qd, first)
 
 
-@jit
+@inline
 def command(ctrl, tau, p_cmd):
     """Pressures p_cmd (3,) [Pa] for forces tau (3,) [N]: the saturation count (0-3), or -1
     with NaN pressures if a force is not finite."""
@@ -138,7 +143,7 @@ def command(ctrl, tau, p_cmd):
     return force_to_pressure(tau, pr[0], pr[1], pr[2], p_cmd)
 
 
-@jit
+@inline
 def control(ctrl, cstate, t, dt, est, ref, k, tau, p_cmd, cwork):
     """The controller's step on reference row k, then `command`; returns its count."""
     controller_step(ctrl.kind, ctrl.params, ctrl.model, cstate, t, dt, est.q, est.qd, ref.q[k],
@@ -146,7 +151,7 @@ def control(ctrl, cstate, t, dt, est, ref, k, tau, p_cmd, cwork):
     return command(ctrl, tau, p_cmd)
 
 
-@jit
+@inline
 def check(x, limits):
     """0 if the plant state x (NX,) is healthy, else the `STATUS` code of what failed."""
     for i in range(NX):
@@ -161,7 +166,7 @@ def check(x, limits):
     return 0
 
 
-@jit
+@inline
 def delayed_setpoint(valves, s, out):
     """out (3,) [Pa]: what the valves regulate to at plant step s (the dead-time line)."""
     ring = valves.ring
@@ -178,7 +183,7 @@ def delayed_setpoint(valves, s, out):
             out[i] = a
 
 
-@jit
+@inline
 def _has_static_errors(reg):
     if reg[R_LIN] != 0.0 or reg[R_HYST] > 0.0 or reg[R_REP] > 0.0:
         return True
@@ -188,14 +193,14 @@ def _has_static_errors(reg):
     return False
 
 
-@jit
+@inline
 def advance(plant, valves, x, s, h, f_tip, ps, ws):
     """One RK4 step of h [s] of the plant state x at plant step s (the valves delayed)."""
     delayed_setpoint(valves, s, ps)
     rk4_step(plant.arm, plant.reg, plant.act, plant.pay, x, ps, f_tip, h, ws)
 
 
-@jit
+@inline
 def apply(plant, valves, x, x_good, s0, nsteps, h, sp, xi, f_tip, p_set, ws):
     """Rig side of one tick: setpoints sp (3,) [Pa] for nsteps plant steps of h from step s0.
 
@@ -206,8 +211,8 @@ def apply(plant, valves, x, x_good, s0, nsteps, h, sp, xi, f_tip, p_set, ws):
     runs; x_good keeps the last state that passed. Returns (status, steps done).
     """
     regulator_setpoint(plant.reg, sp, p_set)
-    ps = ws.ps
-    target = ws.target
+    ps = valves.ps
+    target = valves.target
     if _has_static_errors(plant.reg):
         repeatability_step(plant.reg, nsteps * h, xi, valves.rep)
         regulator_static(plant.reg, p_set, valves.hs, valves.rep, target)
