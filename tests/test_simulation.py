@@ -87,7 +87,7 @@ def test_integrator_refinement_tip_error_below_10um():
 
 
 class PythonPDFL(PythonController):
-    """Eq. 13 written again in plain Python with the Arm methods."""
+    """Eq. 12 written again in plain Python with the Arm methods."""
 
     name = "PDFL"
 

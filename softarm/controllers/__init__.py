@@ -1,4 +1,4 @@
-"""Controllers: PD + feedback linearisation (Eq. 13) and adaptive passivity (Eq. 14–17)."""
+"""Controllers: PD + feedback linearisation (Eq. 12) and adaptive passivity (Eqs. 13–17)."""
 
 from .adaptive_passivity import AdaptivePassivity
 from .base import CompiledController, Controller, PythonController

@@ -1,9 +1,9 @@
-"""Adaptive passivity control, the paper's proposed controller (Eq. 14–17).
+"""Adaptive passivity control, the paper's proposed controller (Eqs. 13–17).
 
     v = qd_d - Lambda e,   a = vdot = qdd_d - Lambda edot,   r = qd - v = edot + Lambda e
-    tau = M(q) a + C(q, qd) v + G(q) - K_G r + Khat q + Dhat v                  (Eq. 14)
-    Y = [diag(q), diag(v)],  thetahat = [Khat_1..3, Dhat_1..3]                 (Eq. 16)
-    thetahat_dot = -Gamma^-1 Y^T r,  Gamma = diag(G_K, G_K, G_K, G_D, G_D, G_D)  (Eq. 17)
+    tau = M(q) a + C(q, qd) v + G(q) - K_G r + Khat q + Dhat v                  (Eq. 13)
+    Y = [diag(q), diag(v)],  thetahat = [Khat_1..3, Dhat_1..3]                 (Eqs. 14–15)
+    thetahat_dot = -Gamma^-1 Y^T r,  Gamma = diag(G_K, G_K, G_K, G_D, G_D, G_D)  (Eqs. 16–17)
 
 with e = q - q_d. As in the paper's experiments, C is dropped by default (``coriolis=False``)
 and M, G are the nominal ones, not adapted; only stiffness and damping are. Options the paper
@@ -48,7 +48,7 @@ def _c_times_v(model, q, qd, v, out):
 
 @nb.njit(cache=True, error_model="numpy")
 def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Eq. 14–17. params = (Lambda, k_g, Gamma_K, Gamma_D, use_coriolis, sigma, use_bounds,
+    """Eqs. 13–17. params = (Lambda, k_g, Gamma_K, Gamma_D, use_coriolis, sigma, use_bounds,
     K_lo, K_hi, D_lo, D_hi); state = thetahat (6,) = (Khat_1..3, Dhat_1..3)."""
     lam, kg, gk, gd, use_c, sigma = params[0], params[1], params[2], params[3], params[4], params[5]
     mq, gq, cv = work[1], work[2], work[3]
@@ -70,7 +70,7 @@ def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
         if use_c != 0.0:
             acc += cv[i, 0]
         tau[i] = acc
-    # adaptation law (Eq. 17), explicit Euler over the period
+    # adaptation law (Eq. 16), explicit Euler over the period
     for i in range(3):
         state[i] -= dt / gk * (q[i] * r[i] + sigma * state[i])
         state[3 + i] -= dt / gd * (v[i] * r[i] + sigma * state[3 + i])
@@ -81,7 +81,7 @@ def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
 
 
 class AdaptivePassivity(CompiledController):
-    """Adaptive passivity control (paper Eq. 14–17), Table I gains by default.
+    """Adaptive passivity control (paper Eqs. 13–17), Table I gains by default.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""PD + feedback linearisation, the paper's benchmark controller (Eq. 13).
+"""PD + feedback linearisation, the paper's benchmark controller (Eq. 12).
 
     tau = alpha tau' + beta,   tau' = qdd_d - K_d edot - K_p e,
     alpha = M(q),              beta = C(q, qd) qd + D qd + K q + G(q),
@@ -25,7 +25,7 @@ PDFL_KIND = 0
 
 @nb.njit(cache=True, error_model="numpy")
 def pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Eq. 13. params = (k_p, k_d, use_coriolis); no state."""
+    """Eq. 12. params = (k_p, k_d, use_coriolis); no state."""
     kp, kd, use_c = params[0], params[1], params[2]
     mq, gq, tp, cqd = work[1], work[2], work[4], work[5]
     mass_gravity_into(model, q, mq, gq)
@@ -46,7 +46,7 @@ def pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
 
 
 class PDFL(CompiledController):
-    """PD + feedback linearisation (paper Eq. 13) on the nominal model.
+    """PD + feedback linearisation (paper Eq. 12) on the nominal model.
 
     Parameters
     ----------
@@ -57,7 +57,7 @@ class PDFL(CompiledController):
     k_d : float
         Derivative gain [1/s] (Table I: 60).
     coriolis : bool
-        Include C(q, qd) qd in beta, as Eq. 13 writes (default True).
+        Include C(q, qd) qd in beta, as Eq. 12 writes (default True).
     p_range : (float, float)
         Realisable pressures [Pa].
     """
