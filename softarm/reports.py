@@ -71,7 +71,8 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
-    ax.set_title("(d) position tracking in XY plane")
+    ax.set_title("(d) position tracking in XY plane\n(seen from below: +z, down along gravity, "
+                 "points at you)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax = fig.add_subplot(gs[1, 3:6], projection="3d")
@@ -82,7 +83,7 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
                 color=_color(run), lw=0.9)
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
-    ax.set_zlabel("Z [mm]")
+    ax.set_zlabel("Z [mm], +z down (gravity)")
     ax.invert_zaxis()   # the arm hangs: z points down
     ax.set_box_aspect((1, 1, 0.6))
     ax.set_title("(e) position tracking in XYZ")
@@ -115,6 +116,17 @@ def boxplot_figure(results: Sequence, transient: float | None = None) -> Figure:
         ax.grid(axis="y", alpha=0.3)
         ax.tick_params(axis="x", labelrotation=45)
     axes[1].set_xlabel("[Control Type]-[Free (F) or Loaded (L)][m*100 g payload]-[speed, rad/s]")
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    names = list(dict.fromkeys(_name(r) for r in results))
+    handles = [Patch(facecolor=COLORS.get(n, "tab:green"), alpha=0.35, edgecolor="black",
+                     label=n) for n in names]
+    handles += [Line2D([], [], color="tab:orange", label="median"),
+                Patch(facecolor="white", edgecolor="black",
+                      label="box: quartiles; whiskers: 1.5 IQR (outliers not drawn)")]
+    axes[0].legend(handles=handles, loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=8,
+                   ncol=len(handles), frameon=False)
     return fig
 
 
@@ -233,18 +245,22 @@ def _save_run(args):
     return r.label
 
 
-def _scenario_png(args):
-    key, runs, out = args
+def _scenario_title(runs) -> str:
     omega = runs[0].meta.get("path", {}).get("omega", 0)
     pay = runs[0].meta.get("payload", {})
-    if pay.get("mode") == "none":
+    if pay.get("mode", "none") == "none" or not pay.get("mass"):
         what = "no load"
     else:
         how = "loosely attached" if pay.get("mode") == "loose" else "rigid"
         what = f"{pay.get('mass', 0) * 1e3:.0f} g {how} payload"
-    title = f"Trajectory tracking, ω = {omega:g} rad/s, {what} (AP red, PDFL blue, desired black)"
+    return f"Trajectory tracking, ω = {omega:g} rad/s, {what}"
+
+
+def _scenario_png(args):
+    # the title goes in the report's heading, not into the image (no duplicated titles)
+    key, runs, out = args
     path = Path(out) / f"fig-{key}.png"
-    return key, title, _png(tracking_figure(runs, title=title), path)
+    return key, _scenario_title(runs), _png(tracking_figure(runs), path)
 
 
 def _boxplot_png(args):
@@ -285,7 +301,6 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
         box = _boxplot_png((results, out))
         for t in run_tasks:
             _save_run(t)
-    images = [(title, b64) for _, title, b64 in figs]
     for key, _, _ in figs:
         written[f"fig-{key}"] = out / f"fig-{key}.png"
     written["boxplot"] = out / "boxplot.png"
@@ -302,12 +317,188 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
              "orderings": [{"claim": c, "holds": h, "evidence": e} for c, h, e in checks]}
     (out / "study.json").write_text(json.dumps(study, indent=2, default=str))
     written["study.json"] = out / "study.json"
-    written["report.html"] = _html(results, images, box, df, checks, settings or {},
+    written["report.html"] = _html(results, figs, box, df, checks, settings or {},
                                    out / "report.html")
     return written
 
 
-def _html(results, images, box, df, checks, settings, path: Path) -> Path:
+# --------------------------------------------------------------------------- the 3-D viewer
+#: backbone points per pose in the viewer (disks every other point: xi = 0, 1/4, ..., 1)
+VIEWER_NXI = 9
+#: most frames of one scenario's replay, and the highest frame rate [1/s]
+VIEWER_MAX_FRAMES = 480
+VIEWER_FPS = 30.0
+
+
+def _int16_b64(x: np.ndarray, unit: float) -> str:
+    """Little-endian int16 of x / unit (clipped to the int16 range), base64-encoded."""
+    v = np.clip(np.round(np.nan_to_num(np.asarray(x, float) / unit)), -32767, 32767)
+    return base64.b64encode(v.astype("<i2").tobytes()).decode("ascii")
+
+
+def viewer_data(results: Sequence, *, max_frames: int = VIEWER_MAX_FRAMES,
+                fps: float = VIEWER_FPS) -> dict:
+    """The replay data of the report's 3-D viewer: one group per scenario (AP and PDFL side
+    by side), poses precomputed with softarm's forward kinematics.
+
+    Each group's frames are ``step = max(1 / fps, duration / max_frames)`` seconds apart.
+    Per run and frame: ``VIEWER_NXI`` backbone points with the three actuator points around
+    each (``pts``, (n, nxi, 4, 3)), the desired tip (``des``, (n, 3)), the payload's
+    attachment point and position (``pay``, (n, 2, 3)), all int16 in 0.1 mm; the task and
+    actuator errors (``err``, (n, 2)) int16 in 0.01 mm; base64 strings (see ``viewer.js``).
+    """
+    import matplotlib.colors
+
+    from .animate import Scene, arm_geometry, frame_indices
+
+    groups = []
+    for key, runs in _scenario_groups(results).items():
+        runs = [r for r in runs if np.asarray(r.t).size > 0]
+        if not runs:
+            continue
+        span = max(float(r.t[-1] - r.t[0]) for r in runs)
+        step = max(1.0 / fps, span / max(1, max_frames - 1))
+        specs = []
+        for r in runs:
+            scene = Scene.from_result(r)
+            idx, _ = frame_indices(scene.t, fps=1.0 / step)
+            geo = arm_geometry(scene.arm, scene.q[idx], n_backbone=VIEWER_NXI, n_disks=5)
+            pts = np.concatenate([geo["backbone"][:, :, None],
+                                  geo["actuators"].transpose(0, 2, 1, 3)], axis=2)
+            spec = {"label": r.label, "controller": scene.controller,
+                    "color": matplotlib.colors.to_hex(_color(r)), "n": int(idx.size),
+                    "pts": _int16_b64(pts, 1e-4),
+                    "actuator_radius_mm": scene.arm.actuator_radius * 1e3,
+                    "disk_radius_mm": float(np.linalg.norm(geo["disks"][0, 0, 0]
+                                                           - geo["backbone"][0, 0])) * 1e3,
+                    "payload_kg": scene.payload.mass if scene.payload is not None else 0.0,
+                    "stable": bool(r.stable), "message": str(r.message),
+                    "des": None, "err": None, "pay": None}
+            des = scene.desired()
+            if des is not None:
+                err = scene.errors()
+                spec["des"] = _int16_b64(des[idx], 1e-4)
+                spec["err"] = _int16_b64(np.stack([err["task"][idx], err["actuator"][idx]],
+                                                  axis=1), 1e-5)
+            if scene.payload is not None:
+                attach, ppos, _ = scene.payload_positions(geo["tip_frame"])
+                if scene.payload_pos is not None and np.all(np.isfinite(scene.payload_pos)):
+                    ppos = scene.payload_pos[idx]
+                spec["pay"] = _int16_b64(np.stack([attach, ppos], axis=1), 1e-4)
+            specs.append(spec)
+        groups.append({"key": key, "title": _scenario_title(runs), "step": step, "runs": specs})
+    return {"nxi": VIEWER_NXI, "disks": list(range(0, VIEWER_NXI, (VIEWER_NXI - 1) // 4)),
+            "groups": groups}
+
+
+# --------------------------------------------------------------------------- the HTML page
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em 2.5em; color: #222; max-width: 1500px;
+       text-align: left; line-height: 1.45; }
+p, ul, figcaption, .note { max-width: 62em; }
+h1 { font-size: 1.6em; } h2 { margin-top: 2em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; margin: 0.5em 0 1em 0; }
+td, th { border: 1px solid #bbb; padding: 3px 8px; text-align: right; vertical-align: top; }
+th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
+td.text { text-align: left; }
+.ok { color: #060; } .no { color: #a00; }
+figure { margin: 0.5em 0 1.5em 0; } figure img { max-width: 100%; }
+figcaption { font-size: 0.92em; color: #333; }
+.params { display: flex; flex-wrap: wrap; gap: 2em; align-items: flex-start; }
+"""
+
+_FIG_CAPTION = (
+    "<b>What to look for:</b> (a–c) how closely each controller's elongation l<sub>i</sub> "
+    "(AP red, PDFL blue) follows the dashed desired one once the 2 s start-up ramp is over — "
+    "a lag or a smaller amplitude is tracking error; (d) the tip's circle against the desired "
+    "one, seen from below (+z points down along gravity, toward you); (e) the same in 3-D with "
+    "+z down, where a payload shows as a lower, tilted circle. The numbers are in the table "
+    "above; the replay above the figure shows the arm itself.")
+_BOX_CAPTION = (
+    "<b>What to look for:</b> per run, the spread of the per-sample L2 error after the "
+    "transient, in actuator space (top) and task space (bottom); compare each AP box (red) "
+    "with the PDFL box of the same scenario next to it, and the 1 rad/s runs with the 3 rad/s "
+    "ones. Runs marked 'unstable' diverged; their boxes cover only the samples before that.")
+
+
+def _fmt_value(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt_value(x) for x in v)
+    if isinstance(v, dict):
+        return "; ".join(f"{k} = {_fmt_value(x)}" for k, x in v.items())
+    return str(v)
+
+
+def _numeric(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence], caption: str = "") -> str:
+    esc = html.escape
+    head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(
+        f"<td{'' if _numeric(v) or not j else ' class=text'}>{esc(_fmt_value(v))}</td>"
+        for j, v in enumerate(row)) + "</tr>" for row in rows)
+    cap = f"<caption style='text-align:left;font-weight:bold'>{esc(caption)}</caption>" \
+        if caption else ""
+    return f"<table>{cap}<tr>{head}</tr>{body}</table>"
+
+
+def _parameter_tables(results, settings: dict) -> str:
+    """Settings, the arm (rig vs the controllers' models), the rig's other parts and the
+    controllers, as HTML tables."""
+    from .parameters import Arm
+
+    first = results[0]
+    out = []
+    if settings:
+        out.append(_table(("setting", "value"), sorted(settings.items()), "Settings"))
+    rig = dict(first.meta.get("rig") or {})
+    if "arm" not in rig and isinstance(rig.get("rig_model"), dict):   # a rig run
+        rig = {**{k: v for k, v in rig.items() if k != "rig_model"}, **rig["rig_model"]}
+    models: dict[str, dict] = {}
+    for r in results:
+        c = r.meta.get("controller", {})
+        m = c.get("model") if isinstance(c, dict) else None
+        if isinstance(m, dict):
+            key = json.dumps(m, sort_keys=True, default=str)
+            models.setdefault(key, {"model": m, "who": []})["who"].append(_name(r))
+    cols = [("rig (truth plant)", rig.get("arm") or {})]
+    cols += [(f"model of {', '.join(dict.fromkeys(v['who']))}", v["model"])
+             for v in models.values()]
+    cols = [(h, d) for h, d in cols if d]
+    if cols:
+        units = Arm._UNITS
+        names = list(dict.fromkeys(k for _, d in cols for k in d))
+        rows = [[n, units.get(n, "")] + [d.get(n, "") for _, d in cols] for n in names]
+        out.append(_table(["arm parameter", "unit"] + [h for h, _ in cols], rows,
+                          "Arm: the simulated rig and the controllers' model"))
+    parts = [(sect, k, v) for sect, d in rig.items() if isinstance(d, dict) and sect != "arm"
+             for k, v in d.items()]
+    if parts:
+        out.append(_table(("component", "parameter", "value"), parts,
+                          f"Rig {rig.get('name', '')}: pressure chain, sensors, limits"))
+    ctrl: dict[str, dict] = {}
+    for r in results:
+        c = r.meta.get("controller", {})
+        c = c if isinstance(c, dict) else {"name": str(c)}
+        key = json.dumps({k: v for k, v in c.items() if k != "model"}, sort_keys=True,
+                         default=str)
+        ctrl.setdefault(key, {"c": c, "runs": []})["runs"].append(r.label)
+    rows = [[v["c"].get("name", ""), v["c"].get("class", ""), v["c"].get("gains", ""),
+             v["c"].get("p_range", ""), v["runs"]] for v in ctrl.values()]
+    out.append(_table(("controller", "class", "gains", "pressure range [Pa]", "runs"), rows,
+                      "Controllers"))
+    return "<div class=params>" + "".join(out) + "</div>"
+
+
+def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
+    from .viewer import asset
+
     first = results[0]
     esc = html.escape
     rows = "".join(
@@ -320,19 +511,20 @@ def _html(results, images, box, df, checks, settings, path: Path) -> Path:
         for _, r in df.iterrows())
     check_rows = "".join(
         f"<tr><td>{esc(c)}</td><td class={'ok' if h else 'no'}>{'reproduced' if h else 'not reproduced'}"
-        f"</td><td>{esc(e)}</td></tr>" for c, h, e in checks)
-    figs = "".join(f"<h3>{esc(t)}</h3><img src='data:image/png;base64,{b}'>" for t, b in images)
+        f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)
+    data = viewer_data(results)
+    index = {g["key"]: i for i, g in enumerate(data["groups"])}
+    sections = []
+    for key, title, b64 in figs:
+        viewer = (f"<div class='softarm-viewer' data-group='{index[key]}'></div>"
+                  if key in index else "")
+        sections.append(
+            f"<h3 id='scenario-{esc(key)}'>{esc(title)}</h3>{viewer}"
+            f"<figure><img alt='tracking figure {esc(key)}' src='data:image/png;base64,{b64}'>"
+            f"<figcaption>{_FIG_CAPTION}</figcaption></figure>")
     unstable = [r for r in results if not r.stable]
     unstable_html = "".join(f"<li><b>{esc(r.label)}</b>: {esc(r.message)}</li>" for r in unstable) \
         or "<li>none</li>"
-    controllers = {}
-    for r in results:   # one entry per distinct controller set-up (gains + model)
-        c = r.meta.get("controller", {})
-        key = json.dumps(c, sort_keys=True, default=str)
-        controllers.setdefault(key, {"runs": [], **c})["runs"].append(r.label)
-    params = json.dumps({"settings": settings, "rig (truth plant)": first.meta.get("rig"),
-                         "controllers": list(controllers.values())},
-                        indent=2, default=str)
     omegas = sorted({r.meta.get("path", {}).get("omega") for r in results} - {None})
     loads = sorted({(r.meta.get("payload", {}).get("mass", 0.0)
                      if r.meta.get("payload", {}).get("mode") != "none" else 0.0,
@@ -341,12 +533,11 @@ def _html(results, images, box, df, checks, settings, path: Path) -> Path:
                          f"{kg * 1e3:.0f} g {'loosely attached' if m == 'loose' else 'rigid'}"
                          for kg, m in loads)
     ctrl_txt = " and ".join(sorted({_name(r) for r in results}))
+    payload_json = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     doc = f"""<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>softarm: the paper's tracking study</title>
-<style>body{{font-family:sans-serif;max-width:1400px;margin:2em auto;color:#222}}
-table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}
-td:first-child{{text-align:left}}.ok{{color:#060}}.no{{color:#a00}}img{{max-width:100%}}
-pre{{background:#f6f6f6;padding:1em;overflow:auto;max-height:40em}}</style></head><body>
+<html lang="en"><head><meta charset="utf-8"><title>softarm: the paper's tracking study</title>
+<link rel="icon" href="data:,">
+<style>{_CSS}{asset("viewer.css")}</style></head><body>
 <h1>Dynamic control of a soft robotic arm: the experimental study, simulated</h1>
 <p>softarm {esc(__version__)} — circle tracking (X = 0.05 sin ωt, Y = 0.05 cos ωt, Z = 0.19 m) at
 ω = {esc(", ".join(f"{w:g}" for w in omegas))} rad/s ({esc(load_txt)}); {esc(ctrl_txt)}
@@ -354,16 +545,26 @@ pre{{background:#f6f6f6;padding:1em;overflow:auto;max-height:40em}}</style></hea
 the simulated rig. All parameters are listed at the end.
 Errors are per-sample L2 norms after the transient of {first.metrics()['transient_s']:.1f} s;
 task-space errors use the forward kinematics of the encoder-measured elongations, as the paper
-does.</p>
+does. The base frame has +z pointing down along gravity: the arm hangs from its base.</p>
 <h2>Table II: mean task-space L2 error</h2>
 <table><tr><th>data ID</th><th>mean task [mm]</th><th>paper [mm]</th><th>std</th><th>RMS</th>
 <th>max</th><th>mean actuator [mm]</th><th>saturated ticks</th><th>stable</th></tr>{rows}</table>
 <h2>The paper's findings, checked</h2>
 <table><tr><th>claim</th><th>simulation</th><th>evidence (mean task error, mm)</th></tr>{check_rows}</table>
 <h2>Unstable runs</h2><ul>{unstable_html}</ul>
-<h2>Boxplot (Fig. 11)</h2><img src='data:image/png;base64,{box}'>
-<h2>Tracking figures</h2>{figs}
-<h2>Parameters used</h2><pre>{esc(params)}</pre>
+<h2>Boxplot (Fig. 11)</h2>
+<figure><img alt="boxplot of the L2 errors" src='data:image/png;base64,{box}'>
+<figcaption>{_BOX_CAPTION}</figcaption></figure>
+<h2>The runs: 3-D replay and tracking figures</h2>
+<p>For each scenario, a replay of the arm as the log recorded it (backbone black, actuators
+orange/green/purple, disks grey, payload brown on its string, tip trail in the controller's
+colour, desired path dashed, the desired tip ×), the runs side by side on one time slider,
+then the paper's tracking figure.</p>
+{"".join(sections)}
+<h2>Parameters used</h2>
+{_parameter_tables(results, settings)}
+<script type="application/json" id="softarm-viewer-data">{payload_json}</script>
+<script>{asset("viewer.js")}</script>
 </body></html>"""
-    path.write_text(doc)
+    path.write_text(doc, encoding="utf-8")
     return path
