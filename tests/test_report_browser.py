@@ -1,0 +1,147 @@
+"""report.html in a real browser (headless Chromium through Playwright), and the viewer's data.
+
+The browser test needs a Chromium binary (``.ci/run`` installs Debian's ``chromium`` when it is
+missing); Playwright drives it and never downloads a browser of its own.
+"""
+
+import base64
+import dataclasses
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from softarm.animate import Scene, arm_geometry, frame_indices
+from softarm.reports import VIEWER_MAX_FRAMES, VIEWER_NXI, viewer_data, write_study
+from softarm.study import Scenario, run_study
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                  "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"]
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    results = run_study([Scenario("ap", 3.0, 0.5), Scenario("pdfl", 3.0, 0.5)], duration=4.0)
+    out = tmp_path_factory.mktemp("report")
+    written = write_study(results, out, settings={"duration_s": 4.0})
+    return results, written["report.html"]
+
+
+def _decode(b64, unit):
+    return np.frombuffer(base64.b64decode(b64), "<i2").astype(float) * unit
+
+
+def test_viewer_data_is_the_kinematics_decimated(study):
+    results, _ = study
+    data = viewer_data(results)
+    (group,) = data["groups"]               # AP and PDFL of one scenario side by side
+    assert [r["label"] for r in group["runs"]] == ["AP-L5-3", "PDFL-L5-3"]
+    run = group["runs"][0]
+    scene = Scene.from_result(results[0])
+    idx, _ = frame_indices(scene.t, fps=1.0 / group["step"])
+    assert run["n"] == idx.size <= VIEWER_MAX_FRAMES
+    assert group["step"] == pytest.approx(1 / 30)       # 4 s: the 30 fps cap applies
+    geo = arm_geometry(scene.arm, scene.q[idx], n_backbone=VIEWER_NXI)
+    pts = _decode(run["pts"], 1e-4).reshape(run["n"], VIEWER_NXI, 4, 3)
+    # int16 in 0.1 mm: the round trip is exact to half a unit
+    assert np.max(np.abs(pts[:, :, 0] - geo["backbone"])) <= 0.5e-4 + 1e-12
+    assert np.max(np.abs(pts[:, :, 1:] - geo["actuators"].transpose(0, 2, 1, 3))) <= 0.5e-4 + 1e-12
+    err = _decode(run["err"], 1e-5).reshape(run["n"], 2)
+    np.testing.assert_allclose(err[:, 0], scene.errors()["task"][idx], atol=0.5e-5 + 1e-12)
+    pay = _decode(run["pay"], 1e-4).reshape(run["n"], 2, 3)
+    np.testing.assert_allclose(pay[:, 1], results[0].payload_pos[idx], atol=0.5e-4 + 1e-12)
+
+
+def test_viewer_data_stays_small_for_long_runs(study):
+    results, _ = study
+    # a 20 s run is decimated to VIEWER_MAX_FRAMES frames, not 20 x 30
+    long = dataclasses.replace(results[0], t=results[0].t * 5.0)
+    group = viewer_data([long])["groups"][0]
+    assert group["runs"][0]["n"] == VIEWER_MAX_FRAMES
+    assert group["step"] == pytest.approx(20.0 / (VIEWER_MAX_FRAMES - 1), rel=1e-3)
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no chromium binary (apt-get install chromium; "
+                                                "`.ci/run` does it)")
+def test_report_in_headless_chromium(study, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    _, report = study
+    problems, requests = [], []
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=_chromium(), headless=True,
+            args=CHROMIUM_FLAGS, viewport={"width": 1400, "height": 1000})
+        try:
+            page = ctx.new_page()
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.on("request", lambda r: requests.append(r.url))
+            page.goto(report.as_uri(), wait_until="load")
+            page.wait_for_function("window.softarmViewers && window.softarmViewers.length > 0")
+
+            images = page.evaluate("""() => Array.from(document.images).map(
+                i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])""")
+            assert len(images) == 2                     # boxplot + one tracking figure
+            for alt, complete, w, h in images:
+                assert complete and w > 0 and h > 0, f"image {alt!r} did not decode"
+
+            ink = """(sel) => Array.from(document.querySelectorAll(sel)).map(c => {
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                let n = 0;
+                for (let i = 0; i < d.length; i += 4) {
+                  if (d[i] < 200 || d[i + 1] < 200 || d[i + 2] < 200) n++; }
+                return n / (d.length / 4); })"""
+            # pixels stay in the page (shipping them to Python is slow): snapshot, then diff
+            snapshot = """() => { window.__px = Array.from(document.querySelectorAll(
+                '.sv-canvas')).map(c => c.getContext('2d').getImageData(
+                0, 0, c.width, c.height).data.slice()); }"""
+            changed = """() => Array.from(document.querySelectorAll('.sv-canvas')).map((c, j) => {
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                const b = window.__px[j];
+                let n = 0;
+                for (let i = 0; i < d.length; i += 4) {
+                  if (Math.abs(d[i] - b[i]) + Math.abs(d[i + 1] - b[i + 1])
+                      + Math.abs(d[i + 2] - b[i + 2]) > 30) n++; }
+                return n / (d.length / 4); })"""
+            canvases = page.evaluate(ink, ".sv-canvas")
+            assert len(canvases) == 2                   # AP and PDFL side by side
+            assert min(canvases) > 0.005, f"a viewer canvas is blank: ink {canvases}"
+
+            page.evaluate(snapshot)
+            caption0 = page.locator(".sv-caption").first.inner_text()
+            page.evaluate("""() => { const s = document.querySelector('.sv-slider');
+                s.value = String(Math.round(0.8 * s.max));
+                s.dispatchEvent(new Event('input', {bubbles: true})); }""")
+            moved = page.evaluate(changed)
+            assert min(moved) > 0.001, f"moving the slider did not move the arm: {moved}"
+            assert page.locator(".sv-caption").first.inner_text() != caption0
+
+            # play advances the time, pause stops it
+            page.evaluate("""() => { const s = document.querySelector('.sv-slider');
+                s.value = '0'; s.dispatchEvent(new Event('input')); }""")
+            page.locator(".sv-play").first.click()
+            page.wait_for_function("document.querySelector('.sv-slider').value > 3")
+            page.locator(".sv-play").first.click()
+            v1 = page.evaluate("document.querySelector('.sv-slider').value")
+            page.wait_for_timeout(200)
+            assert page.evaluate("document.querySelector('.sv-slider').value") == v1
+
+            page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
+        finally:
+            ctx.close()
+    assert not problems, problems
+    # self-contained: nothing but the file itself (and inline data: URLs) is fetched
+    assert all(u.startswith(("file:", "data:")) for u in requests), requests
+    assert report.stat().st_size < 10e6
