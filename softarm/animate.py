@@ -146,19 +146,26 @@ class Scene:
         """From a `TrackingResult` (or any object with its ``t``, ``q_meas``, ``q_ref``,
         ``payload_pos`` and ``meta``)."""
         meta = dict(getattr(result, "meta", {}) or {})
-        rig = _rig_of({"extra": {"rig": meta.get("rig")}, "rig": meta.get("rig")})
+        rig_meta = meta.get("rig")
+        if isinstance(rig_meta, Mapping) and "arm" not in rig_meta \
+                and isinstance(rig_meta.get("rig_model"), Mapping):
+            rig_meta = rig_meta["rig_model"]    # a rig run: the model it was driven with
+        rig = _rig_of({"extra": {"rig": rig_meta}, "rig": rig_meta})
         arm = rig.arm
         model = _model_of(meta.get("controller"), arm)
         payload = _payload_of(meta.get("payload"))
-        ppos = getattr(result, "payload_pos", None)
+        ppos = _opt(getattr(result, "payload_pos", None))
+        if ppos is not None and not np.all(np.isfinite(ppos)):
+            ppos = None    # a rig cannot see its payload: NaN
         q = getattr(result, "q_meas", None)
         q = q if q is not None else result.q
         return cls(t=np.asarray(result.t, float), q=np.asarray(q, float),
                    q_ref=_opt(getattr(result, "q_ref", None)), arm=arm, model=model,
                    label=str(meta.get("label", getattr(result, "label", "run"))),
                    controller=_controller_name(meta.get("controller")), payload=payload,
-                   payload_pos=_opt(ppos) if payload is not None and payload.mode == "loose"
-                   else None, source="simulated")
+                   payload_pos=ppos if payload is not None and payload.mode == "loose" else None,
+                   source=str(meta.get("source") or ("recorded" if hasattr(result, "stop_reason")
+                                                     else "simulated")))
 
     @classmethod
     def from_log(cls, log, rig=None, label: str | None = None) -> "Scene":
@@ -389,21 +396,26 @@ def frame_indices(t: np.ndarray, fps: float, speed: float = 1.0, start: float | 
 
 
 # --------------------------------------------------------------------------- writers
+def _ffmpeg():
+    """The imageio_ffmpeg module and its ffmpeg binary, or a clear AnimationError."""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise AnimationError(
+            "writing an MP4 needs ffmpeg from the imageio-ffmpeg package, which is not "
+            "installed: pip install 'softarm[anim]' (or write a .gif)") from None
+    try:
+        exe = imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError as exc:
+        raise AnimationError(f"no ffmpeg binary found for the MP4 ({exc}); reinstall "
+                             "imageio-ffmpeg or set IMAGEIO_FFMPEG_EXE (or write a .gif)"
+                             ) from None
+    return imageio_ffmpeg, exe
+
+
 class _Mp4Writer:
     def __init__(self, path: Path, size, fps: float):
-        try:
-            import imageio_ffmpeg
-        except ImportError:
-            raise AnimationError(
-                "writing an MP4 needs ffmpeg from the imageio-ffmpeg package, which is not "
-                "installed: pip install 'softarm[anim]' (or write a .gif)") from None
-        try:
-            exe = imageio_ffmpeg.get_ffmpeg_exe()
-        except RuntimeError as exc:
-            raise AnimationError(f"no ffmpeg binary found for the MP4 ({exc}); reinstall "
-                                 "imageio-ffmpeg or set IMAGEIO_FFMPEG_EXE (or write a .gif)"
-                                 ) from None
-        self.exe = exe
+        imageio_ffmpeg, self.exe = _ffmpeg()
         self.gen = imageio_ffmpeg.write_frames(
             str(path), size, fps=fps, codec="libx264", pix_fmt_in="rgba",
             pix_fmt_out="yuv420p", quality=None, bitrate=None, macro_block_size=2,
@@ -494,6 +506,8 @@ def animate(source, out, *, speed: float = 1.0, fps: float | None = None,
     width = DEFAULT_WIDTH[suffix] if width is None else width
     if not (isinstance(width, (int, np.integer)) and width >= 320 and width % 2 == 0):
         raise AnimationError(f"width must be an even number of pixels >= 320 (got {width!r})")
+    if suffix == ".mp4":
+        _ffmpeg()     # before any work: a missing ffmpeg is said at once
     scene = Scene.of(source, rig=rig)
     idx, times = frame_indices(scene.t, fps, speed, start, end)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -400,7 +400,7 @@ h1 { font-size: 1.6em; } h2 { margin-top: 2em; border-bottom: 1px solid #ddd; }
 table { border-collapse: collapse; margin: 0.5em 0 1em 0; }
 td, th { border: 1px solid #bbb; padding: 3px 8px; text-align: right; vertical-align: top; }
 th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
-td.text { text-align: left; }
+td.text, th.text { text-align: left; }
 .ok { color: #060; } .no { color: #a00; }
 figure { margin: 0.5em 0 1.5em 0; } figure img { max-width: 100%; }
 figcaption { font-size: 0.92em; color: #333; }
@@ -439,7 +439,9 @@ def _numeric(v) -> bool:
 
 def _table(header: Sequence[str], rows: Sequence[Sequence], caption: str = "") -> str:
     esc = html.escape
-    head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    first = rows[0] if rows else []
+    head = "".join(f"<th{'' if j < len(first) and _numeric(first[j]) or not j else ' class=text'}>"
+                   f"{esc(h)}</th>" for j, h in enumerate(header))
     body = "".join("<tr>" + "".join(
         f"<td{'' if _numeric(v) or not j else ' class=text'}>{esc(_fmt_value(v))}</td>"
         for j, v in enumerate(row)) + "</tr>" for row in rows)
@@ -510,7 +512,7 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
             "yes" if r["stable"] else "NO")) + "</tr>"
         for _, r in df.iterrows())
     check_rows = "".join(
-        f"<tr><td>{esc(c)}</td><td class={'ok' if h else 'no'}>{'reproduced' if h else 'not reproduced'}"
+        f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>{'reproduced' if h else 'not reproduced'}"
         f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)
     data = viewer_data(results)
     index = {g["key"]: i for i, g in enumerate(data["groups"])}
@@ -550,7 +552,7 @@ does. The base frame has +z pointing down along gravity: the arm hangs from its 
 <table><tr><th>data ID</th><th>mean task [mm]</th><th>paper [mm]</th><th>std</th><th>RMS</th>
 <th>max</th><th>mean actuator [mm]</th><th>saturated ticks</th><th>stable</th></tr>{rows}</table>
 <h2>The paper's findings, checked</h2>
-<table><tr><th>claim</th><th>simulation</th><th>evidence (mean task error, mm)</th></tr>{check_rows}</table>
+<table><tr><th>claim</th><th class=text>simulation</th><th class=text>evidence (mean task error, mm)</th></tr>{check_rows}</table>
 <h2>Unstable runs</h2><ul>{unstable_html}</ul>
 <h2>Boxplot (Fig. 11)</h2>
 <figure><img alt="boxplot of the L2 errors" src='data:image/png;base64,{box}'>

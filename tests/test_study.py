@@ -77,5 +77,7 @@ def test_report_lists_every_controller_setup(tmp_path):
                                        "--duration", "3.5", "--out", str(out)])
     assert result.exit_code == 0, result.output
     html = (out / "report.html").read_text()
-    assert "AP-L2-3" in html and "&quot;runs&quot;" in html and "Lambda" in html
+    # the controllers' table: one row per set-up, with its gains and the runs it drove
+    assert "AP-L2-3" in html and "<caption" in html and ">Controllers</caption>" in html
+    assert "Lambda = 8" in html
     assert "ω = 3 rad/s" in html and "200 g loosely attached" in html

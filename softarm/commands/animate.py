@@ -65,6 +65,8 @@ def animate(log, out, speed, fps, width, start, end, rig_spec):
                                  end=end, rig=rig_spec, progress=progress)
         except AnimationError as exc:
             raise click.ClickException(str(exc)) from None
+        except OSError as exc:   # an output folder that cannot be written, a full disk
+            raise click.ClickException(f"cannot write {out}: {exc}") from None
     wall = time.perf_counter() - t0
     click.echo(f"wrote {info.path} ({info.frames} frames, {info.size[0]}x{info.size[1]}, "
                f"{info.fps:g} fps, {info.run_seconds:.1f} s of run at {info.speed:g}x) in "

@@ -111,7 +111,8 @@
       return {run: r, canvas: canvas, caption: cap};
     });
     root.appendChild(row);
-    root.appendChild(el("div", {"class": "sv-hint"}, "Drag a view to orbit and scroll to zoom (both views turn together); the slider scrubs the run time. " +
+    var both = this.runs.length > 1 ? " (the views turn together)" : "";
+    root.appendChild(el("div", {"class": "sv-hint"}, "Drag a view to orbit and scroll to zoom" + both + "; the slider scrubs the run time. " +
       "Base frame: +z points down along gravity (blue axis); the dashed black curve is the desired path."));
 
     this.button.addEventListener("click", function () { self.toggle(); });
