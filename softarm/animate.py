@@ -561,7 +561,7 @@ class _Drawer:
         # the trail at <= 100 points per second of run time, plus the exact current tip
         t = scene.t
         stride = max(1, int(round(0.01 / max(np.median(np.diff(t)), 1e-9)))) if t.size > 1 else 1
-        self.trail_idx = np.arange(0, t.size, stride)
+        self.trail_idx = np.arange(int(idx[0]), t.size, stride)   # from the window's start
         self.tips, self.desired = tips, desired
         self.payload_note = ""
         self.pay = None
@@ -635,7 +635,8 @@ class _Drawer:
 
         # ---- errors over time
         if self.err is not None:
-            top = float(np.nanmax([self.err["task"].max(), self.err["actuator"].max()]))
+            win = slice(int(idx[0]), int(idx[-1]) + 1)
+            top = float(np.nanmax([self.err["task"][win].max(), self.err["actuator"][win].max()]))
             aer.set_ylim(0, 1.1 * top + 0.5)
             a["etask"], = aer.plot([], [], color=color, lw=1.0, label="task |FK(q) - p_d|",
                                    **kw)
