@@ -240,7 +240,8 @@ class TrackingResult(_RunStatus):
         return ExperimentLog.from_arrays(
             self.t, meta=meta, p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas,
             qd=self.qd_meas, counts=self.counts.astype(float), q_ref=self.q_ref, tau=self.tau,
-            q_true=self.q, saturated=self.saturated.astype(float), **extra)
+            q_true=self.q, saturated=self.saturated.astype(float),
+            **{f"payload_pos_{i + 1}": self.payload_pos[:, i] for i in range(3)}, **extra)
 
     def save(self, directory) -> dict:
         """Write ``<label>.csv`` + ``<label>.json`` (log format) and ``<label>-metrics.json``."""
@@ -254,6 +255,11 @@ class TrackingResult(_RunStatus):
         mpath.write_text(json.dumps({"label": self.label, "status": self.message,
                                      **self.metrics()}, indent=2, default=_json_default))
         return {"csv": csv, "json": side, "metrics": mpath}
+
+    def animate(self, out, **kw):
+        """Render the run as an MP4 or GIF (see `softarm.animate.animate` for the options)."""
+        from .animate import animate
+        return animate(self, out, **kw)
 
     def plot(self, other: "TrackingResult | None" = None):
         """The paper's tracking figure (l1, l2, l3; XY; XYZ) for this run (and `other`)."""
