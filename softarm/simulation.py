@@ -241,7 +241,13 @@ class TrackingResult(_RunStatus):
             self.t, meta=meta, p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas,
             qd=self.qd_meas, counts=self.counts.astype(float), q_ref=self.q_ref, tau=self.tau,
             q_true=self.q, saturated=self.saturated.astype(float),
-            **{f"payload_pos_{i + 1}": self.payload_pos[:, i] for i in range(3)}, **extra)
+            **self._payload_columns(), **extra)
+
+    def _payload_columns(self) -> dict:
+        # a loose payload's position (for the animation); nothing for none or rigid
+        if self.meta.get("payload", {}).get("mode") != "loose":
+            return {}
+        return {f"payload_pos_{i + 1}": self.payload_pos[:, i] for i in range(3)}
 
     def save(self, directory) -> dict:
         """Write ``<label>.csv`` + ``<label>.json`` (log format) and ``<label>-metrics.json``."""
