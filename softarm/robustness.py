@@ -56,16 +56,20 @@ class RobustnessResult:
     table: "object"          # pandas DataFrame: controller, sample, mean_task_mm, ..., stable
 
     def summary(self):
-        """Per controller: median / p90 / max of the mean task error [mm], unstable fraction."""
+        """Per controller: the unstable fraction over all rigs, and median / p90 / max of the
+        mean task error [mm] over the rigs on which it stayed stable only (an unstable run's
+        error up to its divergence is not a tracking error); the column names say so."""
         df = self.table
         out = df.groupby("controller").agg(
-            median_task_mm=("mean_task_mm", "median"),
-            p90_task_mm=("mean_task_mm", lambda x: float(np.nanpercentile(x, 90))),
-            max_task_mm=("mean_task_mm", "max"),
-            unstable_fraction=("stable", lambda s: float(1 - np.mean(s))),
-            saturated_ticks_median=("saturated_ticks", "median"),
-            samples=("stable", "size"))
-        return out
+            samples=("stable", "size"), stable_runs=("stable", "sum"),
+            unstable_fraction=("stable", lambda s: float(1 - np.mean(s))))
+        ok = df[df.stable.astype(bool)]
+        err = ok.groupby("controller").agg(
+            median_task_mm_stable=("mean_task_mm", "median"),
+            p90_task_mm_stable=("mean_task_mm", lambda x: float(np.nanpercentile(x, 90))),
+            max_task_mm_stable=("mean_task_mm", "max"),
+            saturated_ticks_median_stable=("saturated_ticks", "median"))
+        return out.join(err)
 
     def plot(self):
         from matplotlib.figure import Figure

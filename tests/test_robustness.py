@@ -33,3 +33,19 @@ def test_cli_writes_files(tmp_path):
     assert r.exit_code == 0, r.output
     for f in ("robustness.csv", "robustness-summary.csv", "robustness.png"):
         assert (tmp_path / f).stat().st_size > 100
+
+
+def test_summary_error_statistics_leave_out_unstable_runs():
+    import pandas as pd
+    from softarm.robustness import RobustnessResult
+    table = pd.DataFrame({"controller": ["AP", "AP", "AP", "PDFL", "PDFL"],
+                          "sample": [0, 1, 2, 0, 1],
+                          "mean_task_mm": [5.0, 7.0, 90.0, 20.0, 400.0],
+                          "saturated_ticks": [0, 2, 50, 1, 80],
+                          "stable": [True, True, False, True, False]})
+    s = RobustnessResult(scenario={}, spread=0.2, seed=0, table=table).summary()
+    assert s.loc["AP", "median_task_mm_stable"] == 6.0
+    assert s.loc["AP", "max_task_mm_stable"] == 7.0
+    assert s.loc["PDFL", "median_task_mm_stable"] == 20.0
+    assert s.loc["AP", "unstable_fraction"] == pytest.approx(1 / 3)
+    assert s.loc["PDFL", "stable_runs"] == 1 and s.loc["PDFL", "samples"] == 2
