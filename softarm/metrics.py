@@ -45,9 +45,11 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
     -------
     dict
         ``mean/std/rms/max`` of ``task``, ``task_true``, ``actuator`` and ``actuator_true``
-        errors [mm], ``saturated_ticks`` (ticks with at least one actuator saturated),
-        ``saturation_events`` (actuator-ticks), ``stable``, ``status``, ``transient_s`` and
-        ``samples`` (number of samples in the statistics).
+        errors [mm], ``saturated_ticks`` (ticks with at least one actuator saturated) and
+        ``saturation_events`` (actuator-ticks), both over the same samples as the error
+        statistics, ``saturated_ticks_total`` over the whole run (start-up included),
+        ``stable``, ``status``, ``transient_s`` and ``samples`` (number of samples in the
+        statistics).
     """
     if transient is None:
         transient = result.meta.get("ramp", 0.0) + DEFAULT_SETTLE
@@ -60,8 +62,10 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
     out = {"transient_s": float(transient), "samples": int(keep.sum())}
     for name, e in error_series(result).items():
         out.update(_stats(e[keep] * 1e3, name))
-    out["saturated_ticks"] = int(np.count_nonzero(result.saturated))
-    out["saturation_events"] = int(result.saturated.sum())
+    sat = np.asarray(result.saturated)
+    out["saturated_ticks"] = int(np.count_nonzero(sat[keep]))
+    out["saturation_events"] = int(sat[keep].sum())
+    out["saturated_ticks_total"] = int(np.count_nonzero(sat))
     out["stable"] = bool(result.stable)
     out["status"] = result.message
     return out

@@ -18,4 +18,14 @@ def test_statistics_of_a_known_error():
     assert abs(m["rms_task_mm"] - np.sqrt(5.0)) < 1e-9
     assert abs(m["max_task_mm"] - 3.0) < 1e-9
     assert abs(m["mean_actuator_mm"] - 5.0) < 1e-9
-    assert m["stable"] is True and m["saturated_ticks"] == int(np.count_nonzero(res.saturated))
+    assert m["stable"] is True
+
+
+def test_saturation_is_counted_over_the_error_window():
+    res = simulate(AdaptivePassivity(), "paper-rig", duration=4.0)
+    res.saturated = np.zeros_like(res.saturated)
+    res.saturated[100:110] = 1          # start-up, inside the transient
+    res.saturated[2000:2005] = 2        # after it
+    m = tracking_metrics(res, transient=1.0)
+    assert m["saturated_ticks"] == 5 and m["saturation_events"] == 10
+    assert m["saturated_ticks_total"] == 15
