@@ -21,13 +21,14 @@ from typing import Sequence
 
 import numpy as np
 
-from ..actuation import force_to_pressure
+from ..actuation import Regulator, force_to_pressure
 from ..parameters import Arm
 
 __all__ = ["Controller", "CompiledController", "PythonController", "DEFAULT_P_RANGE"]
 
-#: realisable pressure range of the ITV1031 regulators [Pa]
-DEFAULT_P_RANGE = (5e3, 5e5)
+#: realisable pressure range of the ITV1031 regulators [Pa] (the `Regulator` defaults: one
+#: place for the 5 kPa - 0.5 MPa range)
+DEFAULT_P_RANGE = (Regulator.p_min, Regulator.p_max)
 
 
 class Controller(abc.ABC):
