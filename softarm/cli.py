@@ -205,12 +205,13 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
 
 def _register_commands() -> None:
     # commands that live in their own modules (softarm/commands/)
+    from .commands.calibrate import calibrate
     from .commands.excite import excite
     from .commands.identify import identify
     from .commands.rig import rig, run
     from .commands.validate import validate_kinematics
 
-    for cmd in (excite, identify, validate_kinematics, rig, run):
+    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run):
         main.add_command(cmd)
 
 

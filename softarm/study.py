@@ -23,12 +23,19 @@ from .simulation import TrackingResult, simulate
 
 __all__ = ["Scenario", "paper_scenarios", "run_study", "PAPER_TABLE_II", "run_scenario"]
 
+def _read_table_ii() -> dict:
+    """The paper's Table II from the package data file ``softarm/data/table2.csv``."""
+    import csv
+    from importlib import resources
+
+    text = resources.files("softarm").joinpath("data/table2.csv").read_text()
+    return {row["label"]: (float(row["mean_task_mm"]) if row["mean_task_mm"].strip() else None)
+            for row in csv.DictReader(text.splitlines())}
+
+
 #: Table II of the paper: mean task-space L2 error [mm]; PDFL-L5-3 went unstable (None).
-PAPER_TABLE_II = {
-    "AP-F-1": 6.81, "PDFL-F-1": 30.58, "AP-F-3": 11.01, "PDFL-F-3": 38.11,
-    "AP-L2-1": 6.72, "PDFL-L2-1": 27.28, "AP-L2-3": 10.65, "PDFL-L2-3": 38.06,
-    "AP-L5-1": 8.51, "PDFL-L5-1": 26.17, "AP-L5-3": 11.28, "PDFL-L5-3": None,
-}
+#: Read from ``softarm/data/table2.csv`` (the file `softarm calibrate --paper` fits).
+PAPER_TABLE_II = _read_table_ii()
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1077 @@
+"""Digital-twin calibration: fit bounded rig-mismatch parameters to an observed Table II.
+
+`softarm paper` runs the paper's 12-run study (`softarm.study`) on a simulated rig. This
+module turns it around: given the mean task-space errors a rig *showed* (the paper's Table II,
+or any subset of its 12 cells in the columns of ``table.csv``), it searches the rig-file values
+named as free (bounded, each with its provenance) for the rig whose simulated study reproduces
+them, and says which of those values the data does not pin down.
+
+Pieces, each usable alone:
+
+- `read_observed(path)` / `paper_observed()`: the observed table (``label, mean_task_mm,
+  stable``), with errors that name the file, line and column.
+- `REGISTRY`, `DEFAULT_FREE`, `resolve_free(names, rig)`, `apply_free(rig, free, x)`: named,
+  bounded rig parameters. A name is a rig-file key: a flat arm key (``piston_area``), a table
+  field (``regulator.time_constant``), a per-actuator list field as one common factor
+  (``stiffness``) or one entry of it (``stiffness[0]``). Any numeric field of any rig table
+  resolves; bounds come from the registry or are given inline (``name=LO:HI``).
+- `cell_loss`, `study_loss`: squared log-ratio of the mean errors plus a penalty where the
+  stability verdicts disagree.
+- `calibrate(observed, ...) -> CalibrationResult`: scipy's differential evolution over the
+  free parameters (seeded, bounded, candidates evaluated in forked worker processes), every
+  evaluation recorded; `CalibrationResult.save(dir)` writes ``calibrated.toml``,
+  ``calibration.csv``, ``evaluations.csv``, ``convergence.png``, ``calibration.json`` and
+  ``report.html``.
+
+Every value this fits is a *fit to the observed table*, not a measurement; the written rig
+file says so next to each fitted value. See ``docs/calibration.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import difflib
+import fnmatch
+import math
+import multiprocessing as mp
+import os
+import re
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .parameters import Arm
+from .plant import RigModel, load_rig
+from .study import Scenario, paper_scenarios, run_scenario
+
+__all__ = ["ObservedCell", "ObservedTable", "ObservedTableError", "read_observed",
+           "paper_observed", "Bound", "REGISTRY", "DEFAULT_FREE", "FreeParameter",
+           "resolve_free", "apply_free", "cell_loss", "study_loss", "STABILITY_PENALTY",
+           "CalibrationResult", "calibrate", "DEFAULT_BUDGET", "DEFAULT_DURATION",
+           "DEFAULT_BASE"]
+
+#: rig the search starts from (see docs/calibration.md: the identified model, so that every
+#: departure from it is fitted rather than assumed)
+DEFAULT_BASE = "nominal"
+#: study evaluations (one evaluation = every fitted and held-out cell simulated once)
+DEFAULT_BUDGET = 240
+#: simulated seconds per run, as `softarm paper`
+DEFAULT_DURATION = 20.0
+#: loss of one cell whose stability verdict disagrees with the observation; equal to the
+#: squared log-ratio of a factor e (2.72) error, so a wrong verdict costs more than any
+#: plausible error mismatch but does not swamp the other cells
+STABILITY_PENALTY = 1.0
+
+_LABELS = tuple(s.label for s in paper_scenarios())
+_YES = {"yes", "y", "true", "1"}
+_NO = {"no", "n", "false", "0"}
+
+
+# =========================================================================== observed table
+class ObservedTableError(ValueError):
+    """An observed table that cannot be read; the message names file, line and column."""
+
+
+@dataclass(frozen=True)
+class ObservedCell:
+    """One observed cell of Table II.
+
+    Parameters
+    ----------
+    label : str
+        The paper's data ID (``AP-L5-3``).
+    mean_task_mm : float or None
+        Mean task-space L2 error after the transient [mm]; None where the run was unstable.
+    stable : bool
+    line : int
+        Line of the source file (0 for tables built in code).
+    """
+
+    label: str
+    mean_task_mm: float | None
+    stable: bool
+    line: int = 0
+
+
+@dataclass(frozen=True)
+class ObservedTable:
+    """Observed cells in the paper's order, and where they came from."""
+
+    cells: tuple[ObservedCell, ...]
+    source: str
+
+    @property
+    def labels(self) -> list[str]:
+        return [c.label for c in self.cells]
+
+    def __getitem__(self, label: str) -> ObservedCell:
+        for c in self.cells:
+            if c.label == label:
+                return c
+        raise KeyError(label)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, float | None],
+                     source: str = "table given in code") -> "ObservedTable":
+        """From ``{label: mean_task_mm or None (unstable)}``."""
+        cells = []
+        for label, v in values.items():
+            _check_label(label, source)
+            if v is not None and not (math.isfinite(float(v)) and float(v) > 0):
+                raise ObservedTableError(f"{source}: {label}: mean_task_mm must be a positive "
+                                         f"number of mm or None (unstable) (got {v!r})")
+            cells.append(ObservedCell(label, None if v is None else float(v), v is not None))
+        return cls(_paper_order(cells), source)
+
+
+def _check_label(label: str, where: str) -> None:
+    if label in _LABELS:
+        return
+    close = difflib.get_close_matches(label.upper(), [x.upper() for x in _LABELS], n=1)
+    hint = ""
+    if close:
+        hint = f" (did you mean '{_LABELS[[x.upper() for x in _LABELS].index(close[0])]}'?)"
+    raise ObservedTableError(f"{where}: unknown label {label!r}{hint}; the study's labels are "
+                             f"{', '.join(_LABELS)}")
+
+
+def _paper_order(cells):
+    return tuple(sorted(cells, key=lambda c: _LABELS.index(c.label)))
+
+
+def read_observed(path: str | Path) -> ObservedTable:
+    """Read an observed Table II: CSV with columns ``label, mean_task_mm, stable``.
+
+    The columns are those of `softarm paper`'s ``table.csv`` (other columns are ignored).
+    ``mean_task_mm`` is in mm and empty where the run was unstable; ``stable`` is yes/no
+    (true/false, 1/0 accepted). Rows may be any subset of the 12 labels, in any order.
+
+    Raises
+    ------
+    ObservedTableError
+        Naming the file, line and column: missing file or columns, an empty table, an unknown
+        or duplicated label, a non-numeric or non-positive error, a stable run without an
+        error or an unstable one with an error.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ObservedTableError(f"{p}: no such file")
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ObservedTableError(f"{p}: cannot read: {exc}") from None
+    lines = text.splitlines()
+    if not any(s.strip() for s in lines):
+        raise ObservedTableError(f"{p}: the file is empty; expected a header "
+                                 "'label,mean_task_mm,stable' and one row per observed cell")
+    reader = csv.reader(lines)
+    header, header_line = None, 0
+    for header_line, row in enumerate(reader, start=1):
+        if any(c.strip() for c in row):
+            header = [c.strip() for c in row]
+            break
+    cols = {}
+    for name in ("label", "mean_task_mm", "stable"):
+        if name not in header:
+            close = difflib.get_close_matches(name, header, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ObservedTableError(
+                f"{p} line {header_line}: missing column '{name}'{hint}; the header must have "
+                f"label, mean_task_mm, stable (got {', '.join(header) or 'nothing'})")
+        cols[name] = header.index(name)
+    cells, seen = [], {}
+    for lineno, row in enumerate(reader, start=header_line + 1):
+        if not any(c.strip() for c in row):
+            continue
+        where = f"{p} line {lineno}"
+        if len(row) < len(header):
+            raise ObservedTableError(f"{where}: {len(row)} fields, the header has {len(header)}")
+        label = row[cols["label"]].strip()
+        try:
+            _check_label(label, f"{where} column 'label'")
+        except ObservedTableError:
+            raise
+        if label in seen:
+            raise ObservedTableError(f"{where} column 'label': {label} is listed twice "
+                                     f"(first on line {seen[label]})")
+        seen[label] = lineno
+        st = row[cols["stable"]].strip().lower()
+        if st in _YES:
+            stable = True
+        elif st in _NO:
+            stable = False
+        else:
+            raise ObservedTableError(f"{where} column 'stable': expected yes or no "
+                                     f"(got {row[cols['stable']]!r})")
+        raw = row[cols["mean_task_mm"]].strip()
+        value = None
+        if raw:
+            try:
+                value = float(raw)
+            except ValueError:
+                raise ObservedTableError(f"{where} column 'mean_task_mm': not a number: "
+                                         f"{raw!r} (mm; leave it empty for an unstable run)"
+                                         ) from None
+            if not (math.isfinite(value) and value > 0):
+                raise ObservedTableError(f"{where} column 'mean_task_mm': must be a positive, "
+                                         f"finite error in mm (got {raw!r})")
+        if stable and value is None:
+            raise ObservedTableError(f"{where} column 'mean_task_mm': empty, but stable is "
+                                     "'yes'; a stable run needs its mean error [mm]")
+        if not stable and value is not None:
+            raise ObservedTableError(f"{where} column 'mean_task_mm': {raw} given for a run "
+                                     "marked stable 'no'; leave it empty for an unstable run")
+        cells.append(ObservedCell(label, value, stable, lineno))
+    if not cells:
+        raise ObservedTableError(f"{p}: no data rows after the header (line {header_line})")
+    return ObservedTable(_paper_order(cells), str(p))
+
+
+def paper_observed() -> ObservedTable:
+    """The paper's Table II, from the package data file ``softarm/data/table2.csv``."""
+    from importlib import resources
+
+    with resources.as_file(resources.files("softarm").joinpath("data/table2.csv")) as f:
+        table = read_observed(f)
+    return ObservedTable(table.cells, "the paper's Table II (softarm/data/table2.csv)")
+
+
+def _as_observed(observed) -> ObservedTable:
+    if isinstance(observed, ObservedTable):
+        return observed
+    if isinstance(observed, str) and observed == "paper":
+        return paper_observed()
+    if isinstance(observed, Mapping):
+        return ObservedTable.from_mapping(observed)
+    return read_observed(observed)
+
+
+# =========================================================================== free parameters
+@dataclass(frozen=True)
+class Bound:
+    """Bounds and provenance of one free rig parameter.
+
+    Parameters
+    ----------
+    lower, upper : float
+        Search interval: the value itself (``kind="value"``) or a factor on the base rig's
+        value (``kind="scale"``, used for per-actuator lists: one factor scales all three).
+    kind : {"value", "scale"}
+    unit : str
+        Unit of the value (``"-"`` for a factor).
+    source : str
+        Why these bounds: a datasheet class, a paper, or "assumed: ...".
+    """
+
+    lower: float
+    upper: float
+    kind: str = "value"
+    unit: str = ""
+    source: str = "assumed"
+
+    def __post_init__(self):
+        if self.kind not in ("value", "scale"):
+            raise ValueError(f"bound kind must be 'value' or 'scale' (got {self.kind!r})")
+        if not (math.isfinite(self.lower) and math.isfinite(self.upper)
+                and self.lower < self.upper):
+            raise ValueError(f"bounds must be finite with lower < upper (got "
+                             f"{self.lower!r}, {self.upper!r})")
+
+
+#: Known free parameters with physically plausible bounds and where the bounds come from.
+#: A per-actuator list field (``stiffness``) is fitted as one common factor; ``stiffness[i]``
+#: uses the same entry for actuator i alone. New rig-file fields need only an entry here.
+REGISTRY: dict[str, Bound] = {
+    "piston_area": Bound(
+        2.0e-4, 3.4e-4, "value", "m^2",
+        "assumed: nominal 2.6e-4 m^2 is itself assumed (two chambers of ~1.3e-4 m^2, MODEL.md "
+        "§5); the effective area of a fibre-reinforced chamber changes with its inflation, so "
+        "-25 %/+30 % is allowed"),
+    "stiffness": Bound(
+        0.7, 1.4, "scale", "-",
+        "assumed: factor on the identified 538.18 N/m (paper §V-B, one chirp on one actuator); "
+        "silicone stiffness depends on strain and temperature"),
+    "damping": Bound(
+        0.5, 2.0, "scale", "-",
+        "assumed: factor on the identified 130.42 N s/m (paper §V-B); damping is the least "
+        "certain identified value"),
+    "mass": Bound(
+        1.05, 1.50, "value", "kg",
+        "assumed: identified 1.17 kg (paper §V-B) -10 %, +0.33 kg for fittings, T-connectors, "
+        "tubes and encoder strings"),
+    "inertia_xx": Bound(2.5e-4, 1.0e-3, "value", "kg m^2", "assumed: thin plates, r = 3-5 cm"),
+    "inertia_zz": Bound(5.0e-4, 2.0e-3, "value", "kg m^2", "assumed: Izz ~ 2 Ixx"),
+    "hysteresis_alpha": Bound(0.0, 20.0, "value", "N/m",
+                              "assumed: identified 4.78 N/m (paper §V-B), 0 to 4x"),
+    "regulator.time_constant": Bound(
+        0.01, 0.20, "value", "s",
+        "SMC ITV1000-series datasheet class: response time <= 0.1 s without load; tubing and "
+        "the actuator volume slow it, so up to 0.2 s (upper part assumed)"),
+    "regulator.dead_time": Bound(
+        0.0, 0.05, "value", "s",
+        "assumed: regulator pilot valve plus a few metres of 4 mm tubing (~10 ms per 3 m at the "
+        "speed of sound)"),
+    "camera.latency": Bound(0.0, 0.1, "value", "s", "assumed"),
+    "velocity_filter.cutoff_hz": Bound(5.0, 200.0, "value", "Hz", "assumed"),
+}
+
+#: the free set `softarm calibrate` fits unless told otherwise (today's rig-file fields)
+DEFAULT_FREE = ("piston_area", "stiffness", "damping", "mass", "regulator.time_constant",
+                "regulator.dead_time")
+
+_NAME_RE = re.compile(r"^(?:(?P<table>[A-Za-z_]\w*)\.)?(?P<field>[A-Za-z_]\w*)"
+                      r"(?:\[(?P<index>\d+)\])?$")
+
+
+@dataclass(frozen=True)
+class FreeParameter:
+    """One resolved free parameter: where it lives in the rig and how it is searched.
+
+    ``table`` is ``"arm"`` for the flat arm keys; ``index`` is None for a scalar or a common
+    factor/value on a whole list, else one list entry. x (the optimiser's coordinate) is the
+    value itself (``kind="value"``) or the factor on the base rig's value (``kind="scale"``).
+    """
+
+    name: str
+    table: str
+    field: str
+    index: int | None
+    bound: Bound
+    base_value: float | tuple
+    bounds_source: str = "registry"
+
+    @property
+    def lower(self) -> float:
+        return self.bound.lower
+
+    @property
+    def upper(self) -> float:
+        return self.bound.upper
+
+    @property
+    def start(self) -> float:
+        """The base rig's x: 1 for a factor, else the base value (clipped into the bounds)."""
+        if self.bound.kind == "scale":
+            x = 1.0
+        else:
+            v = self.base_value
+            x = float(np.mean(v)) if isinstance(v, tuple) and self.index is None else (
+                float(v[self.index]) if isinstance(v, tuple) else float(v))
+        return min(max(x, self.lower), self.upper)
+
+    @property
+    def unit(self) -> str:
+        return self.bound.unit
+
+    def rig_value(self, x: float, current):
+        """The new field value for coordinate x, given the field's current value."""
+        if isinstance(current, tuple):
+            base = self.base_value
+            out = list(current)
+            idx = range(len(out)) if self.index is None else [self.index]
+            for i in idx:
+                out[i] = base[i] * x if self.bound.kind == "scale" else x
+            return tuple(out)
+        return float(self.base_value) * x if self.bound.kind == "scale" else float(x)
+
+    def describe(self) -> str:
+        what = "factor on the base value" if self.bound.kind == "scale" else self.unit
+        return f"{self.name} in [{self.lower:g}, {self.upper:g}] ({what})"
+
+
+def _tables(rig: RigModel) -> dict[str, object]:
+    return {f.name: getattr(rig, f.name) for f in dataclasses.fields(rig)
+            if f.name not in ("arm", "name")}
+
+
+def _field_value(rig: RigModel, table: str, name: str):
+    obj = rig.arm if table == "arm" else _tables(rig)[table]
+    return getattr(obj, name)
+
+
+def _known_names(rig: RigModel) -> list[str]:
+    names = list(Arm.field_names())
+    for t, obj in _tables(rig).items():
+        names += [f"{t}.{f.name}" for f in dataclasses.fields(obj) if f.init]
+    return names
+
+
+def resolve_free(names: str | Sequence[str] | None, rig: RigModel | str = DEFAULT_BASE
+                 ) -> list[FreeParameter]:
+    """Resolve free-parameter names against a rig.
+
+    Parameters
+    ----------
+    names : str or sequence of str, optional
+        Comma-separated string or list; None = `DEFAULT_FREE`. Each item is ``NAME`` or
+        ``NAME=LO:HI``; NAME is a flat arm key (``mass``), ``table.field``
+        (``regulator.time_constant``), a list field (``stiffness``: one common factor) or one
+        entry (``stiffness[2]``). Inline bounds replace the registry's (they are the value
+        itself for scalars, the factor for list fields unless the registry says otherwise).
+    rig : RigModel or str
+        The base rig (its values are the start point and the reference of factors).
+
+    Raises
+    ------
+    ValueError
+        Unknown name (with a did-you-mean), a non-numeric or integer field, an index out of
+        range, no bounds known and none given, bad or repeated names.
+    """
+    rig = load_rig(rig)
+    if names is None:
+        items = list(DEFAULT_FREE)
+    elif isinstance(names, str):
+        items = [s.strip() for s in names.split(",") if s.strip()]
+    else:
+        items = [str(s).strip() for s in names]
+    if not items:
+        raise ValueError("no free parameters given")
+    known = _known_names(rig)
+    tables = _tables(rig)
+    out: list[FreeParameter] = []
+    for item in items:
+        name, _, bounds_txt = item.partition("=")
+        name = name.strip()
+        m = _NAME_RE.match(name)
+        if not m:
+            raise ValueError(f"free parameter {item!r}: expected NAME, table.NAME, NAME[i] or "
+                             "any of these followed by =LO:HI")
+        table = m["table"] or "arm"
+        fname = m["field"]
+        key = fname if table == "arm" else f"{table}.{fname}"
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            if table != "arm" and table not in tables:
+                hint += f"; rig tables: {', '.join(tables)}"
+            raise ValueError(f"unknown free parameter {name!r}{hint}; flat arm keys: "
+                             f"{', '.join(Arm.field_names())}; table fields as "
+                             "table.field (e.g. regulator.time_constant)")
+        value = _field_value(rig, table, fname)
+        index = int(m["index"]) if m["index"] is not None else None
+        if isinstance(value, tuple):
+            if index is not None and not 0 <= index < len(value):
+                raise ValueError(f"free parameter {name!r}: index {index} out of range "
+                                 f"({key} has {len(value)} entries, 0-{len(value) - 1})")
+        elif index is not None:
+            raise ValueError(f"free parameter {name!r}: {key} is a single number, not a list")
+        elif isinstance(value, bool) or isinstance(value, int):
+            raise ValueError(f"free parameter {name!r}: {key} is an integer setting "
+                             f"({value!r}); only continuous values can be fitted")
+        elif not isinstance(value, float):
+            raise ValueError(f"free parameter {name!r}: {key} is not numeric ({value!r})")
+        reg = REGISTRY.get(name) or REGISTRY.get(key)
+        src = "registry"
+        if bounds_txt:
+            try:
+                lo, hi = (float(v) for v in bounds_txt.split(":"))
+            except ValueError:
+                raise ValueError(f"free parameter {item!r}: bounds must be LO:HI, two numbers "
+                                 "(e.g. piston_area=2.4e-4:3.0e-4)") from None
+            kind = reg.kind if reg else ("scale" if isinstance(value, tuple) and index is None
+                                         else "value")
+            unit = reg.unit if reg else ""
+            try:
+                reg = Bound(lo, hi, kind, unit, "bounds given by the user")
+            except ValueError as exc:
+                raise ValueError(f"free parameter {item!r}: {exc}") from None
+            src = "user"
+        if reg is None:
+            raise ValueError(f"free parameter {name!r}: no bounds known for {key}; give them "
+                             f"as {name}=LO:HI, or add {key!r} to softarm.calibration.REGISTRY")
+        if any(p.name == name for p in out):
+            raise ValueError(f"free parameter {name!r} given twice")
+        clash = [p.name for p in out if p.table == table and p.field == fname
+                 and (p.index is None or index is None)]
+        if clash:
+            raise ValueError(f"free parameters {clash[0]!r} and {name!r} both set {key}")
+        if reg.kind == "scale" and value == 0 or (isinstance(value, tuple) and reg.kind == "scale"
+                                                   and index is not None and value[index] == 0):
+            raise ValueError(f"free parameter {name!r}: a factor on a base value of 0 does "
+                             "nothing; give value bounds instead")
+        out.append(FreeParameter(name, table, fname, index, reg, value, src))
+    return out
+
+
+def apply_free(rig: RigModel, free: Sequence[FreeParameter], x) -> RigModel:
+    """The rig with free parameter i set to coordinate x[i] (validated by the rig's types)."""
+    changes: dict[str, dict] = {}
+    for p, xi in zip(free, np.asarray(x, dtype=float)):
+        cur = changes.setdefault(p.table, {})
+        current = cur.get(p.field, _field_value(rig, p.table, p.field))
+        cur[p.field] = p.rig_value(float(xi), current)
+    parts = {}
+    for table, ch in changes.items():
+        if table == "arm":
+            parts["arm"] = rig.arm.replace(**ch)
+        else:
+            parts[table] = dataclasses.replace(getattr(rig, table), **ch)
+    return rig.replace(**parts)
+
+
+# =========================================================================== loss
+def cell_loss(obs_mm: float | None, obs_stable: bool, sim_mm: float | None,
+              sim_stable: bool, penalty: float = STABILITY_PENALTY) -> float:
+    """Loss of one cell: ``log(sim / obs)^2`` if both stable, 0 if both unstable, else `penalty`.
+
+    A simulated divergence is a result (a verdict), not an error of the search.
+    """
+    if obs_stable and sim_stable and sim_mm is not None and math.isfinite(sim_mm) \
+            and sim_mm > 0:
+        return math.log(sim_mm / obs_mm) ** 2
+    if not obs_stable and not sim_stable:
+        return 0.0
+    return float(penalty)
+
+
+def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=None,
+               penalty: float = STABILITY_PENALTY) -> float:
+    """Mean `cell_loss` over `labels` (default: every observed cell).
+
+    Parameters
+    ----------
+    simulated : mapping
+        ``{label: (mean_task_mm or None, stable)}``.
+    """
+    labels = observed.labels if labels is None else list(labels)
+    if not labels:
+        return float("nan")
+    total = 0.0
+    for lab in labels:
+        o = observed[lab]
+        mm, st = simulated[lab][:2]
+        total += cell_loss(o.mean_task_mm, o.stable, mm, st, penalty)
+    return total / len(labels)
+
+
+# =========================================================================== evaluation
+@dataclass(frozen=True)
+class _Problem:
+    """What one evaluation needs (picklable; a module global in the forked workers)."""
+
+    observed: ObservedTable
+    fitted: tuple[str, ...]
+    held_out: tuple[str, ...]
+    base: RigModel
+    model: Arm
+    free: tuple[FreeParameter, ...]
+    duration: float
+    seed: int
+
+    def simulate(self, x, labels=None) -> dict[str, tuple]:
+        """``{label: (mean_task_mm or None, stable, message)}`` of the rig at x."""
+        rig = apply_free(self.base, self.free, x)
+        scen = {s.label: (i, s) for i, s in enumerate(paper_scenarios())}
+        out = {}
+        for lab in (labels if labels is not None else self.fitted + self.held_out):
+            i, sc = scen[lab]
+            # seed + paper index, as run_study gives `softarm paper --seed`: the calibrated
+            # rig reproduces these numbers in the full study
+            r = run_scenario(sc, rig, self.model, self.duration, self.seed + i)
+            with warnings.catch_warnings():
+                # a run that diverged inside the transient has NaN statistics: a verdict
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mm = r.metrics()["mean_task_mm"]
+            ok = bool(r.stable) and math.isfinite(mm)
+            out[lab] = (float(mm) if ok else None, ok, r.message)
+        return out
+
+    def evaluate(self, x) -> tuple[float, dict]:
+        cells = self.simulate(x)
+        return study_loss(self.observed, cells, self.fitted), cells
+
+
+_PROBLEM: _Problem | None = None
+
+
+def _worker_eval(x):
+    return _PROBLEM.evaluate(x)
+
+
+class _Recorder:
+    """Map-like `workers` for differential_evolution that records every evaluation.
+
+    It evaluates the candidates with the problem's own `evaluate` (which returns the loss and
+    the cells; the optimiser's `func` returns only the loss of the same x) and stops charging
+    the budget: once it is spent, further candidates get +inf without being simulated.
+    """
+
+    def __init__(self, problem: _Problem, pool, budget: int, progress):
+        self.problem, self.pool, self.budget, self.progress = problem, pool, budget, progress
+        self.records: list[dict] = []
+        self._cache: dict[tuple, float] = {}
+
+    @property
+    def spent(self) -> int:
+        return len(self.records)
+
+    def run(self, xs) -> list[float]:
+        xs = [np.asarray(x, dtype=float) for x in xs]
+        todo = []
+        for x in xs:
+            k = tuple(x.tolist())
+            if k not in self._cache and k not in {tuple(t.tolist()) for t in todo}:
+                todo.append(x)
+        todo = todo[:max(0, self.budget - self.spent)]
+        if todo:
+            results = (self.pool.map(_worker_eval, todo) if self.pool is not None
+                       else map(self.problem.evaluate, todo))
+            for x, (loss, cells) in zip(todo, results):
+                self._cache[tuple(x.tolist())] = loss
+                self.records.append({"x": x.tolist(), "loss": loss, "cells": cells})
+                if self.progress:
+                    self.progress(self.spent, self.budget)
+        return [self._cache.get(tuple(x.tolist()), math.inf) for x in xs]
+
+    def __call__(self, func, iterable):
+        return self.run(list(iterable))
+
+
+def _de_sizes(n_free: int, budget: int) -> tuple[int, int]:
+    """(popsize multiplier, maxiter) so that popsize*n*(maxiter + 1) <= budget."""
+    pop = max(5, min(15, budget // (4 * n_free)))      # at least 3 generations after init
+    while pop * n_free > budget and pop > 1:
+        pop -= 1
+    maxiter = max(0, budget // (pop * n_free) - 1)
+    return pop, maxiter
+
+
+# =========================================================================== result
+@dataclass
+class CalibrationResult:
+    """Outcome of `calibrate`: the fitted rig, the per-cell comparison, every evaluation.
+
+    Attributes
+    ----------
+    rig : RigModel
+        The calibrated rig (the base rig with the best free values).
+    base : RigModel
+    free : list of FreeParameter
+    x : (n_free,) ndarray
+        Best coordinates (values, or factors for ``kind="scale"``).
+    loss : float
+        `study_loss` on the fitted cells at x.
+    loss_held_out : float
+        Same on the held-out cells (nan if none).
+    cells : dict
+        ``{label: (mean_task_mm or None, stable, message)}`` simulated at x.
+    observed : ObservedTable
+    fitted, held_out : list of str
+    evaluations : list of dict
+        ``{"x": [...], "loss": float, "cells": {...}}`` in evaluation order.
+    identifiability : list of dict
+        Per free parameter: spread of the near-best evaluations relative to the bounds and
+        a verdict (see `identifiability`).
+    settings : dict
+        Duration, seed, budget, jobs, hold-out pattern, timings, versions.
+    """
+
+    rig: RigModel
+    base: RigModel
+    free: list
+    x: np.ndarray
+    loss: float
+    loss_held_out: float
+    cells: dict
+    observed: ObservedTable
+    fitted: list
+    held_out: list
+    evaluations: list
+    identifiability: list
+    settings: dict = field(default_factory=dict)
+
+    # ------------------------------------------------------------ tables
+    def to_pandas(self):
+        """One row per observed cell: ``label, observed_mm, simulated_mm, stable_observed,
+        stable_simulated, held_out, ratio`` (mm; empty/NaN where unstable)."""
+        import pandas as pd
+
+        rows = []
+        for c in self.observed.cells:
+            mm, st, _msg = self.cells[c.label]
+            rows.append({"label": c.label, "observed_mm": c.mean_task_mm,
+                         "simulated_mm": mm, "stable_observed": "yes" if c.stable else "no",
+                         "stable_simulated": "yes" if st else "no",
+                         "held_out": "yes" if c.label in self.held_out else "no",
+                         "ratio": (mm / c.mean_task_mm if mm is not None and c.stable
+                                   else float("nan"))})
+        return pd.DataFrame(rows, columns=["label", "observed_mm", "simulated_mm",
+                                           "stable_observed", "stable_simulated", "held_out",
+                                           "ratio"])
+
+    def parameters(self):
+        """One row per free parameter: start, bounds, fitted value, change, identifiability."""
+        import pandas as pd
+
+        rows = []
+        for p, xi, ident in zip(self.free, self.x, self.identifiability):
+            rows.append({"name": p.name, "kind": p.bound.kind, "unit": p.unit,
+                         "start": p.start, "lower": p.lower, "upper": p.upper,
+                         "fitted": float(xi),
+                         "change_pct": 100.0 * (xi / p.start - 1.0) if p.start else float("nan"),
+                         "near_best_spread": ident["spread"], "pinned_down": ident["pinned"],
+                         "source": p.bound.source})
+        return pd.DataFrame(rows)
+
+    def history(self):
+        """Every evaluation: index, free coordinates, loss, best loss so far."""
+        import pandas as pd
+
+        names = [p.name for p in self.free]
+        df = pd.DataFrame([r["x"] for r in self.evaluations], columns=names)
+        df.insert(0, "evaluation", np.arange(1, len(df) + 1))
+        df["loss"] = [r["loss"] for r in self.evaluations]
+        df["best_loss"] = df["loss"].cummin()
+        return df
+
+    # ------------------------------------------------------------ figure
+    def plot(self):
+        """Convergence: loss of every evaluation and the best so far vs evaluations."""
+        from matplotlib.figure import Figure
+
+        h = self.history()
+        fig = Figure(figsize=(7, 4), layout="constrained")
+        ax = fig.add_subplot()
+        ax.scatter(h["evaluation"], h["loss"], s=6, color="0.6", label="each evaluation")
+        ax.step(h["evaluation"], h["best_loss"], where="post", color="tab:red", label="best")
+        ax.set_yscale("log")
+        ax.set_xlabel("study evaluations")
+        ax.set_ylabel("loss (mean squared log-ratio + stability penalty)")
+        ax.set_title(f"calibration of {len(self.free)} parameters on {len(self.fitted)} cells",
+                     fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+        return fig
+
+    # ------------------------------------------------------------ files
+    def provenance(self, short: bool = False) -> str:
+        """"fitted by softarm calibrate to <source>, cells ..., seed, duration, date"."""
+        s = self.settings
+        cells = (f"the {len(self.fitted)} listed at the top" if short
+                 else ", ".join(self.fitted))
+        return (f"fitted by softarm calibrate to {self.observed.source}, cells: {cells}; "
+                f"seed {s.get('seed')}, {s.get('duration_s')} s runs, {s.get('date')}")
+
+    def rig_toml(self) -> str:
+        """`calibrated.toml`: the complete rig, every fitted value commented."""
+        text = self.rig.to_toml()
+        notes: dict[tuple[str, str], list[str]] = {}
+        for p, xi in zip(self.free, self.x):
+            what = "factor" if p.bound.kind == "scale" else p.unit
+            sel = "" if p.index is None else f" (entry {p.index})"
+            notes.setdefault((p.table, p.field), []).append(
+                f"{p.name}{sel}: fitted {xi:.6g} {what} in [{p.lower:g}, {p.upper:g}], "
+                f"start {p.start:.6g}")
+        out = [
+            f"# softarm rig {self.rig.name!r}: a digital twin FITTED to an observed Table II, "
+            "not a measurement.",
+            f"# {self.provenance()}.",
+            f"# Base rig: {self.base.name}; free parameters: "
+            f"{', '.join(p.name for p in self.free)}; loss {self.loss:.4g} on "
+            f"{len(self.fitted)} cells"
+            + (f", held out: {', '.join(self.held_out)}" if self.held_out else "") + ".",
+            "# Values without a 'fitted' comment are the base rig's.",
+        ]
+        table = "arm"
+        for line in text.splitlines():
+            m = re.match(r"^\[(\w+)\]\s*$", line)
+            if m:
+                table = m.group(1)
+            k = re.match(r"^(\w+)\s*=", line)
+            if k and (table, k.group(1)) in notes:
+                for p in self.free:
+                    if (p.table, p.field) == (table, k.group(1)):
+                        out.append(f"# FITTED {notes[(table, k.group(1))].pop(0)}")
+                        out.append(f"#   bounds: {p.bound.source}")
+                out.append(f"#   {self.provenance(short=True)}")
+            out.append(line)
+        return "\n".join(out) + "\n"
+
+    def save(self, directory) -> dict[str, Path]:
+        """Write the calibration's files into `directory`; returns their paths."""
+        import json
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        written = {}
+        path = d / "calibrated.toml"
+        path.write_text(self.rig_toml())
+        written["calibrated.toml"] = path
+        df = self.to_pandas()
+        df.drop(columns=["ratio"]).to_csv(d / "calibration.csv", index=False)
+        written["calibration.csv"] = d / "calibration.csv"
+        self.history().to_csv(d / "evaluations.csv", index=False)
+        written["evaluations.csv"] = d / "evaluations.csv"
+        import io
+        import base64
+        buf = io.BytesIO()
+        self.plot().savefig(buf, format="png", dpi=110)
+        (d / "convergence.png").write_bytes(buf.getvalue())
+        written["convergence.png"] = d / "convergence.png"
+        (d / "calibration.json").write_text(json.dumps(self.to_json(), indent=2, default=str))
+        written["calibration.json"] = d / "calibration.json"
+        (d / "report.html").write_text(self.html(base64.b64encode(buf.getvalue()).decode()))
+        written["report.html"] = d / "report.html"
+        return written
+
+    def to_json(self) -> dict:
+        return {
+            "spec": {"observed": self.observed.source, "base_rig": self.base.name,
+                     "free": [{"name": p.name, "table": p.table, "field": p.field,
+                               "index": p.index, "kind": p.bound.kind, "unit": p.unit,
+                               "lower": p.lower, "upper": p.upper, "start": p.start,
+                               "bounds_source": p.bounds_source, "source": p.bound.source}
+                              for p in self.free],
+                     "fitted_cells": self.fitted, "held_out_cells": self.held_out,
+                     "stability_penalty": STABILITY_PENALTY},
+            "settings": self.settings,
+            "best": {p.name: float(x) for p, x in zip(self.free, self.x)},
+            "loss": self.loss, "loss_held_out": self.loss_held_out,
+            "evaluations": len(self.evaluations),
+            "cells": {k: {"simulated_mm": v[0], "stable": v[1], "status": v[2]}
+                      for k, v in self.cells.items()},
+            "identifiability": self.identifiability,
+        }
+
+    def html(self, png_b64: str | None = None) -> str:
+        """A small self-contained HTML page (the convergence figure embedded)."""
+        import html as _h
+
+        esc = _h.escape
+        if png_b64 is None:
+            import base64
+            import io
+            buf = io.BytesIO()
+            self.plot().savefig(buf, format="png", dpi=110)
+            png_b64 = base64.b64encode(buf.getvalue()).decode()
+        df = self.to_pandas()
+
+        def cell_rows(sub):
+            return "".join(
+                "<tr>" + "".join(f"<td>{esc(str(v))}</td>" for v in (
+                    r.label, _mm(r.observed_mm), _mm(r.simulated_mm),
+                    "" if math.isnan(r.ratio) else f"{r.ratio:.2f}",
+                    r.stable_observed, r.stable_simulated)) + "</tr>"
+                for r in sub.itertuples())
+
+        head = ("<tr><th>data ID</th><th>observed [mm]</th><th>simulated [mm]</th>"
+                "<th>sim/obs</th><th>stable (observed)</th><th>stable (simulated)</th></tr>")
+        fitted = df[df.held_out == "no"]
+        held = df[df.held_out == "yes"]
+        held_html = (f"<h3>Held out: predictions (not fitted)</h3><table>{head}"
+                     f"{cell_rows(held)}</table><p>loss on the held-out cells: "
+                     f"{self.loss_held_out:.4g}</p>") if len(held) else ""
+        prow = "".join(
+            "<tr>" + "".join(f"<td>{esc(str(v))}</td>" for v in (
+                r.name, f"{r.start:.4g}", f"[{r.lower:g}, {r.upper:g}]", f"{r.fitted:.4g}",
+                f"{r.change_pct:+.1f} %", r.unit, f"{r.near_best_spread:.2f}",
+                "yes" if r.pinned_down else "NO", r.source)) + "</tr>"
+            for r in self.parameters().itertuples())
+        s = self.settings
+        return f"""<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>softarm calibrate</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}}
+table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}
+td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
+<h2>Calibration: a rig fitted to an observed Table II</h2>
+<p>The values below are a <b>fit</b> to {esc(self.observed.source)}, not measurements. Base rig
+{esc(self.base.name)}; {len(self.evaluations)} study evaluations (differential evolution, seed
+{esc(str(s.get('seed')))}), {esc(str(s.get('duration_s')))} s per run, wall time
+{s.get('wall_s', float('nan')):.0f} s. Loss = mean over the fitted cells of
+(log(simulated/observed))<sup>2</sup>, plus {STABILITY_PENALTY:g} per cell whose stability
+verdict disagrees: {self.loss:.4g}.</p>
+<h3>Fitted cells</h3><table>{head}{cell_rows(fitted)}</table>
+{held_html}
+<h3>Free parameters</h3>
+<table><tr><th>name</th><th>start</th><th>bounds</th><th>fitted</th><th>change</th><th>unit</th>
+<th>near-best spread / bounds</th><th>pinned down</th><th>bounds source</th></tr>{prow}</table>
+<p>{esc(_ident_note())}</p>
+<h3>Convergence</h3><img src="data:image/png;base64,{png_b64}">
+</body></html>"""
+
+
+def _mm(v) -> str:
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
+
+
+#: near-best set: evaluations with loss <= best * (1 + IDENT_REL) + IDENT_ABS
+IDENT_REL, IDENT_ABS = 0.5, 0.005
+#: a parameter whose near-best points spread over more than this fraction of its bounds
+#: is reported as not pinned down by the data
+IDENT_SPREAD = 0.3
+
+
+def _ident_note() -> str:
+    return (f"Near-best spread: the 10-90 % range of the parameter over every evaluation whose "
+            f"loss is within best x {1 + IDENT_REL:g} + {IDENT_ABS:g}, as a fraction of its "
+            f"bounds; above {IDENT_SPREAD:g} the data does not pin the parameter down (other "
+            "values fit about as well). The points are those the optimiser visited, so a small "
+            "spread can also mean an unexplored direction.")
+
+
+def identifiability(free: Sequence[FreeParameter], evaluations: Sequence[dict]) -> list[dict]:
+    """Per free parameter: how far the near-best evaluations spread, relative to the bounds.
+
+    Returns ``[{"name", "spread", "low", "high", "n_near_best", "pinned"}]``: ``low``/``high``
+    are the 10th/90th percentiles of the parameter over the evaluations whose loss is within
+    ``best * (1 + IDENT_REL) + IDENT_ABS``; ``spread = (high - low) / (upper - lower)``;
+    ``pinned`` is ``spread <= IDENT_SPREAD`` (None when fewer than 5 such points).
+    """
+    losses = np.array([e["loss"] for e in evaluations], dtype=float)
+    xs = np.array([e["x"] for e in evaluations], dtype=float).reshape(len(evaluations), -1)
+    out = []
+    if not len(losses) or not np.isfinite(losses).any():
+        return [{"name": p.name, "spread": float("nan"), "low": float("nan"),
+                 "high": float("nan"), "n_near_best": 0, "pinned": None} for p in free]
+    best = np.nanmin(losses)
+    near = losses <= best * (1 + IDENT_REL) + IDENT_ABS
+    for j, p in enumerate(free):
+        v = xs[near, j]
+        lo, hi = (np.percentile(v, [10, 90]) if v.size else (np.nan, np.nan))
+        spread = float((hi - lo) / (p.upper - p.lower))
+        out.append({"name": p.name, "spread": spread, "low": float(lo), "high": float(hi),
+                    "n_near_best": int(near.sum()),
+                    "pinned": (bool(spread <= IDENT_SPREAD) if near.sum() >= 5 else None)})
+    return out
+
+
+# =========================================================================== calibrate
+def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
+              free: str | Sequence[str] | None = None, hold_out: str | Sequence[str] | None = None,
+              duration: float = DEFAULT_DURATION, jobs: int = 1, seed: int = 0,
+              budget: int = DEFAULT_BUDGET, model: Arm | None = None,
+              polish: bool = False,
+              progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
+    """Fit the free rig parameters so that the simulated study reproduces `observed`.
+
+    Parameters
+    ----------
+    observed : path, "paper", mapping or ObservedTable
+        The observed Table II: a CSV (`read_observed`), ``"paper"`` (the shipped Table II),
+        or ``{label: mean_task_mm or None}``.
+    rig : RigModel or str
+        Base rig: start point of the search and the values that are not free (default
+        ``nominal``, the identified model).
+    free : str or sequence of str, optional
+        Free parameters (`resolve_free`); default `DEFAULT_FREE`.
+    hold_out : str or sequence of str, optional
+        fnmatch patterns on the labels (``"*-3"``): matching cells are left out of the loss
+        and reported as predictions.
+    duration : float
+        Simulated seconds per run [s] (as `softarm paper --duration`).
+    jobs : int
+        Worker processes evaluating candidates (forked after compiling in this process).
+    seed : int
+        Seeds the optimiser and, as in `softarm paper --seed`, the runs (seed + paper index).
+    budget : int
+        Maximum number of study evaluations (each simulates every observed cell once).
+    model : Arm, optional
+        The controllers' model (default the ``nominal`` arm, as `softarm paper`).
+    polish : bool
+        Spend up to a quarter of the budget on a bounded Nelder–Mead from the best point.
+    progress : callable, optional
+        ``progress(evaluations_done, budget)``.
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    from scipy.optimize import differential_evolution, minimize
+
+    global _PROBLEM
+    obs = _as_observed(observed)
+    base = load_rig(rig)
+    params = resolve_free(free, base)
+    if duration <= 3.0:
+        raise ValueError(f"duration must exceed the 3 s transient the statistics leave out "
+                         f"(got {duration:g} s)")
+    budget = int(budget)
+    if budget < 2:
+        raise ValueError(f"budget must be >= 2 study evaluations (got {budget})")
+    patterns = [hold_out] if isinstance(hold_out, str) else list(hold_out or [])
+    held = [lab for lab in obs.labels if any(fnmatch.fnmatchcase(lab, pat) for pat in patterns)]
+    for pat in patterns:
+        if not any(fnmatch.fnmatchcase(lab, pat) for lab in obs.labels):
+            raise ValueError(f"hold-out pattern {pat!r} matches no observed label "
+                             f"({', '.join(obs.labels)})")
+    fitted = [lab for lab in obs.labels if lab not in held]
+    if not fitted:
+        raise ValueError(f"hold-out {patterns} leaves no cell to fit")
+    model = model if model is not None else RigModel.preset("nominal").arm
+    problem = _Problem(obs, tuple(fitted), tuple(held), base, model, tuple(params),
+                       float(duration), int(seed))
+    bounds = [(p.lower, p.upper) for p in params]
+    x0 = np.array([p.start for p in params])
+    t0, c0 = time.perf_counter(), time.process_time()
+    de_budget = budget - (budget // 4 if polish else 0)
+    popsize, maxiter = _de_sizes(len(params), max(1, de_budget - 1))
+    pool = None
+    jobs = max(1, min(int(jobs), os.cpu_count() or 1))
+    rec = _Recorder(problem, None, budget, progress)
+    rec.run([x0])            # compiles (or loads the numba cache) before forking
+    try:
+        if jobs > 1:
+            _PROBLEM = problem
+            pool = mp.get_context("fork").Pool(jobs)
+            rec.pool = pool
+        rec.budget = min(budget, 1 + de_budget)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # +inf beyond the budget
+            differential_evolution(
+                lambda x: 0.0, bounds, x0=x0, seed=seed, popsize=popsize, maxiter=maxiter,
+                init="latinhypercube", updating="deferred", workers=rec, polish=False,
+                tol=0.0, atol=0.0,
+                callback=lambda *a, **k: rec.spent >= rec.budget)
+        rec.budget = budget
+        best_i = int(np.argmin([r["loss"] for r in rec.records]))
+        if polish and rec.spent < budget:
+            bx = np.array(rec.records[best_i]["x"])
+            minimize(lambda x: rec.run([x])[0], bx, method="Nelder-Mead", bounds=bounds,
+                     options={"maxfev": budget - rec.spent, "xatol": 1e-4, "fatol": 1e-5,
+                              "initial_simplex": _simplex(bx, bounds)})
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        _PROBLEM = None
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    best_i = int(np.argmin([r["loss"] for r in rec.records]))
+    best = rec.records[best_i]
+    x = np.array(best["x"])
+    cells = best["cells"]
+    loss_h = study_loss(obs, cells, held) if held else float("nan")
+    rig_fit = apply_free(base, params, x).replace(name=f"calibrated-{base.name}")
+    import datetime
+    import platform
+    import numba
+    import scipy
+    from ._version import __version__
+    settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
+                "jobs": jobs, "hold_out": patterns, "polish": polish,
+                "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
+                "wall_s": wall, "cpu_s_parent": cpu,
+                "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                "versions": {"softarm": __version__, "numpy": np.__version__,
+                             "scipy": scipy.__version__, "numba": numba.__version__,
+                             "python": platform.python_version()}}
+    return CalibrationResult(rig=rig_fit, base=base, free=params, x=x, loss=float(best["loss"]),
+                             loss_held_out=loss_h, cells=cells, observed=obs, fitted=fitted,
+                             held_out=held, evaluations=rec.records,
+                             identifiability=identifiability(params, rec.records),
+                             settings=settings)
+
+
+def _simplex(x, bounds, frac: float = 0.1) -> np.ndarray:
+    """Initial Nelder–Mead simplex: x and one step of frac x (bound width) per coordinate."""
+    pts = [np.array(x, dtype=float)]
+    for j, (lo, hi) in enumerate(bounds):
+        y = pts[0].copy()
+        step = frac * (hi - lo)
+        y[j] = y[j] + step if y[j] + step <= hi else y[j] - step
+        pts.append(y)
+    return np.array(pts)

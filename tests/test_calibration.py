@@ -1,0 +1,247 @@
+"""`softarm calibrate`: observed-table errors, the loss, free-parameter names, and a small
+calibration with known truth (recovered values, held-out predictions, calibrated.toml)."""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from softarm import calibration as cal
+from softarm.cli import main
+from softarm.plant import RigModel
+from softarm.study import PAPER_TABLE_II
+
+
+# ---------------------------------------------------------------- observed table
+def _write(tmp_path, text, name="obs.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, line, column, words", [
+    ("label,mean_task_mm,stable\nAP-F-1,6.8,yes\nAP-F-11,7,yes\n", 3, "label",
+     ["unknown label 'AP-F-11'", "did you mean 'AP-F-1'"]),
+    ("label,mean_task_mm,stable\nap-l5-3,7,yes\n", 2, "label", ["did you mean 'AP-L5-3'"]),
+    ("label,mean_task_mm,stable\nAP-F-1,6.8mm,yes\n", 2, "mean_task_mm",
+     ["not a number", "'6.8mm'"]),
+    ("label,mean_task_mm,stable\nAP-F-1,-1,yes\n", 2, "mean_task_mm", ["positive"]),
+    ("label,mean_task_mm,stable\nAP-F-1,6.8,yes\n\nAP-F-1,6.9,yes\n", 4, "label",
+     ["listed twice", "line 2"]),
+    ("label,mean_task_mm,stable\nPDFL-L5-3,40,no\n", 2, "mean_task_mm",
+     ["marked stable 'no'", "leave it empty"]),
+    ("label,mean_task_mm,stable\nAP-F-1,,yes\n", 2, "mean_task_mm", ["needs its mean error"]),
+    ("label,mean_task_mm,stable\nAP-F-1,6.8,maybe\n", 2, "stable", ["yes or no", "'maybe'"]),
+])
+def test_observed_errors_name_file_line_and_column(tmp_path, text, line, column, words):
+    p = _write(tmp_path, text)
+    with pytest.raises(cal.ObservedTableError) as exc:
+        cal.read_observed(p)
+    msg = str(exc.value)
+    assert str(p) in msg and f"line {line}" in msg and f"column '{column}'" in msg, msg
+    for w in words:
+        assert w in msg, msg
+
+
+@pytest.mark.parametrize("text, words", [
+    ("", ["empty"]),
+    ("\n  \n", ["empty"]),
+    ("label,mean_task_mm,stable\n", ["no data rows"]),
+    ("label,mean_task,stable\nAP-F-1,6.8,yes\n", ["line 1", "missing column 'mean_task_mm'",
+                                                  "did you mean 'mean_task'"]),
+])
+def test_observed_file_level_errors(tmp_path, text, words):
+    p = _write(tmp_path, text)
+    with pytest.raises(cal.ObservedTableError) as exc:
+        cal.read_observed(p)
+    for w in [str(p)] + words:
+        assert w in str(exc.value), str(exc.value)
+
+
+def test_observed_subset_any_order_extra_columns(tmp_path):
+    p = _write(tmp_path, "stable,label,note,mean_task_mm\nno,PDFL-L5-3,x,\n"
+                         "TRUE,AP-F-3,y,11.5\n")
+    t = cal.read_observed(p)
+    assert t.labels == ["AP-F-3", "PDFL-L5-3"]            # the paper's order
+    assert t["AP-F-3"].mean_task_mm == 11.5 and t["AP-F-3"].stable and t["AP-F-3"].line == 3
+    assert t["PDFL-L5-3"].mean_task_mm is None and not t["PDFL-L5-3"].stable
+
+
+def test_paper_table_ships_and_matches_the_study():
+    t = cal.paper_observed()
+    assert t.labels == list(PAPER_TABLE_II)
+    assert {c.label: c.mean_task_mm for c in t.cells} == PAPER_TABLE_II
+    assert PAPER_TABLE_II["PDFL-F-3"] == 38.11 and PAPER_TABLE_II["PDFL-L5-3"] is None
+
+
+# ---------------------------------------------------------------- loss
+def test_cell_loss_is_the_squared_log_ratio_or_the_stability_penalty():
+    assert cal.cell_loss(10.0, True, 20.0, True) == pytest.approx(math.log(2) ** 2)
+    assert cal.cell_loss(10.0, True, 5.0, True) == pytest.approx(math.log(2) ** 2)
+    assert cal.cell_loss(10.0, True, 10.0, True) == 0.0
+    assert cal.cell_loss(10.0, True, None, False) == cal.STABILITY_PENALTY
+    assert cal.cell_loss(None, False, 12.0, True) == cal.STABILITY_PENALTY
+    assert cal.cell_loss(None, False, None, False) == 0.0
+    assert cal.cell_loss(10.0, True, None, False, penalty=3.0) == 3.0
+
+
+def test_study_loss_is_the_mean_over_the_chosen_cells():
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 10.0, "AP-F-3": 10.0, "PDFL-L5-3": None})
+    sim = {"AP-F-1": (30.0, True), "AP-F-3": (10.0, True), "PDFL-L5-3": (40.0, True)}
+    assert cal.study_loss(obs, sim) == pytest.approx(
+        (math.log(3) ** 2 + 0.0 + cal.STABILITY_PENALTY) / 3)
+    assert cal.study_loss(obs, sim, ["AP-F-3"]) == 0.0
+
+
+# ---------------------------------------------------------------- free parameters
+@pytest.mark.parametrize("name, words", [
+    ("piston_aera", ["unknown free parameter 'piston_aera'", "did you mean 'piston_area'"]),
+    ("regulator.time_constnt", ["did you mean 'regulator.time_constant'"]),
+    ("regulatr.dead_time", ["did you mean 'regulator.dead_time'", "rig tables:"]),
+    ("regulator.dac_bits", ["integer setting"]),
+    ("regulator.p_min", ["no bounds known", "regulator.p_min=LO:HI"]),
+    ("stiffness[3]", ["index 3 out of range"]),
+    ("mass[0]", ["single number"]),
+    ("mass=2:1", ["lower < upper"]),
+    ("mass=a:b", ["LO:HI"]),
+    ("stiffness,stiffness[1]", ["both set stiffness"]),
+    ("mass,mass", ["given twice"]),
+])
+def test_free_names_are_validated(name, words):
+    with pytest.raises(ValueError) as exc:
+        cal.resolve_free(name, "nominal")
+    for w in words:
+        assert w in str(exc.value), str(exc.value)
+
+
+def test_free_parameters_set_the_rig_fields():
+    base = RigModel.preset("paper-rig")
+    free = cal.resolve_free("stiffness,damping[2],piston_area,regulator.time_constant,"
+                            "regulator.p_min=4000:6000", base)
+    assert [p.start for p in free] == [1.0, 1.0, 2.5e-4, 0.03, 5000.0]
+    rig = cal.apply_free(base, free, [1.1, 2.0, 3e-4, 0.08, 4500.0])
+    assert rig.arm.stiffness == pytest.approx(np.array(base.arm.stiffness) * 1.1)
+    assert rig.arm.damping == pytest.approx(base.arm.damping[:2] + (base.arm.damping[2] * 2,))
+    assert rig.arm.piston_area == 3e-4 and rig.regulator.time_constant == 0.08
+    assert rig.regulator.p_min == 4500.0
+    assert rig.arm.mass == base.arm.mass and rig.encoder == base.encoder
+    assert free[-1].bounds_source == "user"
+    # every registry entry resolves on today's rig, or names a field the rig lacks (new ones)
+    known = cal._known_names(base)
+    for name in cal.REGISTRY:
+        if name in known:
+            cal.resolve_free(name, base)
+
+
+# ---------------------------------------------------------------- calibration, known truth
+TRUTH = {"piston_area": 2.9e-4, "regulator.time_constant": 0.08}
+FIT = ["AP-F-1", "PDFL-F-1", "AP-L5-1", "PDFL-L5-1"]
+HELD = ["AP-F-3", "PDFL-F-3"]
+DURATION = 5.0
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    """A rig the calibration does not know (nominal with two values moved), its table, and a
+    calibration of the 1 rad/s cells from `nominal`, the 3 rad/s cells held out."""
+    base = RigModel.preset("nominal")
+    free = cal.resolve_free(list(TRUTH), base)
+    truth = cal.apply_free(base, free, list(TRUTH.values()))
+    obs_table = cal.ObservedTable.from_mapping({k: 1.0 for k in FIT + HELD})
+    prob = cal._Problem(obs_table, tuple(FIT + HELD), (), truth, base.arm, (), DURATION, 0)
+    cells = prob.simulate([])
+    assert all(c[1] for c in cells.values())
+    observed = {k: c[0] for k, c in cells.items()}
+    res = cal.calibrate(observed, rig=base, free=list(TRUTH), hold_out="*-3", duration=DURATION,
+                        jobs=1, seed=0, budget=40, polish=True)
+    return base, observed, res
+
+
+def test_calibration_recovers_known_truth(synthetic):
+    base, observed, res = synthetic
+    assert len(res.evaluations) <= 40
+    assert res.fitted == FIT and res.held_out == HELD
+    # the start (nominal) is far off: 11 % in area, a factor 2.7 in lag
+    start = res.evaluations[0]
+    assert start["x"] == [2.6e-4, 0.03] and start["loss"] > 0.05
+    fitted = dict(zip([p.name for p in res.free], res.x))
+    assert fitted["piston_area"] == pytest.approx(TRUTH["piston_area"], rel=0.02)
+    assert fitted["regulator.time_constant"] == pytest.approx(
+        TRUTH["regulator.time_constant"], rel=0.1)
+    assert res.loss < 1e-3
+    # the held-out cells (not fitted) are predicted within 5 %
+    for lab in HELD:
+        assert res.cells[lab][0] == pytest.approx(observed[lab], rel=0.05), lab
+    assert res.loss_held_out < 0.0025
+    h = res.history()
+    assert (np.diff(h["best_loss"]) <= 0).all() and h["best_loss"].iloc[-1] == res.loss
+
+
+def test_calibration_table_marks_the_held_out_cells(synthetic, tmp_path):
+    _, observed, res = synthetic
+    written = res.save(tmp_path)
+    df = pd.read_csv(written["calibration.csv"])
+    assert list(df.columns) == ["label", "observed_mm", "simulated_mm", "stable_observed",
+                                "stable_simulated", "held_out"]
+    assert list(df.label) == FIT + HELD
+    assert dict(zip(df.label, df.held_out)) == {**{k: "no" for k in FIT},
+                                                **{k: "yes" for k in HELD}}
+    assert df.observed_mm.tolist() == pytest.approx([observed[k] for k in FIT + HELD])
+    meta = json.loads(written["calibration.json"].read_text())
+    assert meta["spec"]["held_out_cells"] == HELD and meta["settings"]["seed"] == 0
+    assert set(meta["best"]) == set(TRUTH) and len(meta["identifiability"]) == 2
+    html = written["report.html"].read_text()
+    assert "Held out: predictions" in html and "data:image/png;base64," in html
+    assert written["convergence.png"].stat().st_size > 1000
+
+
+def test_calibrated_toml_loads_back_and_reproduces_the_numbers(synthetic, tmp_path):
+    base, _, res = synthetic
+    path = res.save(tmp_path)["calibrated.toml"]
+    text = path.read_text()
+    assert "FITTED piston_area" in text and "FITTED regulator.time_constant" in text
+    assert "fitted by softarm calibrate to" in text and "[0.0002, 0.00034]" in text
+    rig = RigModel.from_toml(path)
+    assert rig.to_dict() == {**res.rig.to_dict(), "name": rig.name}
+    # loaded over a different base it is still complete
+    assert RigModel.from_toml(path, base="paper-rig").to_dict() == rig.to_dict()
+    again = cal._Problem(res.observed, tuple(FIT + HELD), (), rig, base.arm, (), DURATION,
+                         0).simulate([])
+    for lab in FIT + HELD:
+        assert again[lab][0] == res.cells[lab][0], lab
+
+
+# ---------------------------------------------------------------- command line
+def test_cli_reports_file_errors_and_usage(tmp_path):
+    bad = _write(tmp_path, "label,mean_task_mm,stable\nAP-F-1,abc,yes\n")
+    r = CliRunner().invoke(main, ["calibrate", str(bad), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "line 2" in r.output and "mean_task_mm" in r.output, r.output
+    assert "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["calibrate", str(bad), "--paper"])
+    assert r.exit_code == 2 and "exactly one" in r.output
+    r = CliRunner().invoke(main, ["calibrate", "--paper", "--free", "piston_aera"])
+    assert r.exit_code == 2 and "did you mean 'piston_area'" in r.output
+    r = CliRunner().invoke(main, ["calibrate", "--paper", "--hold-out", "XX-*", "--budget", "2",
+                                  "--duration", "4", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1 and "matches no observed label" in r.output
+
+
+def test_cli_small_run_writes_every_file(tmp_path):
+    obs = _write(tmp_path, "label,mean_task_mm,stable\nAP-F-1,2.0,yes\nAP-F-3,5.0,yes\n")
+    out = tmp_path / "calib"
+    r = CliRunner().invoke(main, ["calibrate", str(obs), "--out", str(out), "--duration", "4",
+                                  "--budget", "6", "--jobs", "1", "--free",
+                                  "piston_area,stiffness[0]", "--hold-out", "*-3"])
+    assert r.exit_code == 0, r.output
+    for name in ("calibrated.toml", "calibration.csv", "evaluations.csv", "convergence.png",
+                 "calibration.json", "report.html"):
+        assert (out / name).is_file(), name
+    assert "observed [mm]" in r.output and "held out" in r.output and "[0.7, 1.4]" in r.output
+    rig = RigModel.from_toml(out / "calibrated.toml")
+    df = pd.read_csv(out / "evaluations.csv")
+    best = df.loc[df.loss.idxmin()]
+    assert rig.arm.piston_area == best["piston_area"]
+    assert rig.arm.stiffness[0] == pytest.approx(538.18 * best["stiffness[0]"])
