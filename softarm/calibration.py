@@ -634,7 +634,9 @@ class _Recorder:
 
 def _de_sizes(n_free: int, budget: int) -> tuple[int, int]:
     """(popsize multiplier, maxiter) so that popsize*n*(maxiter + 1) <= budget."""
-    pop = max(5, min(15, budget // (4 * n_free)))      # at least 3 generations after init
+    # a small population and more generations: on a budget of a few hundred evaluations
+    # DE's default 15 x n_free would spend it all on the initial population
+    pop = max(3, min(15, budget // (8 * n_free)), -(-5 // n_free))   # DE needs >= 5 members
     while pop * n_free > budget and pop > 1:
         pop -= 1
     maxiter = max(0, budget // (pop * n_free) - 1)
@@ -714,7 +716,10 @@ class CalibrationResult:
                          "start": p.start, "lower": p.lower, "upper": p.upper,
                          "fitted": float(xi),
                          "change_pct": 100.0 * (xi / p.start - 1.0) if p.start else float("nan"),
-                         "near_best_spread": ident["spread"], "pinned_down": ident["pinned"],
+                         "near_best_spread": ident["spread"],
+                         "profile_minus": ident.get("profile_minus", float("nan")),
+                         "profile_plus": ident.get("profile_plus", float("nan")),
+                         "pinned_down": ident["pinned"],
                          "source": p.bound.source})
         return pd.DataFrame(rows)
 
@@ -839,7 +844,18 @@ class CalibrationResult:
         }
 
     def html(self, png_b64: str | None = None) -> str:
-        """A small self-contained HTML page (the convergence figure embedded)."""
+        """A small self-contained HTML page: `html_section` with a head and a style."""
+        return f"""<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>softarm calibrate</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}}
+table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}
+td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
+{self.html_section(png_b64)}
+</body></html>"""
+
+    def html_section(self, png_b64: str | None = None) -> str:
+        """The calibration as an HTML fragment (h2 + tables + embedded convergence PNG), to
+        embed in another report (e.g. the study's)."""
         import html as _h
 
         esc = _h.escape
@@ -870,14 +886,11 @@ class CalibrationResult:
             "<tr>" + "".join(f"<td>{esc(str(v))}</td>" for v in (
                 r.name, f"{r.start:.4g}", f"[{r.lower:g}, {r.upper:g}]", f"{r.fitted:.4g}",
                 f"{r.change_pct:+.1f} %", r.unit, f"{r.near_best_spread:.2f}",
+                f"{r.profile_minus:+.3g} / {r.profile_plus:+.3g}",
                 "yes" if r.pinned_down else "NO", r.source)) + "</tr>"
             for r in self.parameters().itertuples())
         s = self.settings
-        return f"""<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>softarm calibrate</title>
-<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}}
-table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}
-td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
+        return f"""<section class="calibration">
 <h2>Calibration: a rig fitted to an observed Table II</h2>
 <p>The values below are a <b>fit</b> to {esc(self.observed.source)}, not measurements. Base rig
 {esc(self.base.name)}; {len(self.evaluations)} study evaluations (differential evolution, seed
@@ -889,10 +902,11 @@ verdict disagrees: {self.loss:.4g}.</p>
 {held_html}
 <h3>Free parameters</h3>
 <table><tr><th>name</th><th>start</th><th>bounds</th><th>fitted</th><th>change</th><th>unit</th>
-<th>near-best spread / bounds</th><th>pinned down</th><th>bounds source</th></tr>{prow}</table>
+<th>near-best spread / bounds</th><th>profile: loss change at ∓{PROFILE_STEP:g} of the bounds</th>
+<th>pinned down</th><th>bounds source</th></tr>{prow}</table>
 <p>{esc(_ident_note())}</p>
 <h3>Convergence</h3><img src="data:image/png;base64,{png_b64}">
-</body></html>"""
+</section>"""
 
 
 def _mm(v) -> str:
@@ -900,44 +914,77 @@ def _mm(v) -> str:
 
 
 #: near-best set: evaluations with loss <= best * (1 + IDENT_REL) + IDENT_ABS
-IDENT_REL, IDENT_ABS = 0.5, 0.005
+IDENT_REL, IDENT_ABS = 0.1, 0.01
 #: a parameter whose near-best points spread over more than this fraction of its bounds
 #: is reported as not pinned down by the data
 IDENT_SPREAD = 0.3
+#: profile step: the best point moved by this fraction of the bounds, each way, per parameter
+PROFILE_STEP = 0.1
 
 
 def _ident_note() -> str:
     return (f"Near-best spread: the 10-90 % range of the parameter over every evaluation whose "
             f"loss is within best x {1 + IDENT_REL:g} + {IDENT_ABS:g}, as a fraction of its "
             f"bounds; above {IDENT_SPREAD:g} the data does not pin the parameter down (other "
-            "values fit about as well). The points are those the optimiser visited, so a small "
-            "spread can also mean an unexplored direction.")
+            "values fit about as well; judged with 5 or more such points). The points are those "
+            "the optimiser visited, so a small spread can also mean an unexplored direction. "
+            f"Profile: the loss change when the best point moves by {PROFILE_STEP:g} of the "
+            f"bounds in this parameter alone; below {IDENT_ABS:g} both ways, the cells barely "
+            "feel the parameter.")
 
 
-def identifiability(free: Sequence[FreeParameter], evaluations: Sequence[dict]) -> list[dict]:
-    """Per free parameter: how far the near-best evaluations spread, relative to the bounds.
+def identifiability(free: Sequence[FreeParameter], evaluations: Sequence[dict],
+                    profile: Sequence[dict] | None = None) -> list[dict]:
+    """Per free parameter: does the data pin it down?
 
-    Returns ``[{"name", "spread", "low", "high", "n_near_best", "pinned"}]``: ``low``/``high``
-    are the 10th/90th percentiles of the parameter over the evaluations whose loss is within
-    ``best * (1 + IDENT_REL) + IDENT_ABS``; ``spread = (high - low) / (upper - lower)``;
-    ``pinned`` is ``spread <= IDENT_SPREAD`` (None when fewer than 5 such points).
+    Two checks, both on evaluations already made:
+
+    - near-best spread: ``low``/``high`` are the 10th/90th percentiles of the parameter over the
+      evaluations whose loss is within ``best * (1 + IDENT_REL) + IDENT_ABS``, and
+      ``spread = (high - low) / (upper - lower)``; more than `IDENT_SPREAD` means other values
+      fit about as well (judged with at least 5 such points);
+    - profile: the loss at the best point moved by ± `PROFILE_STEP` of the bounds in this
+      parameter alone; a change below `IDENT_ABS` on both sides means the cells barely feel
+      it.
+
+    Returns ``[{"name", "spread", "low", "high", "n_near_best", "profile_minus",
+    "profile_plus", "pinned"}]`` where ``pinned`` is False if a check says not pinned, True if
+    the checks that could be made say pinned, None if neither could be made.
     """
     losses = np.array([e["loss"] for e in evaluations], dtype=float)
     xs = np.array([e["x"] for e in evaluations], dtype=float).reshape(len(evaluations), -1)
+    best = np.nanmin(losses) if len(losses) and np.isfinite(losses).any() else np.nan
+    near = losses <= best * (1 + IDENT_REL) + IDENT_ABS if np.isfinite(best) else \
+        np.zeros(len(losses), bool)
+    prof = {p["name"]: p for p in (profile or [])}
     out = []
-    if not len(losses) or not np.isfinite(losses).any():
-        return [{"name": p.name, "spread": float("nan"), "low": float("nan"),
-                 "high": float("nan"), "n_near_best": 0, "pinned": None} for p in free]
-    best = np.nanmin(losses)
-    near = losses <= best * (1 + IDENT_REL) + IDENT_ABS
     for j, p in enumerate(free):
         v = xs[near, j]
         lo, hi = (np.percentile(v, [10, 90]) if v.size else (np.nan, np.nan))
         spread = float((hi - lo) / (p.upper - p.lower))
+        verdicts = []
+        if near.sum() >= 5:
+            verdicts.append(spread <= IDENT_SPREAD)
+        pr = prof.get(p.name, {})
+        dm, dp = pr.get("minus", float("nan")), pr.get("plus", float("nan"))
+        if math.isfinite(dm) or math.isfinite(dp):
+            verdicts.append(max(abs(d) for d in (dm, dp) if math.isfinite(d)) >= IDENT_ABS)
         out.append({"name": p.name, "spread": spread, "low": float(lo), "high": float(hi),
-                    "n_near_best": int(near.sum()),
-                    "pinned": (bool(spread <= IDENT_SPREAD) if near.sum() >= 5 else None)})
+                    "n_near_best": int(near.sum()), "profile_minus": dm, "profile_plus": dp,
+                    "pinned": (all(verdicts) if verdicts else None)})
     return out
+
+
+def _profile_points(x, free, step=PROFILE_STEP):
+    """[(parameter index, side, point)] for the 1-D profile around x."""
+    pts = []
+    for j, p in enumerate(free):
+        for side, sign in (("minus", -1.0), ("plus", 1.0)):
+            y = np.array(x, dtype=float)
+            y[j] = min(max(y[j] + sign * step * (p.upper - p.lower), p.lower), p.upper)
+            if y[j] != x[j]:
+                pts.append((j, side, y))
+    return pts
 
 
 # =========================================================================== calibrate
@@ -1007,8 +1054,13 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                        float(duration), int(seed))
     bounds = [(p.lower, p.upper) for p in params]
     x0 = np.array([p.start for p in params])
+    import resource
     t0, c0 = time.perf_counter(), time.process_time()
-    de_budget = budget - (budget // 4 if polish else 0)
+    ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # the profile (2 evaluations per parameter) comes out of the budget when it fits in a
+    # tenth of it
+    n_profile = 2 * len(params) if budget >= 20 * len(params) else 0
+    de_budget = budget - n_profile - ((budget - n_profile) // 4 if polish else 0)
     popsize, maxiter = _de_sizes(len(params), max(1, de_budget - 1))
     pool = None
     jobs = max(1, min(int(jobs), os.cpu_count() or 1))
@@ -1029,17 +1081,32 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                 callback=lambda *a, **k: rec.spent >= rec.budget)
         rec.budget = budget
         best_i = int(np.argmin([r["loss"] for r in rec.records]))
-        if polish and rec.spent < budget:
+        if polish and rec.spent < budget - n_profile:
             bx = np.array(rec.records[best_i]["x"])
+            rec.budget = budget - n_profile
             minimize(lambda x: rec.run([x])[0], bx, method="Nelder-Mead", bounds=bounds,
-                     options={"maxfev": budget - rec.spent, "xatol": 1e-4, "fatol": 1e-5,
-                              "initial_simplex": _simplex(bx, bounds)})
+                     options={"maxfev": budget - n_profile - rec.spent, "xatol": 1e-4,
+                              "fatol": 1e-5, "initial_simplex": _simplex(bx, bounds)})
+            rec.budget = budget
+        profile = []
+        if n_profile:
+            best_i = int(np.argmin([r["loss"] for r in rec.records]))
+            bx, bl = np.array(rec.records[best_i]["x"]), rec.records[best_i]["loss"]
+            pts = _profile_points(bx, params)
+            losses = rec.run([y for _, _, y in pts])
+            prof = {p.name: {"name": p.name, "minus": float("nan"), "plus": float("nan")}
+                    for p in params}
+            for (j, side, _), loss in zip(pts, losses):
+                prof[params[j].name][side] = loss - bl
+            profile = list(prof.values())
     finally:
         if pool is not None:
             pool.close()
             pool.join()
         _PROBLEM = None
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0 + (ch1.ru_utime + ch1.ru_stime - ch0.ru_utime - ch0.ru_stime)
     best_i = int(np.argmin([r["loss"] for r in rec.records]))
     best = rec.records[best_i]
     x = np.array(best["x"])
@@ -1054,7 +1121,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
                 "jobs": jobs, "hold_out": patterns, "polish": polish,
                 "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
-                "wall_s": wall, "cpu_s_parent": cpu,
+                "wall_s": wall, "cpu_s": cpu,
                 "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                 "versions": {"softarm": __version__, "numpy": np.__version__,
                              "scipy": scipy.__version__, "numba": numba.__version__,
@@ -1062,7 +1129,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     return CalibrationResult(rig=rig_fit, base=base, free=params, x=x, loss=float(best["loss"]),
                              loss_held_out=loss_h, cells=cells, observed=obs, fitted=fitted,
                              held_out=held, evaluations=rec.records,
-                             identifiability=identifiability(params, rec.records),
+                             identifiability=identifiability(params, rec.records, profile),
                              settings=settings)
 
 

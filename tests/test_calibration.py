@@ -156,13 +156,13 @@ def synthetic():
     assert all(c[1] for c in cells.values())
     observed = {k: c[0] for k, c in cells.items()}
     res = cal.calibrate(observed, rig=base, free=list(TRUTH), hold_out="*-3", duration=DURATION,
-                        jobs=1, seed=0, budget=40, polish=True)
+                        jobs=1, seed=0, budget=60, polish=True)
     return base, observed, res
 
 
 def test_calibration_recovers_known_truth(synthetic):
     base, observed, res = synthetic
-    assert len(res.evaluations) <= 40
+    assert len(res.evaluations) <= 60
     assert res.fitted == FIT and res.held_out == HELD
     # the start (nominal) is far off: 11 % in area, a factor 2.7 in lag
     start = res.evaluations[0]
@@ -186,10 +186,11 @@ def test_calibration_table_marks_the_held_out_cells(synthetic, tmp_path):
     df = pd.read_csv(written["calibration.csv"])
     assert list(df.columns) == ["label", "observed_mm", "simulated_mm", "stable_observed",
                                 "stable_simulated", "held_out"]
-    assert list(df.label) == FIT + HELD
+    order = ["AP-F-1", "PDFL-F-1", "AP-F-3", "PDFL-F-3", "AP-L5-1", "PDFL-L5-1"]  # the paper's
+    assert list(df.label) == order
     assert dict(zip(df.label, df.held_out)) == {**{k: "no" for k in FIT},
                                                 **{k: "yes" for k in HELD}}
-    assert df.observed_mm.tolist() == pytest.approx([observed[k] for k in FIT + HELD])
+    assert df.observed_mm.tolist() == pytest.approx([observed[k] for k in order])
     meta = json.loads(written["calibration.json"].read_text())
     assert meta["spec"]["held_out_cells"] == HELD and meta["settings"]["seed"] == 0
     assert set(meta["best"]) == set(TRUTH) and len(meta["identifiability"]) == 2

@@ -122,15 +122,18 @@ def print_result(res, console) -> None:
                            + (f", {res.loss_held_out:.4g} held out" if res.held_out else "")
                            + f", {len(res.evaluations)} evaluations)"))
     for col in ("name", "unit", "start", "bounds", "fitted", "change", "near-best spread",
-                "pinned down"):
+                "profile -/+", "pinned down"):
         t.add_column(escape(col), justify="left" if col in ("name", "unit") else "right")
     for r in res.parameters().itertuples():
-        pinned = {True: "yes", False: "NO", None: "too few points"}[r.pinned_down]
+        pinned = {True: "yes", False: "NO", None: "not judged"}[r.pinned_down]
         t.add_row(escape(r.name), escape(r.unit if r.kind == "value" else "factor"),
                   f"{r.start:.4g}", escape(f"[{r.lower:g}, {r.upper:g}]"), f"{r.fitted:.4g}",
-                  f"{r.change_pct:+.1f} %", f"{r.near_best_spread:.2f}", pinned)
+                  f"{r.change_pct:+.1f} %", f"{r.near_best_spread:.2f}",
+                  f"{r.profile_minus:+.2g} / {r.profile_plus:+.2g}", pinned)
     console.print(t)
     loose = [r.name for r in res.parameters().itertuples() if r.pinned_down is False]
+    console.print(escape("near-best spread: 10-90 % range of the near-best evaluations / bounds; "
+                         "profile: loss change at -/+ 10 % of the bounds"))
     if loose:
         console.print(escape("not pinned down by these cells (other values fit about as "
                              f"well): {', '.join(loose)}"))
