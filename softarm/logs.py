@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
+import os
 import datetime as _dt
 import difflib
 import json
@@ -46,6 +48,7 @@ __all__ = [
     "LogFormatError",
     "ColumnGroup",
     "ExperimentLog",
+    "LogStream",
 ]
 
 FORMAT = "softarm-log"
@@ -149,6 +152,14 @@ _TIME_STEP_RANGE = (1e-5, 0.5)  # s: a rig log runs somewhere between 2 Hz and 1
 _RATE_TOLERANCE = 0.05  # relative mismatch allowed between sidecar sample_rate_hz and the data
 _SOURCES = ("simulated", "recorded")
 _NAN_TEXT = frozenset({"nan", "na", "n/a", "null"})
+#: What a numeric cell may look like. Python's float() also accepts '0_0307', non-ASCII digits
+#: and surrounding whitespace, none of which a logger writes: such a cell is an error.
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+                     r"|[+-]?(?:inf|infinity)|nan", re.IGNORECASE)
+#: |counts| must stay exactly representable (the reader parses through float64)
+_COUNTS_LIMIT = 2.0**53
+#: deepest JSON nesting accepted in a sidecar (softarm writes 3-4 levels)
+_MAX_SIDECAR_DEPTH = 32
 _HEADER_UNIT = re.compile(r"^(?P<name>.*?)\s*\[(?P<unit>[^\[\]]*)\]$")
 
 
@@ -308,7 +319,8 @@ class ExperimentLog:
     def read(cls, path: str | Path, mapping: Mapping[str, str] | None = None,
              units: Mapping[str, str] | None = None, *,
              require: Iterable[str] = ("t",), counts_to_m: float = DEFAULT_COUNTS_TO_M,
-             drop_bad_rows: bool = False, check_units: bool = True) -> ExperimentLog:
+             drop_bad_rows: bool = False, check_units: bool = True,
+             allow_incomplete: bool = False) -> ExperimentLog:
         """Read a softarm log, or import a log recorded by other software.
 
         Parameters
@@ -334,8 +346,15 @@ class ExperimentLog:
             If True, rows with bad cells are skipped, counted and reported (a warning and
             ``meta["skipped_rows"]``); otherwise the first bad row raises.
         check_units : bool
-            Check that the values are plausible in their declared units (not applied to
-            columns whose unit comes from a softarm sidecar, which the writer made SI).
+            Check that the values are plausible in their declared units (sidecar units
+            included; a sidecar declaring the SI unit of a canonical column is trusted, as
+            the writer always writes SI).
+        allow_incomplete : bool
+            Read a log whose writer did not close it (a run killed or crashed: the sidecar
+            says ``"complete": false``, or a rig-loop log with ``tick`` and ``stop`` columns
+            has no sidecar): the rows up to the last flush are returned (a cut last line is
+            dropped), ``meta["complete"]`` is False and ``meta["incomplete"]`` says why.
+            Without it such a log raises :class:`LogFormatError`.
 
         Returns
         -------
@@ -346,10 +365,11 @@ class ExperimentLog:
         Raises
         ------
         LogFormatError
-            On any malformed input, naming file, column and line.
+            On any malformed input, naming file, column and line, and on an incomplete log
+            unless ``allow_incomplete``.
         """
         return _Reader(Path(path), mapping or {}, units or {}, tuple(require), counts_to_m,
-                       drop_bad_rows, check_units).read()
+                       drop_bad_rows, check_units, allow_incomplete).read()
 
     # ---- output ----------------------------------------------------------------------------
 
@@ -509,6 +529,8 @@ def _complete_meta(meta: dict, data: pd.DataFrame, where: str) -> dict:
     out.setdefault("softarm_version", __version__)
     if out.get("sample_rate_hz") is None:
         out["sample_rate_hz"] = _median_rate(data["t"].to_numpy(dtype=float))
+    else:
+        _check_rate_value(out["sample_rate_hz"], where)
     out.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     given_units = dict(out.get("units") or {})
     out["units"] = {c: (CANONICAL_COLUMNS[c].unit if c in CANONICAL_COLUMNS
@@ -518,6 +540,31 @@ def _complete_meta(meta: dict, data: pd.DataFrame, where: str) -> dict:
         raise LogFormatError(f"{where}: meta 'extra' must be a dict, got"
                              f" {type(out['extra']).__name__}")
     return out
+
+
+def _check_rate_value(rate, where: str) -> None:
+    if isinstance(rate, bool) or not isinstance(rate, (int, float, np.integer, np.floating)):
+        raise LogFormatError(f"{where}: meta 'sample_rate_hz' must be a number [Hz], got"
+                             f" {type(rate).__name__} {rate!r}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise LogFormatError(f"{where}: meta 'sample_rate_hz' must be a finite rate > 0 Hz,"
+                             f" got {rate!r}")
+
+
+def _json_depth(obj, limit: int) -> int:
+    """Nesting depth of a parsed JSON value, stopping at ``limit`` + 1 (iterative)."""
+    stack = [(obj, 1)]
+    deepest = 0
+    while stack:
+        o, d = stack.pop()
+        deepest = max(deepest, d)
+        if d > limit:
+            return d
+        if isinstance(o, dict):
+            stack.extend((v, d + 1) for v in o.values())
+        elif isinstance(o, list):
+            stack.extend((v, d + 1) for v in o)
+    return deepest
 
 
 def _check_time(t: np.ndarray, where: str, line_of=lambda i: i + 2) -> None:
@@ -559,7 +606,10 @@ class _Column:
 class _Reader:
     """State of one :meth:`ExperimentLog.read` call (kept apart so that read() stays short)."""
 
-    def __init__(self, path, mapping, units, require, counts_to_m, drop_bad_rows, check_units):
+    def __init__(self, path, mapping, units, require, counts_to_m, drop_bad_rows, check_units,
+                 allow_incomplete=False):
+        self.allow_incomplete = allow_incomplete
+        self.incomplete: str | None = None
         self.csv_path, self.json_path = _paths(path)
         self.where = str(self.csv_path)
         self.mapping = dict(mapping)
@@ -579,7 +629,14 @@ class _Reader:
 
     def read(self) -> ExperimentLog:
         sidecar = self.read_sidecar()
+        if sidecar is not None and sidecar.get("complete") is False:
+            self.incomplete = (f"{self.json_path} says \"complete\": false: its writer never"
+                               " closed it (the run was killed or crashed)")
+        self.has_sidecar = sidecar is not None
         header, cells = self.read_table()
+        if self.incomplete is not None and not self.allow_incomplete:
+            raise LogFormatError(f"incomplete log: {self.incomplete}; pass allow_incomplete=True"
+                                 " to read the rows up to the last flush")
         columns = self.resolve_columns(header, sidecar)
         self.check_required(columns)
         data = self.convert(columns, cells)
@@ -606,19 +663,35 @@ class _Reader:
             rows = sorted(self.bad)
             meta["skipped_rows"] = {"count": len(rows), "lines": [r + 2 for r in rows],
                                     "reasons": [self.bad[r] for r in rows]}
+        if self.incomplete is not None:
+            meta["complete"] = False
+            meta["incomplete"] = self.incomplete
         return ExperimentLog(data, meta)
 
     def read_sidecar(self) -> dict | None:
         if not self.json_path.exists():
             return None
         where = str(self.json_path)
+        raw = self.json_path.read_bytes()
         try:
-            meta = json.loads(self.json_path.read_text(encoding="utf-8"))
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            line = raw[:exc.start].count(b"\n") + 1
+            raise LogFormatError(f"{where} line {line}: not UTF-8 (byte 0x{raw[exc.start]:02x}"
+                                 f" at offset {exc.start})") from None
+        try:
+            meta = json.loads(text)
         except json.JSONDecodeError as exc:
             raise LogFormatError(f"{where} line {exc.lineno}: not valid JSON"
                                  f" ({exc.msg})") from None
+        except RecursionError:
+            raise LogFormatError(f"{where}: JSON nested too deeply (more than"
+                                 f" {_MAX_SIDECAR_DEPTH} levels)") from None
         if not isinstance(meta, dict):
             raise LogFormatError(f"{where}: sidecar must be a JSON object")
+        if _json_depth(meta, _MAX_SIDECAR_DEPTH) > _MAX_SIDECAR_DEPTH:
+            raise LogFormatError(f"{where}: JSON nested too deeply (more than"
+                                 f" {_MAX_SIDECAR_DEPTH} levels)")
         if meta.get("format") != FORMAT:
             raise LogFormatError(f"{where}: unknown format {meta.get('format')!r}"
                                  f" (expected {FORMAT!r})")
@@ -626,15 +699,43 @@ class _Reader:
         if version != FORMAT_VERSION:
             raise LogFormatError(f"{where}: unknown format_version {version!r}"
                                  f" (this softarm reads version {FORMAT_VERSION})")
-        if not isinstance(meta.get("units", {}), dict):
+        units = meta.get("units", {})
+        if not isinstance(units, dict) or not all(isinstance(u, str) for u in units.values()):
             raise LogFormatError(f"{where}: 'units' must map column names to unit strings")
+        for key in ("rig", "source", "created", "softarm_version"):
+            if key in meta and meta[key] is not None and not isinstance(meta[key], str):
+                raise LogFormatError(f"{where}: {key!r} must be a string, got"
+                                     f" {type(meta[key]).__name__}")
+        if "extra" in meta and not isinstance(meta["extra"], dict):
+            raise LogFormatError(f"{where}: 'extra' must be a JSON object, got"
+                                 f" {type(meta['extra']).__name__}")
+        if "complete" in meta and not isinstance(meta["complete"], bool):
+            raise LogFormatError(f"{where}: 'complete' must be true or false")
+        if meta.get("sample_rate_hz") is not None:
+            _check_rate_value(meta["sample_rate_hz"], where)
         return meta
 
     def read_table(self) -> tuple[list[str], pd.DataFrame]:
         if not self.csv_path.exists():
             raise FileNotFoundError(f"log file {self.where} does not exist")
-        with open(self.csv_path, newline="", encoding="utf-8-sig") as fh:
-            header = next(csv.reader(fh), None)
+        raw = self.csv_path.read_bytes()
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            line = raw[:exc.start].count(b"\n") + 1
+            raise LogFormatError(f"{self.where} line {line}: not UTF-8 (byte"
+                                 f" 0x{raw[exc.start]:02x}); the format is UTF-8 text") from None
+        header = next(csv.reader(io.StringIO(text, newline="")), None)
+        if (not getattr(self, "has_sidecar", True) and header
+                and {"tick", "stop"} <= {h.strip() for h in header}):
+            self.incomplete = (f"{self.where} is a rig-loop log (tick and stop columns) without"
+                               " its sidecar: the run never closed it (killed or crashed)")
+        if self.incomplete is not None:
+            if not self.allow_incomplete:
+                return header or [], pd.DataFrame()
+            if not text.endswith("\n"):
+                # the writer was killed within a row: everything after the last newline is cut
+                text = text[:text.rfind("\n") + 1]
         if not header or all(not h.strip() for h in header):
             raise LogFormatError(f"{self.where} is empty (expected a header of column names on"
                                  " line 1)")
@@ -648,8 +749,8 @@ class _Reader:
             if h in header[:i]:
                 raise LogFormatError(f"{self.where} line 1: column {h!r} appears twice")
         try:
-            cells = pd.read_csv(self.csv_path, dtype=str, keep_default_na=False,
-                                na_filter=False, skip_blank_lines=False, encoding="utf-8-sig")
+            cells = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False,
+                                na_filter=False, skip_blank_lines=False)
         except pd.errors.ParserError as exc:
             raise LogFormatError(f"{self.where}: {_parser_message(exc)}") from None
         cells.columns = header
@@ -787,6 +888,12 @@ class _Reader:
             factor = _unit_factor(g.quantity, unit, self.counts_to_m)
             if g.name == "counts":
                 ok = np.isfinite(values)
+                huge = ok & (np.abs(np.where(ok, values, 0)) >= _COUNTS_LIMIT)
+                for i in np.flatnonzero(huge):
+                    self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
+                                        f" {i + 2}: count {text[i]!r} is out of range (|counts|"
+                                        f" < 2**53)")
+                ok &= ~huge
                 frac = ok & (values != np.round(values))
                 for i in np.flatnonzero(frac):
                     self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
@@ -803,18 +910,15 @@ class _Reader:
         nan_text = pd.Series(text).str.lower().isin(_NAN_TEXT).to_numpy()
         missing = blank | nan_text
         values = np.full(text.size, np.nan)
-        filled = np.flatnonzero(~missing)
-        try:
-            # Python's float() (which numpy uses for str objects) is correctly rounded, so
-            # written logs read back bit for bit.
-            values[filled] = np.asarray(text[filled], dtype=float)
-        except ValueError:
-            for i in filled:
-                try:
-                    values[i] = float(text[i])
-                except ValueError:
-                    self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
-                                        f" {i + 2} is not a number: {text[i]!r}")
+        syntax_ok = pd.Series(text, dtype=object).str.fullmatch(_NUMBER).fillna(False).to_numpy(
+            dtype=bool)
+        for i in np.flatnonzero(~missing & ~syntax_ok):
+            self.bad.setdefault(int(i), f"column {_label(col)} in {self.where} line"
+                                f" {i + 2} is not a number: {text[i]!r}")
+        filled = np.flatnonzero(~missing & syntax_ok)
+        # Python's float() (which numpy uses for str objects) is correctly rounded, so
+        # written logs read back bit for bit; the syntax was checked above.
+        values[filled] = np.asarray(text[filled], dtype=float)
         name = _label(col)
         for i in np.flatnonzero(np.isinf(values)):
             self.bad.setdefault(int(i), f"column {name} in {self.where} line {i + 2} is not"
@@ -850,7 +954,9 @@ class _Reader:
     def check_plausible(self, columns: list[_Column], data: pd.DataFrame) -> None:
         for col in columns:
             g = CANONICAL_COLUMNS.get(col.name)
-            if g is None or col.unit_from == "sidecar":
+            # softarm's writer always declares canonical columns in SI: such a sidecar unit
+            # is trusted; any other sidecar unit is checked like a guessed one
+            if g is None or (col.unit_from == "sidecar" and col.unit == g.unit):
                 continue
             unit = col.unit or g.unit
             factor = _unit_factor(g.quantity, unit, self.counts_to_m)
@@ -919,6 +1025,11 @@ def _extra_values(text: np.ndarray) -> np.ndarray:
     """Extra columns pass through: integers, booleans or floats when every cell is one (blank
     cells make a float column NaN there), else the text as is."""
     filled = text != ""
+    strict = pd.Series(text[filled], dtype=object).str.fullmatch(_NUMBER).fillna(False)
+    if not strict.all():
+        if filled.all() and np.isin(text, ("True", "False")).all():
+            return text == "True"
+        return text
     if filled.all():
         try:
             return np.asarray(text, dtype=np.int64)
@@ -960,3 +1071,132 @@ def _parser_message(exc: Exception) -> str:
 def _line_list(lines: list[int], limit: int = 10) -> str:
     shown = ", ".join(map(str, lines[:limit]))
     return shown + (f", ... ({len(lines) - limit} more)" if len(lines) > limit else "")
+
+
+# --------------------------------------------------------------------------------------------
+# streamed writing
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    """Write ``obj`` to ``path`` so that a reader (or a kill) sees the old or the new file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _cell(v) -> str:
+    # repr of a Python float is its shortest round-trip form; NaN is a blank cell
+    if v != v:
+        return ""
+    return repr(v)
+
+
+class LogStream:
+    """Write a log row by row while it is recorded (the rig loop's writer).
+
+    The sidecar is written first with ``"complete": false`` and the CSV header; rows are
+    appended to a buffer that :meth:`flush` hands to the OS (so a SIGKILL afterwards loses
+    nothing flushed); :meth:`close` flushes and atomically replaces the sidecar with the final
+    one (``"complete": true``). :meth:`ExperimentLog.read` reports a log that was never closed
+    as incomplete.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``NAME.csv`` or ``NAME``; parent folders are created.
+    columns : sequence of str
+        Column names, ``t`` first; canonical names carry their SI unit.
+    meta : dict or None
+        Sidecar metadata (``rig``, ``source``, ``sample_rate_hz``, ``extra``, ...).
+    units : dict or None
+        Units of extra columns.
+    buffer_bytes : int
+        Write buffer [bytes]; rows reach the file at :meth:`flush` (or when it fills).
+    """
+
+    def __init__(self, path, columns, *, meta: dict | None = None, units: dict | None = None,
+                 buffer_bytes: int = 1 << 20):
+        self.csv_path, self.json_path = _paths(Path(path))
+        cols = [str(c) for c in columns]
+        if not cols or cols[0] != "t":
+            raise ValueError("LogStream columns must start with 't'")
+        if len(set(cols)) != len(cols):
+            raise ValueError("LogStream columns must be unique")
+        self.columns = cols
+        given = dict(units or {})
+        meta = dict(meta or {})
+        meta.pop("complete", None)
+        m: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "rig": "unknown",
+                             "source": "recorded"}
+        m.update(meta)
+        m["format"], m["format_version"] = FORMAT, FORMAT_VERSION
+        if m["source"] not in _SOURCES:
+            raise LogFormatError(f"{self.csv_path}: meta 'source' must be one of {_SOURCES},"
+                                 f" got {m['source']!r}")
+        if m.get("sample_rate_hz") is not None:
+            _check_rate_value(m["sample_rate_hz"], str(self.csv_path))
+        m.setdefault("softarm_version", __version__)
+        m.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        m["units"] = {c: (CANONICAL_COLUMNS[c].unit if c in CANONICAL_COLUMNS
+                          else given.get(c, "")) for c in cols}
+        m.setdefault("extra", {})
+        self.meta = m
+        self.rows = 0
+        self.closed = False
+        self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+        _write_json_atomic(self.json_path, {**m, "complete": False})
+        self._fh = open(self.csv_path, "w", encoding="utf-8", newline="",
+                        buffering=int(buffer_bytes))
+        self._fh.write(",".join(cols) + "\n")
+        self._fh.flush()
+
+    def write_row(self, values) -> None:
+        """Append one row: Python floats/ints in column order (NaN = blank cell)."""
+        self._fh.write(",".join(map(_cell, values)) + "\n")
+        self.rows += 1
+
+    def flush(self) -> None:
+        """Hand the buffered rows to the OS (they survive a kill of this process)."""
+        self._fh.flush()
+
+    def close(self, *, extra: dict | None = None, meta: dict | None = None) -> tuple[Path, Path]:
+        """Flush, close the CSV and write the final sidecar (``"complete": true``).
+
+        Parameters
+        ----------
+        extra : dict or None
+            Merged into the sidecar's ``extra``.
+        meta : dict or None
+            Merged into the sidecar's top level.
+
+        Returns
+        -------
+        (Path, Path)
+            The CSV and JSON paths.
+        """
+        if not self.closed:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+            self.closed = True
+        m = dict(self.meta)
+        m.update(meta or {})
+        m["extra"] = {**self.meta.get("extra", {}), **(extra or {})}
+        m["complete"] = True
+        _write_json_atomic(self.json_path, m)
+        self.meta = m
+        return self.csv_path, self.json_path
+
+    def abandon(self) -> None:
+        """Close the CSV without marking the log complete (it stays ``"complete": false``)."""
+        if not self.closed:
+            self._fh.flush()
+            self._fh.close()
+            self.closed = True
+
+    def __enter__(self) -> "LogStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if not self.closed:
+            self.abandon()

@@ -23,6 +23,26 @@ def _payload(payload_kg: float, loose: bool):
     return Payload.loose(payload_kg) if loose else Payload.rigid(payload_kg)
 
 
+#: the rig server's watchdog range [s] (softarm.rig.server: 1 ms .. 10 s, and >= 2 tick periods)
+_WATCHDOG_RANGE_S = (1e-3, 10.0)
+
+
+def _check_watchdog(watchdog_s, rate_hz: float) -> float:
+    """``--watchdog`` as a float within the rig's range, or a click error naming ``--watchdog``."""
+    lo, hi = max(_WATCHDOG_RANGE_S[0], 2.0 / rate_hz), _WATCHDOG_RANGE_S[1]
+    w = float(watchdog_s)
+    if not (lo <= w <= hi):  # also refuses NaN (every comparison is False)
+        raise click.BadParameter(
+            f"{watchdog_s!r} s is outside {lo:g} .. {hi:g} s (at least two tick periods at "
+            f"{rate_hz:g} Hz and 1 ms, at most 10 s; 0 does not mean 'default')",
+            param_hint="--watchdog")
+    return w
+
+
+_REALTIME_HELP = ("Opt in to SCHED_FIFO and mlockall (need CAP_SYS_NICE / CAP_IPC_LOCK or "
+                  "`ulimit -r/-l`); one line says what the OS granted. Off by default.")
+
+
 @click.group("rig")
 def rig() -> None:
     """The rig side: serve a (simulated) rig over UDP (docs/rig-howto.md)."""
@@ -53,8 +73,8 @@ def rig() -> None:
               help="Seeds the sensor noise and the loose payload's initial swing.")
 @click.option("--dt", "dt", default=1e-3, show_default=True, type=click.FloatRange(min=1e-6),
               help="RK4 step of the simulated plant [s].")
-@click.option("--realtime/--no-realtime", default=True, show_default=True,
-              help="Ask for SCHED_FIFO for the server thread.")
+@click.option("--realtime/--no-realtime", default=False, show_default=True,
+              help=_REALTIME_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the server to this CPU (keep it apart from the host loop's).")
 def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, rate_hz,
@@ -74,6 +94,7 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
             "(firmware speaking docs/rig-protocol.md, see docs/rig-howto.md).")
     if preset is not None and rig_file is not None:
         raise click.UsageError("give either --preset or --rig, not both")
+    watchdog_s = _check_watchdog(watchdog_s, rate_hz)
     spec = rig_file if rig_file is not None else (preset or "paper-rig")
     try:
         model = load_rig(spec)
@@ -119,8 +140,8 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
               help="Run length [s].")
 @click.option("--out", "out_dir", default="rig-out", show_default=True,
               type=click.Path(file_okay=False), help="Output directory.")
-@click.option("--realtime/--no-realtime", default=True, show_default=True,
-              help="Ask for SCHED_FIFO and mlockall for the loop (outcome printed).")
+@click.option("--realtime/--no-realtime", default=False, show_default=True,
+              help=_REALTIME_HELP)
 @click.option("--model", "model", default="nominal", show_default=True,
               help="Controllers' model: preset or TOML file (e.g. an identified.toml).")
 @click.option("--rig-model", "rig_model", default="paper-rig", show_default=True,
@@ -149,6 +170,7 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
     from ..rig.base import RigError
     from ..rig.experiment import run_experiment
 
+    watchdog_s = _check_watchdog(watchdog_s, rate_hz)
     try:
         if model in ("nominal", "paper-rig"):
             arm = RigModel.preset(model).arm

@@ -345,7 +345,7 @@ def run_experiment(
     ramp: float = 2.0,
     watchdog_s: float = 0.05,
     label: str | None = None,
-    realtime: bool = True,
+    realtime: bool = False,
     stop: StopConditions | None = None,
     stop_event=None,
     connect_timeout: float = 2.0,
@@ -384,7 +384,7 @@ def run_experiment(
     label : str or None
         Run name; default the paper's code ``<controller>-<payload>-<omega>`` (e.g. ``AP-F-1``).
     realtime : bool
-        Ask for SCHED_FIFO / mlockall for the loop (outcome printed).
+        Opt in to SCHED_FIFO / mlockall for the loop (default off; one line says what was granted).
     stop : StopConditions or None
         Safety limits of the loop (defaults: :class:`~softarm.rig.loop.StopConditions`).
     stop_event : threading.Event or None

@@ -319,7 +319,7 @@ def run_loop(
     fresh_wait_s: float | None = None,
     spin_s: float = 2e-4,
     late_tol_s: float | None = None,
-    realtime: bool = True,
+    realtime: bool = False,
     rt_priority: int = 50,
     lock_memory: bool = True,
     cpu: int | None = None,

@@ -90,6 +90,25 @@ class RealtimeStatus:
             f"realtime: garbage collector {'disabled' if self.gc_disabled else 'left enabled'} for the loop",
         ]
 
+    def line(self) -> str:
+        """One line saying what was requested and what the OS granted (what the CLI prints)."""
+        gc_txt = "GC disabled for the loop" if self.gc_disabled else "GC left enabled"
+        if self.sched_detail.startswith("not requested") and not self.sched_fifo:
+            return f"realtime: not requested (opt in with --realtime); {gc_txt}"
+
+        def say(name: str, ok: bool, detail: str) -> str:
+            if ok:
+                return f"{name} granted"
+            if detail.startswith("not requested"):
+                return f"{name} not requested"
+            return f"{name} NOT granted ({detail})"
+
+        parts = [say("SCHED_FIFO", self.sched_fifo, self.sched_detail),
+                 say("mlockall", self.mlockall, self.mlock_detail),
+                 say("timer slack 1 ns", self.timer_slack, self.timer_slack_detail),
+                 say("CPU affinity", self.affinity, self.affinity_detail)]
+        return "realtime: " + ", ".join(parts) + f"; {gc_txt}"
+
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
@@ -219,7 +238,7 @@ def gc_disabled() -> Iterator[None]:
 
 @contextlib.contextmanager
 def realtime_section(
-    enable: bool = True,
+    enable: bool = False,
     *,
     priority: int = 50,
     lock_memory: bool = True,
@@ -229,12 +248,13 @@ def realtime_section(
     """Apply the real-time measures for the duration of a ``with`` block (calling thread).
 
     Every measure is attempted independently and undone on exit; the status is printed
-    (one line each) through ``print_fn`` unless it is None.
+    (:meth:`RealtimeStatus.line`, one line) through ``print_fn`` unless it is None.
 
     Parameters
     ----------
     enable : bool
-        False: attempt nothing except disabling the GC, report "not requested".
+        Opt in to SCHED_FIFO, mlockall, timer slack and CPU pinning. False (default): attempt
+        nothing except disabling the GC, report "not requested".
     priority : int
         SCHED_FIFO priority (1-99).
     lock_memory : bool
@@ -269,8 +289,7 @@ def realtime_section(
             st.affinity_detail = "not requested (realtime=False)"
         st.gc_disabled = True
         if print_fn is not None:
-            for line in st.lines():
-                print_fn(line)
+            print_fn(st.line())
         with gc_disabled():
             yield st
     finally:

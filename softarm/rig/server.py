@@ -764,7 +764,7 @@ def serve(
     watchdog_s: float = 0.05,
     safe_pressure: float = SAFE_PRESSURE_PA,
     p_range: tuple[float, float] = (P_MIN_PA, P_MAX_PA),
-    realtime: bool = True,
+    realtime: bool = False,
     print_fn: Callable[[str], None] = print,
     **server_kwargs,
 ) -> dict:
@@ -773,7 +773,7 @@ def serve(
     Prints the bound address first (``softarm rig: serving udp://127.0.0.1:PORT ...``) so that
     a script starting it with ``port=0`` can read the port, then a statistics summary on exit.
     Arguments as for :class:`RigServer`; ``realtime`` (SCHED_FIFO for the server thread when
-    permitted) defaults to True here.
+    permitted) is an explicit opt-in (default False).
 
     Returns
     -------
