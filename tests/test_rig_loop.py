@@ -112,8 +112,10 @@ def test_5s_run_at_1khz_logs_every_tick(rig_server, tmp_path, capsys):
                        stop=StopConditions(**LENIENT), realtime=True)
         after = rig.read(0.2)
     out = capsys.readouterr().out
-    for what in ("SCHED_FIFO", "mlockall", "garbage collector"):
-        assert f"realtime: {what}" in out
+    rt_lines = [ln for ln in out.splitlines() if ln.startswith("realtime:")]
+    assert len(rt_lines) == 1, rt_lines  # one line says what was granted
+    for what in ("SCHED_FIFO", "mlockall", "GC disabled"):
+        assert what in rt_lines[0]
     assert "stop reason: COMPLETED" in out
     assert res.stop_reason == "completed", res.stop_detail
     # every scheduled tick has a row, no silent gaps
@@ -132,7 +134,9 @@ def test_5s_run_at_1khz_logs_every_tick(rig_server, tmp_path, capsys):
     assert np.all((p_cmd >= 5e3) & (p_cmd <= 5e5))
     assert cols["counts"][-1].min() > 500  # ~0.007 m and more
     assert np.all(cols["status"][executed & (cols["fresh"] == 1)] & Status.ARMED)
-    assert 0.0 <= res.deadline_met_fraction <= 1.0
+    # the headline figure is the fraction of rows executed without overrun
+    met = executed & (cols["overrun"] == 0)
+    assert res.deadline_met_fraction == np.count_nonzero(met) / 5000
     # the file on disk is a valid experiment log with the same rows
     back = ExperimentLog.read(tmp_path / "run.csv")
     assert len(back) == 5000
@@ -274,11 +278,11 @@ def test_missing_rig_samples_are_flagged_then_stop_the_loop():
 
 def test_bench_functions_report_figures():
     rt = bench_round_trip(n=200, n_commands=50)
-    assert rt["n"] == 200 and rt["lost"] + 200 >= 200
-    assert math.isfinite(rt["p50_us"]) and rt["p99_us"] >= rt["p50_us"]
-    assert math.isfinite(rt["cmd_p50_us"])
+    # over loopback most PINGs and COMMANDs are answered (figures are medians of those)
+    assert rt["n"] == 200 and 0 <= rt["lost"] < 100 and math.isfinite(rt["p50_us"])
+    assert rt["cmd_n"] == 50 and 0 <= rt["cmd_lost"] < 25 and math.isfinite(rt["cmd_p50_us"])
     f = bench_loop(duration_s=0.3, realtime=False)
-    assert f["loop_ticks"] == 300 and 0.0 <= f["loop_deadline_met_fraction"] <= 1.0
+    assert f["loop_ticks"] == 300 and f["loop_stop_reason"] == "completed"
     assert "loop_jitter_p99_us" in f and "loop_packets_lost" in f
 
 

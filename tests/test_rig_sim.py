@@ -264,9 +264,14 @@ def test_cli_serve_in_a_subprocess_and_run_end_to_end(tmp_path):
                  "runs/AP-L2-1-timing.json", "timing.json", "fig-L2-1.png", "report.html"):
         assert (out / name).is_file(), name
     timing = json.loads((out / "timing.json").read_text())
-    assert timing["ticks_logged"] == 3000 and 0.0 <= timing["deadlines_met_pct"] <= 100.0
     assert {"p50", "p99", "max"} <= set(timing["jitter_us"]) and "lost" in timing["packets"]
     log = ExperimentLog.read(out / "runs" / "AP-L2-1.csv")
+    # timing.json's headline figure agrees with the per-tick log it summarises
+    d = log.data
+    met = (d["missed"] == 0) & (d["overrun"] == 0) & d["compute_us"].notna()
+    assert timing["ticks_logged"] == 3000
+    assert timing["deadlines_met_pct"] == pytest.approx(100.0 * met.sum() / 3000, abs=1e-9)
+    assert log.meta["complete"] is True
     assert len(log) == 3000 and log.meta["extra"]["payload"]["mass"] == 0.2
     assert proc.returncode == 0 and "terminated (SIGTERM)" in tail
 
@@ -289,5 +294,4 @@ def test_bench_rig_quick_reports_its_figures():
 
     f = bench_rig(quick=True, realtime=False)
     assert set(BENCH_UNITS) <= set(f) and f["rig_stop_reason"] == "completed"
-    assert 0 < f["rig_step_rtt_p50_us"] <= f["rig_step_rtt_p99_us"]
-    assert 0.0 <= f["rig_deadlines_met_pct"] <= 100.0 and math.isfinite(f["rig_jitter_p99_us"])
+    assert f["rig_step_rtt_p50_us"] > 0 and math.isfinite(f["rig_jitter_p99_us"])

@@ -42,7 +42,7 @@ from ..plant import RigModel
 from ..references import Circle, TaskPath
 from ..simulation import TrackingResult
 from .base import RigError
-from .loop import LoopResult, StopConditions, run_loop
+from .loop import InterruptGuard, LoopResult, StopConditions, run_loop
 from .policy import TrackingPolicy
 
 __all__ = ["RigTrackingResult", "run_experiment", "result_from_loop", "timing_summary",
@@ -162,11 +162,22 @@ class RigTrackingResult(TrackingResult):
         return out
 
 
+def _write_timing(result: RigTrackingResult, out_dir: Path) -> Path:
+    """``timing.json`` (and ``runs/<label>-timing.json``), each replaced atomically."""
+    text = json.dumps(_json_safe(result.timing), indent=2) + "\n"
+    paths = (out_dir / "timing.json", out_dir / "runs" / f"{result.label}-timing.json")
+    for p in paths:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, p)
+    return paths[0]
+
+
 def _write_outputs(result: RigTrackingResult, out_dir: Path, settings: dict, print_fn) -> dict:
     """``softarm track``'s outputs (``softarm.reports.write_study``) plus ``timing.json``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    tpath = out_dir / "timing.json"
-    tpath.write_text(json.dumps(_json_safe(result.timing), indent=2) + "\n")
+    tpath = _write_timing(result, out_dir)
     fallback = None
     try:
         from ..reports import write_study
@@ -425,16 +436,21 @@ def run_experiment(
                 "rig_model": policy.rig_model.name, **(meta or {})}
     from .udp import UdpRig
 
-    with UdpRig(url, rate_hz=rate_hz, watchdog_s=watchdog_s, timeout=connect_timeout) as rig:
-        if abs(rig.rate_hz - rate_hz) > 1e-9 * rate_hz:
-            raise RigError(f"rig at {url} runs at {rig.rate_hz:g} Hz, not the requested {rate_hz:g} Hz")
-        loop = run_loop(rig, policy, rate_hz=rate_hz, duration_s=duration, log_path=log_path,
-                        stop=stop, q_from_counts=policy.elongations, realtime=realtime,
-                        stop_event=stop_event, meta=run_meta, print_fn=print_fn, cpu=cpu)
-    result = result_from_loop(loop, policy, label=label,
-                              meta={"rig": {"name": url, "url": url,
-                                            "rig_model": policy.rig_model.to_dict()},
-                                    "payload": pay_meta, **(meta or {})})
+    # Ctrl-C / SIGTERM from here on stop the run safely; repeated ones are ignored until the
+    # rig is vented and the log and timing.json are on disk
+    with InterruptGuard():
+        with UdpRig(url, rate_hz=rate_hz, watchdog_s=watchdog_s, timeout=connect_timeout) as rig:
+            if abs(rig.rate_hz - rate_hz) > 1e-9 * rate_hz:
+                raise RigError(f"rig at {url} runs at {rig.rate_hz:g} Hz, not the requested {rate_hz:g} Hz")
+            loop = run_loop(rig, policy, rate_hz=rate_hz, duration_s=duration, log_path=log_path,
+                            stop=stop, q_from_counts=policy.elongations, realtime=realtime,
+                            stop_event=stop_event, meta=run_meta, print_fn=print_fn, cpu=cpu)
+        result = result_from_loop(loop, policy, label=label,
+                                  meta={"rig": {"name": url, "url": url,
+                                                "rig_model": policy.rig_model.to_dict()},
+                                        "payload": pay_meta, **(meta or {})})
+        if out_dir is not None:
+            _write_timing(result, Path(out_dir))
     m = result.metrics()
     if m["samples"]:
         err = (f"mean task error {m['mean_task_mm']:.3f} mm (rms {m['rms_task_mm']:.3f}, max "

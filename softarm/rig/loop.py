@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import threading
 import time
@@ -35,6 +36,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..sensing import encoder_elongations
 from .base import N_ACTUATORS, AbstractRig, RigError, Sample, Status
 from .protocol import seq_diff
 from .realtime import RealtimeStatus, realtime_section
@@ -45,6 +47,7 @@ __all__ = [
     "ElongationFromCounts",
     "HoldPolicy",
     "LoopResult",
+    "InterruptGuard",
     "run_loop",
     "bench_loop",
 ]
@@ -68,8 +71,8 @@ STOP_REASONS = (
 )
 
 _NS = 1_000_000_000
-#: [m/count] 5 mm rotor, 600 ppr, quadrature x4 (MODEL.md §4-5); same as softarm.logs
-_M_PER_COUNT = 2.0 * math.pi * 0.005 / (4 * 600)
+#: the streamed log reaches the file at least this often [ns] while the loop runs
+_FLUSH_NS = 100_000_000
 
 
 @dataclasses.dataclass
@@ -112,22 +115,43 @@ class StopConditions:
 
 
 class ElongationFromCounts:
-    """Actuator elongations [m] (3,) from string-encoder counts (3,) (MODEL.md §4).
+    """Actuator elongations [m] (3,) from string-encoder counts (3,) (docs/model.md §4).
 
-    ``l_s = counts * m_per_count``, then the exact linear-ratio compensation
-    ``l_i = lbar_s + radius_ratio * (l_s,i - lbar_s)`` with ``radius_ratio = r / r_s``.
-    Used by the loop's range check and the ``q_*`` log columns, independently of the policy's
-    own sensing.
+    The compiled sensing kernel :func:`softarm.sensing.encoder_elongations` with the rig
+    description's encoder (resolution, string radius) and arm geometry (actuator radius): the
+    same numbers as the policy's own sensing. Used by the loop's range check and its ``q_*``
+    log columns.
+
+    Parameters
+    ----------
+    rig_model : str or Path or RigModel
+        The rig's sensing description (preset name, TOML file or
+        :class:`~softarm.plant.RigModel`); its encoder must quantise (``pulses_per_rev > 0``).
     """
 
-    def __init__(self, m_per_count: float = _M_PER_COUNT, radius_ratio: float = 0.025 / 0.035):
-        self.m_per_count = float(m_per_count)
-        self.radius_ratio = float(radius_ratio)
+    def __init__(self, rig_model="paper-rig"):
+        from ..plant import load_rig
+
+        rm = load_rig(rig_model)
+        if not rm.encoder.resolution > 0:
+            raise ValueError("rig_model.encoder must quantise (pulses_per_rev > 0): a rig reports counts")
+        self.rig_model = rm
+        self._arm = np.ascontiguousarray(rm.arm.vector, dtype=float)
+        self._enc = np.ascontiguousarray(rm.encoder.vector, dtype=float)
+        self._c = np.zeros(N_ACTUATORS, dtype=np.int64)
+        self(self._c)  # compile / load the kernel now, not after the rig is armed
+
+    @property
+    def m_per_count(self) -> float:
+        """String length per count [m]."""
+        return float(self._enc[0])
 
     def __call__(self, counts) -> np.ndarray:
-        ls = np.asarray(counts, dtype=float) * self.m_per_count
-        lbar = ls.mean()
-        return lbar + self.radius_ratio * (ls - lbar)
+        c = self._c
+        c[:] = counts
+        q = np.empty(N_ACTUATORS)
+        encoder_elongations(self._arm, self._enc, c, q)
+        return q
 
 
 class HoldPolicy:
@@ -293,18 +317,261 @@ _EXTRA_UNITS = {
 }
 
 
-def _write_log(path, arrays: dict, meta: dict):
-    """Build the experiment log (:class:`softarm.logs.ExperimentLog`) and write it if ``path``.
+# --- interrupts --------------------------------------------------------------------------------
 
-    ``arrays`` holds ``t`` (N,), canonical groups as (N, 3) arrays and extra columns (N,).
-    Returns ``(log, paths)`` (``paths`` None when ``path`` is None).
+
+class InterruptGuard:
+    """Turn Ctrl-C (SIGINT) and SIGTERM into a stop request for the duration of a run.
+
+    The first signal sets :attr:`requested` (``"interrupt"`` or ``"sigterm"``): the loop stops
+    safely at the end of its tick. Further signals are counted in :attr:`ignored` and ignored
+    (one line on stderr says so) until the guard exits, so a second or third Ctrl-C cannot cut
+    the safe stop, the log or ``timing.json``. Guards nest: an inner one (``run_loop``'s) shares
+    the outer one (``run_experiment``'s), which therefore keeps the signals deferred until the
+    outputs are written. Outside the main thread (where Python cannot install handlers) it does
+    nothing.
     """
-    from softarm.logs import ExperimentLog  # pandas: imported only when a loop ends
 
-    cols = dict(arrays)
-    t = cols.pop("t")
-    log = ExperimentLog.from_arrays(t, meta=meta, **cols)
-    return log, (tuple(log.write(path)) if path is not None else None)
+    _active: "InterruptGuard | None" = None
+
+    def __init__(self) -> None:
+        self.requested: str | None = None
+        self.ignored = 0
+        self._old: dict = {}
+        self._outer: InterruptGuard | None = None
+        self.installed = False
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.requested is None:
+            self.requested = "interrupt" if signum == signal.SIGINT else "sigterm"
+        else:
+            self.ignored += 1
+            try:
+                os.write(2, b"softarm: signal ignored: venting the rig and flushing the log\n")
+            except OSError:
+                pass
+
+    def __enter__(self) -> "InterruptGuard":
+        outer = InterruptGuard._active
+        if outer is not None:
+            self._outer = outer
+            return outer
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._on_signal)
+            self.installed = True
+            InterruptGuard._active = self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._outer is not None or not self.installed:
+            return
+        InterruptGuard._active = None
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+        self.installed = False
+
+
+# --- the three parts of the loop: scheduler, stop conditions, log writer -----------------------
+
+
+class _Scheduler:
+    """Absolute deadlines ``t0 + i * period`` on ``perf_counter_ns``: sleep, then spin."""
+
+    def __init__(self, period_ns: int, spin_ns: int):
+        self.period_ns, self.spin_ns = period_ns, spin_ns
+        self.t0 = 0
+
+    def start(self) -> None:
+        self.t0 = time.perf_counter_ns() + self.period_ns
+
+    def wait(self, i: int) -> tuple[int, int]:
+        """Wait for tick ``i``'s deadline; returns ``(wake, lateness)`` [ns]."""
+        deadline = self.t0 + i * self.period_ns
+        perf = time.perf_counter_ns
+        rem = deadline - perf() - self.spin_ns
+        if rem > 0:
+            time.sleep(rem * 1e-9)
+        wake = perf()
+        while wake < deadline:
+            wake = perf()
+        return wake, wake - deadline
+
+
+class _SafetyChecks:
+    """The :class:`StopConditions` applied to each tick's measurement (raise :class:`_Stop`)."""
+
+    def __init__(self, stop: StopConditions, rig_rate_hz: float):
+        self.stop = stop
+        self.rig_rate = rig_rate_hz
+        self.q_lo, self.q_hi = stop.q_range
+        self.max_jump = int(stop.max_count_jump)
+        self.alpha = 1.0 / max(1, stop.stale_window)
+        self.consec_stale = 0
+        self.ema = 0.0
+        self.prev_fresh: Sample | None = None
+        self.armed_here = False
+
+    def missed(self, missed: int) -> None:
+        lim = self.stop.max_missed_ticks
+        if lim is not None and missed > lim:
+            raise _Stop("missed_deadlines", f"{missed} ticks missed (limit {lim})")
+
+    def sample(self, i: int, s: Sample, qv: np.ndarray, t_tick: float) -> None:
+        stop = self.stop
+        if s.fresh:
+            self.consec_stale = 0
+            self.ema -= self.ema * self.alpha
+            pf = self.prev_fresh
+            if pf is not None:
+                # rig ticks elapsed, from the rig's clock: a rig that fell behind skips ticks
+                # without skipping sequence numbers
+                gap = min(100, max(seq_diff(s.seq, pf.seq), round((s.t - pf.t) * self.rig_rate)))
+                if gap > 0:
+                    jump = np.abs(s.counts - pf.counts)
+                    j = int(np.argmax(jump))
+                    if jump[j] > self.max_jump * gap:
+                        raise _Stop("encoder_jump", f"encoder {j + 1} changed by {int(jump[j])} counts in "
+                                    f"{gap} rig tick(s) (limit {self.max_jump} per tick)")
+            self.prev_fresh = s
+            if stop.stop_on_rig_fault:
+                st = int(s.status)
+                if st & (Status.WATCHDOG_TRIPPED | Status.FAULT):
+                    raise _Stop("rig_fault", f"rig status {Status(st)!r}")
+                if self.armed_here and not st & Status.ARMED:
+                    raise _Stop("rig_fault", f"rig no longer ARMED (status {Status(st)!r})")
+        else:
+            self.consec_stale += 1
+            self.ema += (1.0 - self.ema) * self.alpha
+            if self.consec_stale > stop.max_consecutive_stale:
+                raise _Stop("packet_loss", f"{self.consec_stale} ticks in a row without a fresh rig sample")
+            if i >= stop.stale_window and self.ema > stop.max_stale_fraction:
+                raise _Stop("packet_loss", f"{100 * self.ema:.0f} % of recent ticks without a fresh "
+                            f"rig sample (limit {100 * stop.max_stale_fraction:.0f} %)")
+        if not (self.q_lo <= qv.min() and qv.max() <= self.q_hi):
+            raise _Stop("elongation_range", f"elongations {np.round(qv, 4).tolist()} m outside "
+                        f"[{self.q_lo:g}, {self.q_hi:g}] m")
+        for cond in stop.custom:
+            msg = cond(t_tick, s)
+            if msg:
+                raise _Stop("custom", str(msg))
+
+
+#: float columns of the tick log, in file order (after ``t``); the int columns follow
+_FLOAT_COLS = ("p_cmd_1", "p_cmd_2", "p_cmd_3", "p_meas_1", "p_meas_2", "p_meas_3",
+               "q_1", "q_2", "q_3", "t_wake", "rig_t", "p_applied_1", "p_applied_2", "p_applied_3",
+               "lateness_us", "compute_us", "io_us", "rtt_us", "latency_us")
+_INT_COLS = ("counts_1", "counts_2", "counts_3", "tick", "rig_seq", "fresh", "missed", "late",
+             "overrun", "stop", "status")
+
+
+class _TickLog:
+    """The loop's log writer: one row per scheduled tick, streamed to disk as it is final.
+
+    Rows live in two preallocated matrices (floats, ints; the per-column arrays are views, so
+    the loop writes in place and nothing allocates per tick). A row is written to the
+    :class:`~softarm.logs.LogStream` once final (at the end of its tick, or when missed ticks
+    are filled), and the stream is flushed at least every 100 ms of loop time, so a killed
+    process leaves a log valid up to the last flush. The matrices also give
+    :attr:`LoopResult.columns`.
+    """
+
+    def __init__(self, n: int, dt: float, extra_names: tuple, path, meta: dict | None):
+        self.n, self.dt = n, dt
+        self.extra_names = extra_names
+        self.float_names = ("t",) + _FLOAT_COLS + tuple(extra_names)
+        self.int_names = _INT_COLS
+        # np.full writes every page now, not during the loop
+        self.F = np.full((n, len(self.float_names)), math.nan)
+        self.I = np.zeros((n, len(self.int_names)), dtype=np.int64)
+        self.F[:, 0] = np.arange(n, dtype=np.int64) * dt
+        self.I[:, 3] = np.arange(n, dtype=np.int64)
+        self.I[:, 4] = -1  # rig_seq unknown
+        f = {name: j for j, name in enumerate(self.float_names)}
+        F, I = self.F, self.I
+        self.p_cmd, self.p_meas, self.q = F[:, f["p_cmd_1"]:f["p_cmd_1"] + 3], \
+            F[:, f["p_meas_1"]:f["p_meas_1"] + 3], F[:, f["q_1"]:f["q_1"] + 3]
+        self.t_wake, self.rig_t = F[:, f["t_wake"]], F[:, f["rig_t"]]
+        self.p_app = F[:, f["p_applied_1"]:f["p_applied_1"] + 3]
+        self.lateness, self.compute, self.io = F[:, f["lateness_us"]], F[:, f["compute_us"]], F[:, f["io_us"]]
+        self.rtt, self.lat = F[:, f["rtt_us"]], F[:, f["latency_us"]]
+        k = len(self.float_names) - len(extra_names)
+        self.extra = F[:, k:]
+        self.counts = I[:, 0:3]
+        (self.rig_seq, self.fresh, self.missed, self.late, self.overrun, self.stop,
+         self.status) = (I[:, j] for j in range(4, 11))
+        self.written = 0
+        self.stream = None
+        self._last_flush = time.perf_counter_ns()
+        if path is not None:
+            from softarm.logs import LogStream  # pandas: not imported before the loop needs it
+
+            self.stream = LogStream(path, self.float_names + self.int_names, meta=meta,
+                                    units=dict(_EXTRA_UNITS, **{k: "" for k in extra_names}))
+
+    def fill_from_prev(self, a: int, b: int, last_cmd, last_extra, prev: Sample | None, q_prev) -> None:
+        """Rows [a, b) repeat the last known measurement and command (missed / stop rows)."""
+        self.p_cmd[a:b] = last_cmd
+        if self.extra_names:
+            self.extra[a:b] = last_extra
+        if prev is not None:
+            self.rig_t[a:b] = prev.t
+            self.rig_seq[a:b] = prev.seq
+            self.status[a:b] = int(prev.status)
+            self.p_meas[a:b] = prev.pressure
+            self.counts[a:b] = prev.counts
+            self.q[a:b] = q_prev
+            if prev.p_applied is not None:
+                self.p_app[a:b] = prev.p_applied
+
+    def commit(self, upto: int) -> None:
+        """Rows [written, upto) are final: stream them, flushing at least every 100 ms."""
+        st = self.stream
+        if st is None:
+            self.written = max(self.written, upto)
+            return
+        F, I, cell, w = self.F, self.I, _cell, st._fh.write
+        for r in range(self.written, upto):
+            w(",".join(map(cell, F[r].tolist())) + "," + ",".join(map(str, I[r].tolist())) + "\n")
+        if upto > self.written:
+            st.rows += upto - self.written
+            self.written = upto
+        now = time.perf_counter_ns()
+        if now - self._last_flush >= _FLUSH_NS:
+            st.flush()
+            self._last_flush = now
+
+    #: columns returned as (m, 3) groups instead of one by one
+    _GROUPED = frozenset(("t", "p_cmd_1", "p_cmd_2", "p_cmd_3", "p_meas_1", "p_meas_2", "p_meas_3",
+                          "q_1", "q_2", "q_3", "counts_1", "counts_2", "counts_3"))
+
+    def columns(self, m: int) -> dict:
+        """The first ``m`` rows: ``t``, groups ``p_cmd``/``p_meas``/``q``/``counts`` (m, 3), the
+        other columns (m,)."""
+        F, I = self.F, self.I
+        cols = {"t": F[:m, 0].copy(), "p_cmd": self.p_cmd[:m], "p_meas": self.p_meas[:m],
+                "q": self.q[:m], "counts": self.counts[:m]}
+        for mat, names in ((F, self.float_names), (I, self.int_names)):
+            for j, name in enumerate(names):
+                if name not in self._GROUPED:
+                    cols[name] = mat[:m, j]
+        return cols
+
+    def close(self, meta_extra: dict, m: int) -> tuple | None:
+        """Stream the last rows and write the final sidecar; returns the paths (or None)."""
+        if self.stream is None:
+            return None
+        self.commit(m)
+        return self.stream.close(extra=meta_extra)
+
+    def abandon(self) -> None:
+        if self.stream is not None:
+            self.stream.abandon()
+
+
+def _cell(v: float) -> str:
+    # shortest round-trip repr; NaN (no value) is a blank cell, as ExperimentLog.write does
+    return "" if v != v else repr(v)
 
 
 def run_loop(
@@ -316,6 +583,7 @@ def run_loop(
     *,
     stop: StopConditions | None = None,
     q_from_counts: Callable[[np.ndarray], np.ndarray] | None = None,
+    rig_model="paper-rig",
     fresh_wait_s: float | None = None,
     spin_s: float = 2e-4,
     late_tol_s: float | None = None,
@@ -342,12 +610,17 @@ def run_loop(
     duration_s : float
         Run length [s]; ``round(duration_s * rate_hz)`` ticks are scheduled.
     log_path : str or Path or None
-        Write the log there (``NAME.csv`` + ``NAME.json``) when the loop ends, however it ends.
+        Stream the log there (``NAME.csv`` + ``NAME.json``) during the run: the sidecar is
+        first written with ``"complete": false``, rows are flushed at least every 100 ms, and
+        the final sidecar replaces it when the loop ends, however it ends.
     stop : StopConditions or None
         Safety limits (defaults: :class:`StopConditions`).
     q_from_counts : callable or None
         counts (3,) -> elongations [m] (3,) for the range check and the ``q_*`` columns
-        (default :class:`ElongationFromCounts`).
+        (default :class:`ElongationFromCounts` of ``rig_model``).
+    rig_model : str or Path or RigModel
+        The rig's sensing description (encoder and arm geometry) for the default
+        ``q_from_counts``.
     fresh_wait_s : float or None
         [s] how long a tick waits for a fresh rig sample after its deadline (default 0.3
         period): the host and rig clocks are independent, so a STATE can arrive just after the
@@ -357,8 +630,9 @@ def run_loop(
     late_tol_s : float or None
         [s] wake-up delay beyond which a tick counts as late (default 0.2 period).
     realtime : bool
-        Attempt SCHED_FIFO (``rt_priority``), ``mlockall`` (``lock_memory``), timer slack and
-        CPU pinning (``cpu``); each outcome is printed. The GC is disabled in any case.
+        Opt in to SCHED_FIFO (``rt_priority``), ``mlockall`` (``lock_memory``), timer slack
+        and CPU pinning (``cpu``); one line says what was granted. The GC is disabled in any
+        case.
     arm : bool
         Arm the rig before the first tick.
     stop_event : threading.Event or None
@@ -375,8 +649,9 @@ def run_loop(
 
     Notes
     -----
-    Ctrl-C is handled: the loop stops safely and returns with ``stop_reason == "interrupt"``
-    (further Ctrl-C are ignored until the rig is vented and the log written).
+    Ctrl-C and SIGTERM (main thread) are handled by an :class:`InterruptGuard`: the first stops
+    the loop safely at the end of its tick (``stop_reason`` "interrupt" / "sigterm"), further
+    ones are ignored until the rig is vented and the log closed.
     """
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
@@ -386,325 +661,253 @@ def run_loop(
         if not callable(getattr(policy, name, None)):
             raise TypeError(f"policy must implement {name}(); got {type(policy).__name__}")
     stop = stop if stop is not None else StopConditions()
-    q_fn = q_from_counts if q_from_counts is not None else ElongationFromCounts()
+    q_fn = q_from_counts if q_from_counts is not None else ElongationFromCounts(rig_model)
     out = print_fn if print_fn is not None else (lambda s: None)
 
     n = max(1, int(round(duration_s * rate_hz)))
     period_ns = int(round(_NS / rate_hz))
     dt = period_ns / _NS
-    spin_ns = int(spin_s * _NS)
     fresh_wait = 0.3 * dt if fresh_wait_s is None else float(fresh_wait_s)
     late_tol_ns = int((0.2 * dt if late_tol_s is None else late_tol_s) * _NS)
     extra_names = tuple(getattr(policy, "log_columns", ()) or ())
     get_extra = getattr(policy, "log_values", None) if extra_names else None
-    q_lo, q_hi = stop.q_range
-    max_jump = int(stop.max_count_jump)
-    alpha = 1.0 / max(1, stop.stale_window)
     safe = np.full(N_ACTUATORS, float(rig.safe_pressure))
     rig_rate = float(getattr(rig, "rate_hz", math.nan))
     if not (rig_rate > 0):
         rig_rate = float(rate_hz)
 
-    # -- preallocated log (np.full writes every page now, not during the loop) ------------------
-    nan = math.nan
-    c_t_wake = np.full(n, nan)
-    c_rig_t = np.full(n, nan)
-    c_rig_seq = np.full(n, -1, dtype=np.int64)
-    c_fresh = np.full(n, 0, dtype=np.int8)
-    c_missed = np.full(n, 0, dtype=np.int8)
-    c_late = np.full(n, 0, dtype=np.int8)
-    c_overrun = np.full(n, 0, dtype=np.int8)
-    c_stop = np.full(n, 0, dtype=np.int8)
-    c_status = np.full(n, 0, dtype=np.int64)
-    c_p_cmd = np.full((n, 3), nan)
-    c_p_meas = np.full((n, 3), nan)
-    c_p_app = np.full((n, 3), nan)
-    c_q = np.full((n, 3), nan)
-    c_counts = np.full((n, 3), 0, dtype=np.int64)
-    c_lateness = np.full(n, nan)
-    c_compute = np.full(n, nan)
-    c_io = np.full(n, nan)
-    c_rtt = np.full(n, nan)
-    c_lat = np.full(n, nan)
-    c_extra = np.full((n, len(extra_names)), nan)
+    user = dict(meta or {})
+    log_meta = {
+        "source": user.pop("source", "recorded"),
+        "rig": str(user.pop("rig", getattr(rig, "url", type(rig).__name__))),
+        "sample_rate_hz": float(rate_hz),
+        "extra": {"policy": type(policy).__name__, **_json_safe(user)},
+    }
+    sched = _Scheduler(period_ns, int(spin_s * _NS))
+    checks = _SafetyChecks(stop, rig_rate)
+    log = _TickLog(n, dt, extra_names, log_path, log_meta)
 
     reason, detail, err = "completed", "", ""
     executed = missed = late = stale = 0
     i = 0
     logged = 0
     perf = time.perf_counter_ns
-    sleep = time.sleep
     counters0 = _numeric(rig.counters())
-    term = []
-    old_term = None
-    in_main = threading.current_thread() is threading.main_thread()
-    if in_main:
-        old_term = signal.signal(signal.SIGTERM, lambda *a: term.append(1))
     rt_status = RealtimeStatus()
     wall0 = time.perf_counter()
     prev: Sample | None = None
     last_cmd = safe.copy()
-    armed_here = False
+    q_prev = np.full(3, math.nan)
+    last_extra = np.full(len(extra_names), math.nan)
+    guard = None
 
-    def fill_from_prev(a: int, b: int) -> None:
-        """Rows [a, b) repeat the last known measurement and command (missed / stop rows)."""
-        c_p_cmd[a:b] = last_cmd
-        if get_extra is not None:
-            c_extra[a:b] = last_extra
-        if prev is not None:
-            c_rig_t[a:b] = prev.t
-            c_rig_seq[a:b] = prev.seq
-            c_status[a:b] = int(prev.status)
-            c_p_meas[a:b] = prev.pressure
-            c_counts[a:b] = prev.counts
-            c_q[a:b] = q_prev
-            if prev.p_applied is not None:
-                c_p_app[a:b] = prev.p_applied
+    def requested() -> None:
+        if guard.requested == "interrupt":
+            raise _Stop("interrupt", "Ctrl-C (SIGINT)")
+        if guard.requested == "sigterm":
+            raise _Stop("sigterm", "SIGTERM received")
+        if stop_event is not None and stop_event.is_set():
+            raise _Stop("requested", "stop_event set")
 
-    q_prev = np.full(3, nan)
-    last_extra = np.full(len(extra_names), nan)
-    try:
-        policy.reset()
-        if get_extra is not None:
-            last_extra = np.asarray(get_extra(), dtype=float).copy()
-            if last_extra.shape != (len(extra_names),):
-                raise ValueError(f"policy.log_values() returned shape {last_extra.shape}, "
-                                 f"expected ({len(extra_names)},) for log_columns {extra_names}")
-        with realtime_section(realtime, priority=rt_priority, lock_memory=lock_memory, cpu=cpu,
-                              print_fn=print_fn) as rt_status:
-            try:
-                if arm:
-                    rig.arm()
-                    armed_here = True
-                prev = rig.read()
-                q_prev = np.asarray(q_fn(prev.counts), dtype=float)
-                prev_fresh = prev
-                consec_stale = 0
-                ema = 0.0
-                t0 = perf() + period_ns
-                while i < n:
-                    deadline = t0 + i * period_ns
-                    rem = deadline - perf() - spin_ns
-                    if rem > 0:
-                        sleep(rem * 1e-9)
-                    wake = perf()
-                    while wake < deadline:
-                        wake = perf()
-                    lateness = wake - deadline
-                    if lateness >= period_ns:
-                        k = min(lateness // period_ns, n - i)
-                        fill_from_prev(i, i + k)
-                        c_missed[i:i + k] = 1
-                        missed += k
-                        i += k
-                        logged = i
-                        if stop.max_missed_ticks is not None and missed > stop.max_missed_ticks:
-                            raise _Stop("missed_deadlines", f"{missed} ticks missed (limit {stop.max_missed_ticks})")
-                        if i >= n:
-                            break
-                        deadline += k * period_ns
-                        lateness -= k * period_ns
-                    t_tick = i * dt
-
-                    # -- sense --------------------------------------------------------------
-                    try:
-                        s = rig.read(fresh_wait)
-                    except (RigError, OSError) as exc:
-                        raise _Stop("rig_error", f"read failed: {type(exc).__name__}: {exc}") from exc
-                    t_read = perf()
-                    qv = np.asarray(q_fn(s.counts), dtype=float)
-                    prev, q_prev = s, qv
-                    c_t_wake[i] = (wake - t0) * 1e-9
-                    c_lateness[i] = lateness * 1e-3
-                    c_rig_t[i] = s.t
-                    c_rig_seq[i] = s.seq
-                    c_status[i] = st = int(s.status)
-                    c_p_meas[i] = s.pressure
-                    c_counts[i] = s.counts
-                    c_q[i] = qv
-                    if s.p_applied is not None:
-                        c_p_app[i] = s.p_applied
-                    c_p_cmd[i] = last_cmd
-                    if get_extra is not None:
-                        c_extra[i] = last_extra
-                    logged = i + 1
-                    if lateness > late_tol_ns:
-                        c_late[i] = 1
-                        late += 1
-
-                    # -- safety checks on the measurement -----------------------------------
-                    if s.fresh:
-                        c_fresh[i] = 1
-                        consec_stale = 0
-                        ema -= ema * alpha
-                        # rig ticks elapsed, from the rig's clock: a rig that fell behind
-                        # skips ticks without skipping sequence numbers
-                        gap = min(100, max(seq_diff(s.seq, prev_fresh.seq),
-                                           round((s.t - prev_fresh.t) * rig_rate)))
-                        if gap > 0:
-                            jump = np.abs(s.counts - prev_fresh.counts)
-                            j = int(np.argmax(jump))
-                            if jump[j] > max_jump * gap:
-                                raise _Stop("encoder_jump", f"encoder {j + 1} changed by {int(jump[j])} counts in "
-                                            f"{gap} rig tick(s) (limit {max_jump} per tick)")
-                        prev_fresh = s
-                        if not math.isnan(s.cmd_latency):
-                            c_lat[i] = s.cmd_latency * 1e6
-                        if not math.isnan(s.rtt):
-                            c_rtt[i] = s.rtt * 1e6
-                        if stop.stop_on_rig_fault:
-                            if st & (Status.WATCHDOG_TRIPPED | Status.FAULT):
-                                raise _Stop("rig_fault", f"rig status {Status(st)!r}")
-                            if armed_here and not st & Status.ARMED:
-                                raise _Stop("rig_fault", f"rig no longer ARMED (status {Status(st)!r})")
-                    else:
-                        stale += 1
-                        consec_stale += 1
-                        ema += (1.0 - ema) * alpha
-                        if consec_stale > stop.max_consecutive_stale:
-                            raise _Stop("packet_loss", f"{consec_stale} ticks in a row without a fresh rig sample")
-                        if i >= stop.stale_window and ema > stop.max_stale_fraction:
-                            raise _Stop("packet_loss", f"{100 * ema:.0f} % of recent ticks without a fresh "
-                                        f"rig sample (limit {100 * stop.max_stale_fraction:.0f} %)")
-                    if not (q_lo <= qv.min() and qv.max() <= q_hi):
-                        raise _Stop("elongation_range", f"elongations {np.round(qv, 4).tolist()} m outside "
-                                    f"[{q_lo:g}, {q_hi:g}] m")
-                    for cond in stop.custom:
-                        msg = cond(t_tick, s)
-                        if msg:
-                            raise _Stop("custom", str(msg))
-
-                    # -- control ------------------------------------------------------------
-                    tc0 = perf()
-                    try:
-                        u = policy.update(t_tick, s)
-                    except Exception as exc:
-                        err = traceback.format_exc()
-                        raise _Stop("policy_exception", f"{type(exc).__name__}: {exc}") from exc
-                    tc1 = perf()
-                    u = np.asarray(u, dtype=float)
-                    if u.shape != (N_ACTUATORS,) or not np.all(np.isfinite(u)):
-                        raise _Stop("policy_nonfinite", f"policy returned {u!r} (need 3 finite pressures in Pa)")
-                    if get_extra is not None:
-                        c_extra[i] = last_extra = get_extra()
-
-                    # -- actuate ------------------------------------------------------------
-                    try:
-                        sent = rig.write(u)
-                    except (RigError, OSError) as exc:
-                        raise _Stop("rig_error", f"write failed: {type(exc).__name__}: {exc}") from exc
-                    tw = perf()
-                    last_cmd = sent
-                    c_p_cmd[i] = sent
-                    c_compute[i] = (tc1 - tc0) * 1e-3
-                    c_io[i] = ((t_read - wake) + (tw - tc1)) * 1e-3
-                    if tw > deadline + period_ns:
-                        c_overrun[i] = 1
-                    executed += 1
-                    i += 1
-                    if term:
-                        raise _Stop("sigterm", "SIGTERM received")
-                    if stop_event is not None and stop_event.is_set():
-                        raise _Stop("requested", "stop_event set")
-            except _Stop as exc:
-                reason, detail = exc.reason, exc.detail
-                if exc.__cause__ is not None and not err:
-                    err = "".join(traceback.format_exception(exc.__cause__))
-            except KeyboardInterrupt:
-                reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C)"
-            except (RigError, OSError) as exc:  # arming or the first read failed
-                reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
-                err = traceback.format_exc()
-            except Exception as exc:  # a bug must still vent the rig and keep the log
-                reason, detail = "error", f"{type(exc).__name__}: {exc}"
-                err = traceback.format_exc()
-            finally:
-                old_int = None
-                if in_main:  # the rig must be vented even if the operator hits Ctrl-C again
-                    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with InterruptGuard() as guard:
+        try:
+            policy.reset()
+            if get_extra is not None:
+                last_extra = np.asarray(get_extra(), dtype=float).copy()
+                if last_extra.shape != (len(extra_names),):
+                    raise ValueError(f"policy.log_values() returned shape {last_extra.shape}, "
+                                     f"expected ({len(extra_names)},) for log_columns {extra_names}")
+            with realtime_section(realtime, priority=rt_priority, lock_memory=lock_memory, cpu=cpu,
+                                  print_fn=print_fn) as rt_status:
                 try:
+                    requested()
+                    if arm:
+                        rig.arm()
+                        checks.armed_here = True
+                    prev = rig.read()
+                    q_prev = np.asarray(q_fn(prev.counts), dtype=float)
+                    checks.prev_fresh = prev
+                    sched.start()
+                    while i < n:
+                        wake, lateness = sched.wait(i)
+                        if lateness >= period_ns:
+                            # skip ahead instead of bursting; the skipped rows repeat the last values
+                            k = min(lateness // period_ns, n - i)
+                            log.fill_from_prev(i, i + k, last_cmd, last_extra, prev, q_prev)
+                            log.missed[i:i + k] = 1
+                            missed += k
+                            i += k
+                            logged = i
+                            log.commit(i)
+                            checks.missed(missed)
+                            if i >= n:
+                                break
+                            lateness -= k * period_ns
+                        deadline = sched.t0 + i * period_ns
+                        t_tick = i * dt
+
+                        # -- sense --------------------------------------------------------------
+                        try:
+                            s = rig.read(fresh_wait)
+                        except (RigError, OSError) as exc:
+                            raise _Stop("rig_error", f"read failed: {type(exc).__name__}: {exc}") from exc
+                        t_read = perf()
+                        qv = np.asarray(q_fn(s.counts), dtype=float)
+                        prev, q_prev = s, qv
+                        log.t_wake[i] = (wake - sched.t0) * 1e-9
+                        log.lateness[i] = lateness * 1e-3
+                        log.rig_t[i] = s.t
+                        log.rig_seq[i] = s.seq
+                        log.status[i] = int(s.status)
+                        log.p_meas[i] = s.pressure
+                        log.counts[i] = s.counts
+                        log.q[i] = qv
+                        if s.p_applied is not None:
+                            log.p_app[i] = s.p_applied
+                        log.p_cmd[i] = last_cmd
+                        if get_extra is not None:
+                            log.extra[i] = last_extra
+                        logged = i + 1
+                        if lateness > late_tol_ns:
+                            log.late[i] = 1
+                            late += 1
+                        if s.fresh:
+                            log.fresh[i] = 1
+                            if not math.isnan(s.cmd_latency):
+                                log.lat[i] = s.cmd_latency * 1e6
+                            if not math.isnan(s.rtt):
+                                log.rtt[i] = s.rtt * 1e6
+                        else:
+                            stale += 1
+
+                        # -- safety checks on the measurement -----------------------------------
+                        checks.sample(i, s, qv, t_tick)
+
+                        # -- control ------------------------------------------------------------
+                        tc0 = perf()
+                        try:
+                            u = policy.update(t_tick, s)
+                        except Exception as exc:
+                            err = traceback.format_exc()
+                            raise _Stop("policy_exception", f"{type(exc).__name__}: {exc}") from exc
+                        tc1 = perf()
+                        u = np.asarray(u, dtype=float)
+                        if u.shape != (N_ACTUATORS,) or not np.all(np.isfinite(u)):
+                            raise _Stop("policy_nonfinite", f"policy returned {u!r} (need 3 finite pressures in Pa)")
+                        if get_extra is not None:
+                            log.extra[i] = last_extra = get_extra()
+
+                        # -- actuate ------------------------------------------------------------
+                        try:
+                            sent = rig.write(u)
+                        except (RigError, OSError) as exc:
+                            raise _Stop("rig_error", f"write failed: {type(exc).__name__}: {exc}") from exc
+                        tw = perf()
+                        last_cmd = sent
+                        log.p_cmd[i] = sent
+                        log.compute[i] = (tc1 - tc0) * 1e-3
+                        log.io[i] = ((t_read - wake) + (tw - tc1)) * 1e-3
+                        if tw > deadline + period_ns:
+                            log.overrun[i] = 1
+                        executed += 1
+                        i += 1
+                        # -- log (after the command went out: off the sample->actuation path) ----
+                        log.commit(i)
+                        requested()
+                except _Stop as exc:
+                    reason, detail = exc.reason, exc.detail
+                    if exc.__cause__ is not None and not err:
+                        err = "".join(traceback.format_exception(exc.__cause__))
+                except KeyboardInterrupt:  # a thread without the guard's handler
+                    reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C)"
+                except (RigError, OSError) as exc:  # arming or the first read failed
+                    reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
+                    err = traceback.format_exc()
+                except Exception as exc:  # a bug must still vent the rig and keep the log
+                    reason, detail = "error", f"{type(exc).__name__}: {exc}"
+                    err = traceback.format_exc()
+                finally:
                     notes = _safe_stop(rig, safe)
                     if notes:
                         detail = f"{detail}; {notes}" if detail else notes
-                finally:
-                    if in_main:
-                        signal.signal(signal.SIGINT, old_int)
-    except KeyboardInterrupt:  # during policy.reset() or the real-time set-up
-        reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C) before the first tick"
-    except (RigError, OSError) as exc:
-        reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
-        err = traceback.format_exc()
-    finally:
-        if in_main and old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-    wall = time.perf_counter() - wall0
+        except KeyboardInterrupt:  # during policy.reset() in a thread without the guard
+            reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C) before the first tick"
+        except (RigError, OSError) as exc:
+            reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
+            err = traceback.format_exc()
+        except BaseException:
+            log.abandon()  # the sidecar stays "complete": false: the reader will say so
+            raise
+        wall = time.perf_counter() - wall0
 
-    # The tick that stopped the loop is logged (flag "stop") with the safe command it ended on.
-    if reason != "completed" and logged < n and prev is not None:
-        if logged == i:  # stop row not started: repeat the last measurement
-            fill_from_prev(i, i + 1)
-        logged = i + 1
-    if reason != "completed" and 0 < logged:
-        c_stop[logged - 1] = 1
-        c_p_cmd[logged - 1] = safe
-    m = logged
-    ticks = np.arange(m, dtype=np.int64)
-    columns = {
-        "t": ticks * dt,
-        "p_cmd": c_p_cmd[:m], "p_meas": c_p_meas[:m], "q": c_q[:m], "counts": c_counts[:m],
-        "tick": ticks, "t_wake": c_t_wake[:m], "rig_t": c_rig_t[:m], "rig_seq": c_rig_seq[:m],
-        "fresh": c_fresh[:m], "missed": c_missed[:m], "late": c_late[:m], "overrun": c_overrun[:m],
-        "stop": c_stop[:m], "status": c_status[:m],
-        "p_applied_1": c_p_app[:m, 0], "p_applied_2": c_p_app[:m, 1], "p_applied_3": c_p_app[:m, 2],
-        "lateness_us": c_lateness[:m], "compute_us": c_compute[:m], "io_us": c_io[:m],
-        "rtt_us": c_rtt[:m], "latency_us": c_lat[:m],
-    }
-    for j, name in enumerate(extra_names):
-        columns[name] = c_extra[:m, j]
-
-    executed_rows = c_missed[:m] == 0
-    wakes = c_t_wake[:m]
-    consecutive = executed_rows[1:] & executed_rows[:-1]
-    jitter = np.abs(np.diff(wakes) - dt)[consecutive] * 1e6 if m > 1 else np.empty(0)
-    met = int(np.count_nonzero(executed_rows & (c_overrun[:m] == 0) & ~np.isnan(c_compute[:m])))
-    counters1 = _numeric(rig.counters())
-    rig_delta = {k: counters1[k] - counters0.get(k, 0) for k in counters1}
-
-    result = LoopResult(
-        stop_reason=reason, stop_detail=detail, rate_hz=float(rate_hz), ticks_planned=n,
-        ticks_logged=m, ticks_executed=executed, missed_ticks=missed, late_ticks=late,
-        overrun_ticks=int(np.count_nonzero(c_overrun[:m])), stale_ticks=stale,
-        deadline_met_fraction=met / m if m else 0.0,
-        jitter_us=_stats(jitter), lateness_us=_stats(c_lateness[:m]),
-        compute_us=_stats(c_compute[:m]), io_us=_stats(c_io[:m]),
-        ctrl_rtt_us=_stats(c_lat[:m]), cmd_rtt_us=_stats(c_rtt[:m]),
-        rig_counters=rig_delta, realtime=rt_status, columns=columns, error=err, wall_s=wall,
-    )
-    if m:
-        user = dict(meta or {})
-        log_meta = {
-            "source": user.pop("source", "recorded"),
-            "rig": user.pop("rig", getattr(rig, "url", type(rig).__name__)),
-            "sample_rate_hz": float(rate_hz),
-            "units": dict(_EXTRA_UNITS, **{k: "" for k in extra_names}),
-            "extra": {
-                "loop": _json_safe(result.figures()),
-                "stop_reason": reason,
-                "stop_detail": detail,
-                "policy": type(policy).__name__,
-                "realtime": rt_status.as_dict(),
-                "rig_counters": rig_delta,
-                **_json_safe(user),
-            },
-        }
-        try:
-            result.log, result.log_paths = _write_log(log_path, columns, log_meta)
-        except Exception as exc:  # never lose the in-memory result because the disk failed
-            msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
-            out(f"loop: WARNING: {msg}")
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        # The tick that stopped the loop is logged (flag "stop") with the safe command it ended on.
+        if reason != "completed" and logged < n and prev is not None:
+            if logged == i:  # stop row not started: repeat the last measurement
+                log.fill_from_prev(i, i + 1, last_cmd, last_extra, prev, q_prev)
+            logged = i + 1
+        if reason != "completed" and logged > log.written:
+            log.stop[logged - 1] = 1
+            log.p_cmd[logged - 1] = safe
+        m = logged
+        columns = log.columns(m)
+        result = _loop_result(log, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
+                              stale, rig, counters0, rt_status, columns, wall)
+        if m and log.stream is not None:
+            closing = {"loop": _json_safe(result.figures()), "stop_reason": reason,
+                       "stop_detail": detail, "realtime": rt_status.as_dict(),
+                       "rig_counters": result.rig_counters, "signals_ignored": guard.ignored}
+            try:
+                result.log_paths = log.close(closing, m)
+            except Exception as exc:  # never lose the in-memory result because the disk failed
+                msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
+                out(f"loop: WARNING: {msg}")
+                warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        elif log.stream is not None:
+            log.abandon()
+        if m:
+            result.log = _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detail)
     out(result.summary())
     return result
+
+
+def _loop_result(log: _TickLog, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
+                 stale, rig, counters0, rt_status, columns, wall) -> LoopResult:
+    executed_rows = log.missed[:m] == 0
+    wakes = log.t_wake[:m]
+    consecutive = executed_rows[1:] & executed_rows[:-1]
+    jitter = np.abs(np.diff(wakes) - dt)[consecutive] * 1e6 if m > 1 else np.empty(0)
+    met = int(np.count_nonzero(executed_rows & (log.overrun[:m] == 0) & ~np.isnan(log.compute[:m])))
+    counters1 = _numeric(rig.counters())
+    rig_delta = {k: counters1[k] - counters0.get(k, 0) for k in counters1}
+    return LoopResult(
+        stop_reason=reason, stop_detail=detail, rate_hz=float(rate_hz), ticks_planned=n,
+        ticks_logged=m, ticks_executed=executed, missed_ticks=missed, late_ticks=late,
+        overrun_ticks=int(np.count_nonzero(log.overrun[:m])), stale_ticks=stale,
+        deadline_met_fraction=met / m if m else 0.0,
+        jitter_us=_stats(jitter), lateness_us=_stats(log.lateness[:m]),
+        compute_us=_stats(log.compute[:m]), io_us=_stats(log.io[:m]),
+        ctrl_rtt_us=_stats(log.lat[:m]), cmd_rtt_us=_stats(log.rtt[:m]),
+        rig_counters=rig_delta, realtime=rt_status, columns=columns, error=err, wall_s=wall,
+    )
+
+
+def _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detail):
+    """The log as an :class:`softarm.logs.ExperimentLog` (same rows as the streamed file)."""
+    from softarm.logs import ExperimentLog
+
+    cols = dict(columns)
+    t = cols.pop("t")
+    meta = dict(log_meta)
+    meta["units"] = dict(_EXTRA_UNITS, **{k: "" for k in extra_names})
+    meta["extra"] = {**log_meta["extra"], "loop": _json_safe(result.figures()),
+                     "stop_reason": reason, "stop_detail": detail,
+                     "realtime": rt_status.as_dict(), "rig_counters": result.rig_counters}
+    meta["complete"] = True
+    try:
+        return ExperimentLog.from_arrays(t, meta=meta, **cols)
+    except Exception as exc:  # e.g. a policy column with inf: the file on disk still has it
+        warnings.warn(f"loop: could not build the in-memory log: {exc}", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def _safe_stop(rig: AbstractRig, safe: np.ndarray) -> str:
