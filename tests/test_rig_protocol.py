@@ -24,18 +24,29 @@ from softarm.rig.udp import UdpRig, parse_url
 DOC = Path(__file__).resolve().parents[1] / "docs" / "rig-protocol.md"
 
 #: the field values of the examples in docs/rig-protocol.md §11
+SESSION = 0x9ABCDEF0
+#: the example shared secret of the authenticated vector (ASCII, 24 bytes)
+EXAMPLE_KEY = b"softarm-example-secret!!"
 EXAMPLES = {
-    "HELLO": lambda: P.encode_hello(0, 1_000_000_000, rate_hz=1000, watchdog_us=50_000, session=0x12345678),
-    "ACK": lambda: P.encode_ack(0, 2_500_000, 1000, 50_000, 0x12345678, 5000.0, 500000.0, 5000.0),
+    "HELLO": lambda: P.encode_hello(0, 1_000_000_000, rate_hz=1000, watchdog_us=50_000, nonce=0x12345678),
+    "ACK": lambda: P.encode_ack(0, 2_500_000, 1000, 50_000, 0x12345678, 5000.0, 500000.0, 5000.0,
+                                session=SESSION),
     "COMMAND": lambda: P.encode_command(42, 1_000_250_000, (20000.0, 35000.5, 12500.0), ack_seq=43,
-                                        echo_rig_t_ns=44_000_000, flags=P.CommandFlag.ARM),
+                                        echo_rig_t_ns=44_000_000, flags=P.CommandFlag.ARM,
+                                        session=SESSION),
     "STATE": lambda: P.encode_state(44, 45_000_000, (1234, -56, 789012), (20010.25, 34990.0, 12480.5),
                                     (20000.0, 35000.5, 12500.0), status=P.Status.ARMED | P.Status.CLAMPED,
                                     cmd_seq=42, cmd_host_t_ns=1_000_250_000, cmd_latency_ns=950_000,
                                     rig_overruns=3),
-    "STOP": lambda: P.encode_stop(1, 1_005_000_000, P.StopReason.NORMAL),
+    "STOP": lambda: P.encode_stop(1, 1_005_000_000, P.StopReason.NORMAL, SESSION),
     "PING": lambda: P.encode_ping(7, 1_000_500_000),
     "PONG": lambda: P.encode_pong(3, 45_100_000, 7, 1_000_500_000),
+}
+#: authenticated examples (the same packets with the HMAC-SHA256 tag of EXAMPLE_KEY)
+AUTH_EXAMPLES = {
+    "COMMAND_HMAC": lambda: P.encode_command(42, 1_000_250_000, (20000.0, 35000.5, 12500.0), ack_seq=43,
+                                             echo_rig_t_ns=44_000_000, flags=P.CommandFlag.ARM,
+                                             session=SESSION, key=EXAMPLE_KEY),
 }
 
 
@@ -48,7 +59,9 @@ def doc_vectors() -> dict[str, bytes]:
         assert m, f"bad hex block header {lines[0]!r}"
         data = bytes.fromhex("".join(line.split(":", 1)[1] for line in lines[1:]))
         assert len(data) == int(m[2])
-        assert zlib.crc32(data[:-4]) == int(m[3], 16)
+        tag = P.AUTH_TAG_SIZE if m[1].endswith("_HMAC") else 0
+        end = len(data) - tag
+        assert zlib.crc32(data[:end - 4]) == int(m[3], 16)
         out[m[1]] = data
     return out
 
@@ -67,7 +80,14 @@ def test_crc_definition():
 
 def test_doc_test_vectors_match_encoder_and_decode():
     vectors = doc_vectors()
-    assert set(vectors) == set(EXAMPLES) == {t.name for t in P.MsgType}
+    assert set(EXAMPLES) == {t.name for t in P.MsgType}
+    assert set(vectors) == set(EXAMPLES) | set(AUTH_EXAMPLES)
+    for name, make in AUTH_EXAMPLES.items():
+        assert make() == vectors[name], f"{name}: encoder output differs from docs/rig-protocol.md"
+        plain = vectors[name[:-5]]
+        assert vectors[name][:-P.AUTH_TAG_SIZE - 4] == plain[:10] + bytes([32, 0]) + plain[12:-4]
+        assert P.decode(vectors[name], EXAMPLE_KEY).body == P.decode(plain).body
+        assert P.decode(vectors[name], EXAMPLE_KEY).body.session == SESSION
     for name, make in EXAMPLES.items():
         assert make() == vectors[name], f"{name}: encoder output differs from docs/rig-protocol.md"
         pkt = P.decode(vectors[name])
@@ -90,17 +110,20 @@ def test_round_trips_all_types():
         seq = int(rng.integers(0, 2**32))
         t = int(rng.integers(0, 2**63))
         sp = tuple(float(np.float32(v)) for v in rng.uniform(5e3, 5e5, 3))
-        pkt = P.decode(P.encode_command(seq, t, sp, ack_seq=seq ^ 1, echo_rig_t_ns=t // 2, flags=3))
+        pkt = P.decode(P.encode_command(seq, t, sp, ack_seq=seq ^ 1, echo_rig_t_ns=t // 2, flags=3,
+                                        session=seq ^ 7))
         assert (pkt.type, pkt.seq, pkt.t_ns, pkt.flags) == (P.MsgType.COMMAND, seq, t, 3)
-        assert pkt.body == P.Command(sp, seq ^ 1, t // 2)
+        assert pkt.body == P.Command(sp, seq ^ 1, t // 2, seq ^ 7)
         counts = tuple(int(c) for c in rng.integers(-2**31, 2**31, 3))
         pkt = P.decode(P.encode_state(seq, t, counts, sp, sp[::-1], status=0x1F, cmd_seq=7,
                                       cmd_host_t_ns=t, cmd_latency_ns=123, rig_overruns=9))
         assert pkt.body == P.State(counts, sp, sp[::-1], 7, t, 123, 9) and pkt.flags == 0x1F
     assert P.decode(P.encode_hello(1, 2, 500, 20_000, 99)).body == P.Hello(500, 20_000, 99)
-    ack = P.decode(P.encode_ack(1, 2, 500, 20_000, 99, 5e3, 4e5, 6e3, P.AckReason.BUSY))
+    ack = P.decode(P.encode_ack(1, 2, 500, 20_000, 99, 5e3, 4e5, 6e3, P.AckReason.BUSY, session=5))
     assert ack.flags == P.AckFlag.REJECTED and ack.body.reason == P.AckReason.BUSY
-    assert P.decode(P.encode_stop(5, 6, P.StopReason.SHUTDOWN)).body == P.Stop(P.StopReason.SHUTDOWN)
+    # a refusal reveals no limits, rate, watchdog or session
+    assert ack.body == P.Ack(0, 0, 99, P.AckReason.BUSY, 0.0, 0.0, 0.0, 0)
+    assert P.decode(P.encode_stop(5, 6, P.StopReason.SHUTDOWN, 77)).body == P.Stop(P.StopReason.SHUTDOWN, 77)
     assert P.decode(P.encode_ping(5, 6)).body == P.Ping()
     assert P.decode(P.encode_pong(5, 6, 7, 8)).body == P.Pong(7, 8)
     # unknown latency is the documented sentinel
@@ -129,7 +152,7 @@ def bad_packets() -> dict[str, list[bytes]]:
     cmd = EXAMPLES["COMMAND"]()
     state = EXAMPLES["STATE"]()
     wrong_version = bytearray(cmd)
-    wrong_version[4] = 2
+    wrong_version[4] = 1  # version 1 had no session id
     unknown = bytearray(cmd)
     unknown[5] = 99
     bad_len = bytearray(cmd)
@@ -142,13 +165,15 @@ def bad_packets() -> dict[str, list[bytes]]:
     nan_sp[24:28] = struct.pack("<f", math.nan)
     flipped = bytearray(cmd)
     flipped[30] ^= 0x10
-    # consistent length and CRC, but 20 payload bytes where COMMAND has 24
+    # consistent length and CRC, but 20 payload bytes where COMMAND has 32
     short_payload = recrc(cmd[:8] + struct.pack("<H", 20) + cmd[10:44] + cmd[-4:])
     return {
         "truncated": [cmd[:-1], cmd[:27], b"SA", b""],
         "bad_magic": [b"XARM" + cmd[4:], b"\x00" * 10, b"junk" * 20],
         "wrong_version": [recrc(bytes(wrong_version))],
         "bad_checksum": [bytes(flipped), cmd[:-4] + b"\x00\x00\x00\x00"],
+        # a tagged packet at an end without the secret (the decode here has no key)
+        "bad_auth": [AUTH_EXAMPLES["COMMAND_HMAC"]()],
         "unknown_type": [recrc(bytes(unknown))],
         "malformed": [
             recrc(bytes(bad_len)),  # declares 20 payload bytes and is 4 bytes longer
@@ -247,9 +272,16 @@ class RawHost:
 
 
 def test_server_counts_and_ignores_bad_packets_and_keeps_serving():
-    server = RigServer(LoopbackPlant(), rate_hz=1000).start()
+    # the OS's socket buffer and a large budget: this test counts every datagram of a burst
+    server = RigServer(LoopbackPlant(), rate_hz=1000, rcvbuf_bytes=None, max_rx_per_tick=1000).start()
     host = RawHost(server)
+    stranger = RawHost(server)
     try:
+        # COMMAND before any HELLO: valid but from a host without a session (dropped unread)
+        stranger.send(P.encode_command(0, 1, (1e4, 1e4, 1e4), flags=P.CommandFlag.ARM))
+        # the session's host may send garbage too: every datagram from it is validated
+        host.send(P.encode_hello(0, 1, 0, 0, 4242))
+        ack = host.recv_until(lambda p: p.type is P.MsgType.ACK)
         bad = bad_packets()
         for kind, datagrams in bad.items():
             for d in datagrams:
@@ -258,14 +290,18 @@ def test_server_counts_and_ignores_bad_packets_and_keeps_serving():
         rng = random.Random(9)
         for _ in range(200):
             host.send(bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 100))))
-        # COMMAND before any HELLO: valid but from a host without a session
-        host.send(P.encode_command(0, 1, (1e4, 1e4, 1e4), flags=P.CommandFlag.ARM))
+        # a COMMAND of another session id from the session's own address
+        host.send(P.encode_command(0, 1, (1e4, 1e4, 1e4), flags=P.CommandFlag.ARM,
+                                   session=ack.body.session ^ 1))
         time.sleep(0.05)
         st = server.stats()
         for kind, datagrams in bad.items():
             assert st[f"cmd_malformed_{kind}"] >= sum(1 for d in datagrams if d), kind
         assert st["cmd_malformed"] >= 200
-        assert st["cmd_unexpected"] == 1
+        assert st["cmd_unexpected"] == 1 and st["cmd_wrong_session"] == 1
+        assert not st["armed"]
+        host.send(P.encode_stop(1, 2, P.StopReason.NORMAL, ack.body.session))
+        time.sleep(0.02)
         with UdpRig(server.url) as rig:  # the server still works
             assert rig.ping(0.5) is not None
             rig.arm()
@@ -274,6 +310,7 @@ def test_server_counts_and_ignores_bad_packets_and_keeps_serving():
             assert s.status & Status.ARMED
     finally:
         host.close()
+        stranger.close()
         server.stop()
 
 
@@ -284,11 +321,12 @@ def test_server_drops_duplicated_reordered_and_flooded_commands():
     try:
         host.send(P.encode_hello(0, 1, 0, 0, 777))
         ack = host.recv_until(lambda p: p.type is P.MsgType.ACK)
-        assert ack.body.session == 777 and ack.body.reason == P.AckReason.OK
+        assert ack.body.nonce == 777 and ack.body.reason == P.AckReason.OK and ack.body.session
         assert ack.body.rate_hz == 10 and ack.body.watchdog_us == 2_000_000
+        session = ack.body.session
 
         def cmd(seq, p, flags=P.CommandFlag.ARM | P.CommandFlag.CLEAR):
-            return P.encode_command(seq, 1000 + seq, (p, p, p), flags=flags)
+            return P.encode_command(seq, 1000 + seq, (p, p, p), flags=flags, session=session)
 
         host.send(cmd(100, 2e4))
         host.recv_until(lambda p: p.type is P.MsgType.STATE and p.body.cmd_seq == 100)
@@ -313,9 +351,13 @@ def test_server_drops_duplicated_reordered_and_flooded_commands():
         other.send(P.encode_hello(0, 1, 0, 0, 5))
         ack2 = other.recv_until(lambda p: p.type is P.MsgType.ACK)
         assert ack2.flags & P.AckFlag.REJECTED and ack2.body.reason == P.AckReason.BUSY
+        assert (ack2.body.p_min, ack2.body.p_max, ack2.body.session) == (0.0, 0.0, 0)  # no limits
         other.close()
-        # STOP ends the session: vent, disarm
-        host.send(P.encode_stop(1, 2))
+        # a STOP of another session is ignored; the session's STOP ends it: vent, disarm
+        host.send(P.encode_stop(1, 2, P.StopReason.NORMAL, session ^ 1))
+        time.sleep(0.05)
+        assert server.client is not None
+        host.send(P.encode_stop(2, 2, P.StopReason.NORMAL, session))
         time.sleep(0.05)
         assert server.client is None and not server.stats()["armed"]
     finally:
@@ -331,7 +373,7 @@ def test_server_rejects_unsupported_parameters():
         ack = host.recv_until(lambda p: p.type is P.MsgType.ACK)
         assert ack.body.reason == P.AckReason.BAD_RATE
         host.send(P.encode_hello(1, 1, 100, 500, 2))  # 0.5 ms < two periods
-        ack = host.recv_until(lambda p: p.type is P.MsgType.ACK and p.body.session == 2)
+        ack = host.recv_until(lambda p: p.type is P.MsgType.ACK and p.body.nonce == 2)
         assert ack.body.reason == P.AckReason.BAD_WATCHDOG
     finally:
         host.close()
@@ -361,6 +403,7 @@ class FakeRig:
         self.sock.settimeout(2.0)
         self.url = f"udp://127.0.0.1:{self.sock.getsockname()[1]}"
         self.peer = None
+        self.session = 0x5E55
 
     def handshake(self):
         while True:
@@ -368,7 +411,8 @@ class FakeRig:
             pkt = P.decode(data)
             if pkt.type is P.MsgType.HELLO:
                 self.peer = addr
-                self.sock.sendto(P.encode_ack(0, 1, 1000, 50_000, pkt.body.session, 5e3, 5e5, 5e3), addr)
+                self.sock.sendto(P.encode_ack(0, 1, 1000, 50_000, pkt.body.nonce, 5e3, 5e5, 5e3,
+                                              session=self.session), addr)
                 return
 
     def state(self, seq, counts=(1, 2, 3), status=P.Status.ARMED, t_ns=None):
@@ -424,12 +468,19 @@ def test_client_counts_and_ignores_bad_duplicated_reordered_flooded_states():
         c = rig.counters()
         assert c["lost"] == 4 and c["accepted"] == 7  # 10, 11..15, 20
 
-        fake.send(fake.state(20 + 2**31))  # half the sequence space away: older, dropped
+        fake.send(fake.state(20 + 2**31))  # half the sequence space away: out of window, dropped
         time.sleep(0.01)
         assert not rig.read(0.0).fresh
-        assert rig.counters()["reordered"] == 2
+        assert rig.counters()["reordered"] == 1 and rig.counters()["out_of_window"] == 1
+        fake.send(fake.state(21))  # the real stream goes on
+        time.sleep(0.01)
+        assert rig.read(0.5).seq == 21
 
-        fake.send(P.encode_stop(0, 0, P.StopReason.SHUTDOWN))
+        fake.send(P.encode_stop(0, 0, P.StopReason.SHUTDOWN, fake.session ^ 1))  # not ours
+        time.sleep(0.01)
+        rig.read(0.0)
+        assert rig.counters()["wrong_session"] == 1
+        fake.send(P.encode_stop(0, 0, P.StopReason.SHUTDOWN, fake.session))
         time.sleep(0.01)
         with pytest.raises(RigStopped):
             rig.read(0.1)

@@ -39,6 +39,20 @@ def _check_watchdog(watchdog_s, rate_hz: float) -> float:
     return w
 
 
+def _secret(path):
+    """The shared secret from ``--secret-file`` or $SOFTARM_RIG_SECRET (None if neither)."""
+    from ..rig.server import read_secret
+
+    try:
+        return read_secret(path)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--secret-file") from None
+
+
+_SECRET_HELP = ("File holding the shared secret (>= 16 bytes) that authenticates every datagram "
+                "(HMAC-SHA256); default $SOFTARM_RIG_SECRET. Required for a non-loopback --host. "
+                "Both ends need the same one.")
+
 _REALTIME_HELP = ("Opt in to SCHED_FIFO and mlockall (need CAP_SYS_NICE / CAP_IPC_LOCK or "
                   "`ulimit -r/-l`); one line says what the OS granted. Off by default.")
 
@@ -64,11 +78,14 @@ def rig() -> None:
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to bind (non-loopback needs --allow-remote).")
 @click.option("--allow-remote", is_flag=True,
-              help="Permit a non-loopback --host: the protocol is unauthenticated, use a trusted link.")
+              help="Kept for old scripts: a non-loopback --host needs --secret-file in any case.")
+@click.option("--secret-file", "secret_file", default=None, type=click.Path(dir_okay=False),
+              help=_SECRET_HELP)
 @click.option("--rate", "rate_hz", default=1000.0, show_default=True,
               type=click.FloatRange(1, 10000), help="Default tick rate [Hz] (a host may ask for another).")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
-              help="Default watchdog [s]: longest gap between commands before venting.")
+              help="Default watchdog [s]: longest gap between commands before venting "
+                   "(1 ms .. 10 s, and at least two tick periods).")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seeds the sensor noise and the loose payload's initial swing.")
 @click.option("--dt", "dt", default=1e-3, show_default=True, type=click.FloatRange(min=1e-6),
@@ -77,7 +94,7 @@ def rig() -> None:
               help=_REALTIME_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the server to this CPU (keep it apart from the host loop's).")
-def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, rate_hz,
+def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, secret_file, rate_hz,
           watchdog_s, seed, dt, realtime, cpu):
     """Serve a rig over UDP until Ctrl-C or SIGTERM; prints its URL first.
 
@@ -95,6 +112,14 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
     if preset is not None and rig_file is not None:
         raise click.UsageError("give either --preset or --rig, not both")
     watchdog_s = _check_watchdog(watchdog_s, rate_hz)
+    secret = _secret(secret_file)
+    from ..rig.server import _is_loopback
+
+    if secret is None and not _is_loopback(host):
+        raise click.BadParameter(
+            f"{host!r} is not a loopback address: a shared secret is required (--secret-file "
+            "PATH or $SOFTARM_RIG_SECRET), or anyone on that network could drive the regulators",
+            param_hint="--host")
     spec = rig_file if rig_file is not None else (preset or "paper-rig")
     try:
         model = load_rig(spec)
@@ -118,7 +143,8 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
         _pin(cpu)
     try:
         stats = serve_plant(plant, port=port, host=host, rate_hz=rate_hz, watchdog_s=watchdog_s,
-                            realtime=realtime, allow_remote=allow_remote, print_fn=say)
+                            realtime=realtime, allow_remote=allow_remote, secret=secret,
+                            print_fn=say)
     except (OSError, ValueError) as exc:
         raise click.ClickException(f"cannot serve on {host}:{port}: {exc}") from None
     if stats.get("faults"):  # the protocol carries only the FAULT bit: say why here
@@ -151,12 +177,14 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
 @click.option("--ramp", default=2.0, show_default=True, type=click.FloatRange(min=0.0),
               help="Smooth start onto the path [s].")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
-              help="Rig watchdog to request [s].")
+              help="Rig watchdog to request [s] (1 ms .. 10 s, and at least two tick periods).")
 @click.option("--label", default=None, help="Run name [default: the paper's code, e.g. AP-L2-1].")
+@click.option("--secret-file", "secret_file", default=None, type=click.Path(dir_okay=False),
+              help=_SECRET_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the control loop to this CPU (keep it apart from the rig server's).")
 def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
-        rig_model, rate_hz, ramp, watchdog_s, label, cpu):
+        rig_model, rate_hz, ramp, watchdog_s, label, secret_file, cpu):
     """Track the paper's circle on a rig over UDP; writes what `softarm track` writes plus timing.json.
 
     Stops safely (vent, disarm, log flushed) on Ctrl-C, SIGTERM, an encoder jump, an
@@ -171,6 +199,7 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
     from ..rig.experiment import run_experiment
 
     watchdog_s = _check_watchdog(watchdog_s, rate_hz)
+    secret = _secret(secret_file)
     try:
         if model in ("nominal", "paper-rig"):
             arm = RigModel.preset(model).arm
@@ -191,7 +220,7 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
                                 _payload(payload_kg, loose), duration, out_dir,
                                 rig_model=sensing, rate_hz=rate_hz, ramp=ramp,
                                 watchdog_s=watchdog_s, label=label, realtime=realtime,
-                                print_fn=click.echo, cpu=cpu)
+                                print_fn=click.echo, cpu=cpu, secret=secret)
     except (RigError, OSError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if not result.stable:

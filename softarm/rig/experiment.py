@@ -363,6 +363,7 @@ def run_experiment(
     meta: dict | None = None,
     print_fn: Callable[[str], None] | None = print,
     cpu: int | None = None,
+    secret: bytes | None = None,
 ) -> RigTrackingResult:
     """Run a tracking experiment on the rig at ``url`` and save what ``softarm track`` saves.
 
@@ -406,6 +407,10 @@ def run_experiment(
         Extra metadata (log sidecar and result).
     print_fn : callable or None
         Status lines (None: silent).
+    cpu : int or None
+        Pin the loop to this CPU (with ``realtime``).
+    secret : bytes or None
+        The rig's shared secret (HMAC-SHA256 on every datagram), if it has one.
 
     Returns
     -------
@@ -439,7 +444,8 @@ def run_experiment(
     # Ctrl-C / SIGTERM from here on stop the run safely; repeated ones are ignored until the
     # rig is vented and the log and timing.json are on disk
     with InterruptGuard():
-        with UdpRig(url, rate_hz=rate_hz, watchdog_s=watchdog_s, timeout=connect_timeout) as rig:
+        with UdpRig(url, rate_hz=rate_hz, watchdog_s=watchdog_s, timeout=connect_timeout,
+                    secret=secret) as rig:
             if abs(rig.rate_hz - rate_hz) > 1e-9 * rate_hz:
                 raise RigError(f"rig at {url} runs at {rig.rate_hz:g} Hz, not the requested {rate_hz:g} Hz")
             loop = run_loop(rig, policy, rate_hz=rate_hz, duration_s=duration, log_path=log_path,

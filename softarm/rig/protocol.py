@@ -1,10 +1,11 @@
-"""Wire protocol between the host controller and the rig (UDP, version 1).
+"""Wire protocol between the host controller and the rig (UDP, version 2).
 
-Every datagram is one fixed-size, little-endian packet::
+Every datagram is one fixed-size, little-endian packet, optionally followed by an
+HMAC-SHA256 tag when both ends share a secret::
 
-    +--------------------+-------------------+-----------+
-    | header (24 bytes)  | payload (by type) | CRC-32 (4)|
-    +--------------------+-------------------+-----------+
+    +--------------------+-------------------+-----------+---------------------------+
+    | header (24 bytes)  | payload (by type) | CRC-32 (4)| HMAC-SHA256 (32, optional)|
+    +--------------------+-------------------+-----------+---------------------------+
 
 The byte-by-byte layout, the validation order a receiver must follow and one example packet of
 each type (hex dumps, checked by the test-suite) are in ``docs/rig-protocol.md``. This module is
@@ -19,6 +20,8 @@ exactly the same way.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import struct
 import zlib
@@ -28,6 +31,8 @@ from typing import NamedTuple
 __all__ = [
     "MAGIC",
     "VERSION",
+    "AUTH_TAG_SIZE",
+    "SEQ_WINDOW",
     "HEADER",
     "HEADER_SIZE",
     "CRC_SIZE",
@@ -67,9 +72,15 @@ __all__ = [
 #: First four bytes of every packet (ASCII ``SARM``).
 MAGIC = b"SARM"
 #: Protocol version carried in byte 4; a receiver rejects any other value (``wrong_version``).
-VERSION = 1
+#: Version 2: session id in COMMAND/STOP, rig-chosen session in ACK, optional HMAC tag.
+VERSION = 2
+#: Bytes of the HMAC-SHA256 tag appended (after the CRC) when a shared secret is in use.
+AUTH_TAG_SIZE = 32
+#: A packet more than this far from the newest accepted one (either way) is out of window:
+#: dropped, unless the next packet continues it (then the stream resynchronises there).
+SEQ_WINDOW = 1024
 
-#: Header: magic, version, type, flags, payload length, reserved (0), seq, t_ns.
+#: Header: magic, version, type, flags, payload length, auth_len (0 or 32), seq, t_ns.
 HEADER = struct.Struct("<4sBBHHHIQ")
 HEADER_SIZE = HEADER.size  # 24
 CRC = struct.Struct("<I")
@@ -143,7 +154,8 @@ _ALLOWED_FLAGS = {
 }
 
 #: ``ProtocolError.kind`` values, in the order :func:`decode` checks them.
-ERROR_KINDS = ("truncated", "bad_magic", "wrong_version", "bad_checksum", "unknown_type", "malformed")
+ERROR_KINDS = ("truncated", "bad_magic", "wrong_version", "bad_checksum", "bad_auth", "unknown_type",
+               "malformed")
 
 
 class ProtocolError(ValueError):
@@ -172,7 +184,7 @@ class Hello(NamedTuple):
 
     rate_hz: int
     watchdog_us: int
-    session: int  #: random id chosen by the host, echoed in the ACK
+    nonce: int  #: random number chosen by the host, echoed in the ACK
 
 
 class Ack(NamedTuple):
@@ -180,11 +192,12 @@ class Ack(NamedTuple):
 
     rate_hz: int
     watchdog_us: int
-    session: int
+    nonce: int  #: the HELLO's nonce
     reason: int  #: :class:`AckReason`
-    p_min: float  #: [Pa] lowest setpoint the rig applies
-    p_max: float  #: [Pa] highest setpoint the rig applies
-    p_safe: float  #: [Pa] vent pressure used when disarmed / tripped
+    p_min: float  #: [Pa] lowest setpoint the rig applies (0 when rejected)
+    p_max: float  #: [Pa] highest setpoint the rig applies (0 when rejected)
+    p_safe: float  #: [Pa] vent pressure used when disarmed / tripped (0 when rejected)
+    session: int  #: random session id chosen by the rig (0 when rejected); COMMAND/STOP carry it
 
 
 class Command(NamedTuple):
@@ -193,6 +206,7 @@ class Command(NamedTuple):
     setpoints: tuple  #: (3,) float [Pa] (float32 on the wire)
     ack_seq: int  #: seq of the last STATE the host had seen
     echo_rig_t_ns: int  #: rig time [ns] of that STATE (0 = none yet)
+    session: int  #: the session id of the ACK
 
 
 class State(NamedTuple):
@@ -209,6 +223,7 @@ class State(NamedTuple):
 
 class Stop(NamedTuple):
     reason: int  #: :class:`StopReason`
+    session: int  #: the session id of the ACK (0: none)
 
 
 class Ping(NamedTuple):
@@ -233,18 +248,18 @@ class Packet(NamedTuple):
 # --- layouts ---------------------------------------------------------------------------------
 
 _PAYLOAD_FMT = {
-    MsgType.HELLO: "IIII",  # rate_hz, watchdog_us, session, reserved
-    MsgType.ACK: "IIIIfff",  # rate_hz, watchdog_us, session, reason, p_min, p_max, p_safe
-    MsgType.COMMAND: "3fIQ",  # setpoints, ack_seq, echo_rig_t_ns
+    MsgType.HELLO: "IIII",  # rate_hz, watchdog_us, nonce, reserved
+    MsgType.ACK: "IIIIfffI",  # rate_hz, watchdog_us, nonce, reason, p_min, p_max, p_safe, session
+    MsgType.COMMAND: "3fIQII",  # setpoints, ack_seq, echo_rig_t_ns, session, reserved
     MsgType.STATE: "3i3f3fIQII",  # counts, pressure, p_applied, cmd_seq, cmd_host_t_ns, lat, ovr
-    MsgType.STOP: "II",  # reason, reserved
+    MsgType.STOP: "II",  # reason, session
     MsgType.PING: "",
     MsgType.PONG: "IIQ",  # echo_seq, reserved, echo_t_ns
 }
 #: whole-packet structs without the CRC trailer
 _PACKET = {t: struct.Struct("<4sBBHHHIQ" + f) for t, f in _PAYLOAD_FMT.items()}
 _PAYLOAD_SIZE = {t: struct.calcsize("<" + f) for t, f in _PAYLOAD_FMT.items()}
-#: total datagram size [bytes] per type (header + payload + CRC)
+#: total datagram size [bytes] per type (header + payload + CRC), without the optional tag
 PACKET_SIZE = {t: s.size + CRC_SIZE for t, s in _PACKET.items()}
 _TYPE_BY_VALUE = {int(t): t for t in MsgType}
 
@@ -265,15 +280,33 @@ _T_HELLO, _T_ACK, _T_COMMAND, _T_STATE, _T_STOP, _T_PING, _T_PONG = (
     MsgType.HELLO, MsgType.ACK, MsgType.COMMAND, MsgType.STATE, MsgType.STOP, MsgType.PING, MsgType.PONG)
 
 
-def _finish(t: MsgType, flags: int, seq: int, t_ns: int, *payload) -> bytes:
+def _check_key(key) -> bytes | None:
+    if key is None:
+        return None
+    key = bytes(key)
+    if len(key) < 16:
+        raise ValueError(f"the shared secret must be at least 16 bytes, got {len(key)}")
+    return key
+
+
+def _tag(key: bytes, data) -> bytes:
+    return hmac.digest(key, data, "sha256")
+
+
+def _finish(t: MsgType, flags: int, seq: int, t_ns: int, *payload, key: bytes | None = None) -> bytes:
     _, psize, _, _, st = _INFO[int(t)]
+    key = _check_key(key)
     size = st.size
-    buf = bytearray(size + CRC_SIZE)
+    alen = AUTH_TAG_SIZE if key is not None else 0
+    buf = bytearray(size + CRC_SIZE + alen)
     try:
-        st.pack_into(buf, 0, MAGIC, VERSION, int(t), flags, psize, 0, seq, t_ns, *payload)
+        st.pack_into(buf, 0, MAGIC, VERSION, int(t), flags, psize, alen, seq, t_ns, *payload)
     except struct.error as exc:
         raise ValueError(f"cannot encode {t.name}: {exc} (seq/t_ns/fields out of range?)") from None
-    _CRC_PACK(buf, size, _crc32(memoryview(buf)[:size]))
+    mv = memoryview(buf)
+    _CRC_PACK(buf, size, _crc32(mv[:size]))
+    if key is not None:
+        buf[size + CRC_SIZE:] = _tag(key, mv[:size + CRC_SIZE])
     return bytes(buf)
 
 
@@ -293,12 +326,20 @@ _PONG_SIZE = _PONG_ST.size
 _PONG_PLEN = _PAYLOAD_SIZE[MsgType.PONG]
 
 
+def _seal(buf: bytearray, mv: memoryview, size: int, key: bytes | None) -> None:
+    """CRC after ``size`` bytes, then the HMAC tag if ``key`` (``buf`` sized for it)."""
+    _CRC_PACK(buf, size, _crc32(mv[:size]))
+    if key is not None:
+        buf[size + CRC_SIZE:] = hmac.digest(key, mv[:size + CRC_SIZE], "sha256")
+
+
 def _pack_command_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, s0: float, s1: float,
-                       s2: float, ack_seq: int, echo_rig_t_ns: int, flags: int) -> None:
-    """COMMAND into ``buf`` (52 bytes; ``mv`` = memoryview(buf)); values must be valid."""
-    _CMD_ST.pack_into(buf, 0, MAGIC, VERSION, 3, flags, _CMD_PLEN, 0, seq, t_ns, s0, s1, s2,
-                      ack_seq, echo_rig_t_ns)
-    _CRC_PACK(buf, _CMD_SIZE, _crc32(mv[:_CMD_SIZE]))
+                       s2: float, ack_seq: int, echo_rig_t_ns: int, flags: int, session: int,
+                       key: bytes | None = None) -> None:
+    """COMMAND into ``buf`` (60 bytes, + 32 with ``key``; ``mv`` = memoryview(buf))."""
+    _CMD_ST.pack_into(buf, 0, MAGIC, VERSION, 3, flags, _CMD_PLEN, AUTH_TAG_SIZE if key else 0,
+                      seq, t_ns, s0, s1, s2, ack_seq, echo_rig_t_ns, session, 0)
+    _seal(buf, mv, _CMD_SIZE, key)
 
 
 _STATE_ST = _PACKET[MsgType.STATE]
@@ -309,26 +350,28 @@ _STATE_PLEN = _PAYLOAD_SIZE[MsgType.STATE]
 def _pack_state_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, status: int,
                      c0: int, c1: int, c2: int, p0: float, p1: float, p2: float,
                      a0: float, a1: float, a2: float, cmd_seq: int, cmd_host_t_ns: int,
-                     cmd_latency_ns: int, rig_overruns: int) -> None:
-    """STATE into ``buf`` (84 bytes); values must be valid (as :func:`encode_state` checks)."""
-    _STATE_ST.pack_into(buf, 0, MAGIC, VERSION, 4, status, _STATE_PLEN, 0, seq, t_ns, c0, c1, c2,
-                        p0, p1, p2, a0, a1, a2, cmd_seq, cmd_host_t_ns,
+                     cmd_latency_ns: int, rig_overruns: int, key: bytes | None = None) -> None:
+    """STATE into ``buf`` (84 bytes, + 32 with ``key``); values must be valid."""
+    _STATE_ST.pack_into(buf, 0, MAGIC, VERSION, 4, status, _STATE_PLEN, AUTH_TAG_SIZE if key else 0,
+                        seq, t_ns, c0, c1, c2, p0, p1, p2, a0, a1, a2, cmd_seq, cmd_host_t_ns,
                         cmd_latency_ns if cmd_latency_ns < NO_LATENCY else NO_LATENCY,
                         rig_overruns & _SEQ_MASK)
-    _CRC_PACK(buf, _STATE_SIZE, _crc32(mv[:_STATE_SIZE]))
+    _seal(buf, mv, _STATE_SIZE, key)
 
 
-def _pack_ping_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int) -> None:
-    """PING into ``buf`` (28 bytes)."""
-    _PING_ST.pack_into(buf, 0, MAGIC, VERSION, 6, 0, 0, 0, seq, t_ns)
-    _CRC_PACK(buf, _PING_SIZE, _crc32(mv[:_PING_SIZE]))
+def _pack_ping_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int,
+                    key: bytes | None = None) -> None:
+    """PING into ``buf`` (28 bytes, + 32 with ``key``)."""
+    _PING_ST.pack_into(buf, 0, MAGIC, VERSION, 6, 0, 0, AUTH_TAG_SIZE if key else 0, seq, t_ns)
+    _seal(buf, mv, _PING_SIZE, key)
 
 
 def _pack_pong_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, echo_seq: int,
-                    echo_t_ns: int) -> None:
-    """PONG into ``buf`` (44 bytes)."""
-    _PONG_ST.pack_into(buf, 0, MAGIC, VERSION, 7, 0, _PONG_PLEN, 0, seq, t_ns, echo_seq, 0, echo_t_ns)
-    _CRC_PACK(buf, _PONG_SIZE, _crc32(mv[:_PONG_SIZE]))
+                    echo_t_ns: int, key: bytes | None = None) -> None:
+    """PONG into ``buf`` (44 bytes, + 32 with ``key``)."""
+    _PONG_ST.pack_into(buf, 0, MAGIC, VERSION, 7, 0, _PONG_PLEN, AUTH_TAG_SIZE if key else 0,
+                       seq, t_ns, echo_seq, 0, echo_t_ns)
+    _seal(buf, mv, _PONG_SIZE, key)
 
 
 def _check_common(seq: int, t_ns: int) -> None:
@@ -347,10 +390,14 @@ def _finite3(name: str, values) -> tuple:
     return vals
 
 
-def encode_hello(seq: int, t_ns: int, rate_hz: int = 0, watchdog_us: int = 0, session: int = 0) -> bytes:
-    """HELLO packet (44 bytes). ``rate_hz``/``watchdog_us`` 0 ask for the rig's defaults."""
+def encode_hello(seq: int, t_ns: int, rate_hz: int = 0, watchdog_us: int = 0, nonce: int = 0, *,
+                 key: bytes | None = None) -> bytes:
+    """HELLO packet (44 bytes). ``rate_hz``/``watchdog_us`` 0 ask for the rig's defaults.
+
+    ``key``: the shared secret; every encoder takes it and appends the 32-byte HMAC tag.
+    """
     _check_common(seq, t_ns)
-    return _finish(MsgType.HELLO, 0, seq, t_ns, int(rate_hz), int(watchdog_us), int(session), 0)
+    return _finish(MsgType.HELLO, 0, seq, t_ns, int(rate_hz), int(watchdog_us), int(nonce), 0, key=key)
 
 
 def encode_ack(
@@ -358,17 +405,28 @@ def encode_ack(
     t_ns: int,
     rate_hz: int,
     watchdog_us: int,
-    session: int,
+    nonce: int,
     p_min: float,
     p_max: float,
     p_safe: float,
     reason: int = AckReason.OK,
+    session: int = 0,
+    *,
+    key: bytes | None = None,
 ) -> bytes:
-    """ACK packet (56 bytes); a non-OK ``reason`` sets the REJECTED flag."""
+    """ACK packet (60 bytes); a non-OK ``reason`` sets the REJECTED flag.
+
+    A rejected ACK reveals nothing: rate, watchdog, pressures and session are sent as 0
+    whatever is passed.
+    """
     _check_common(seq, t_ns)
     flags = int(AckFlag.REJECTED) if reason != AckReason.OK else 0
+    if reason != AckReason.OK:
+        rate_hz = watchdog_us = session = 0
+        p_min = p_max = p_safe = 0.0
     p = _finite3("ACK pressures", (p_min, p_max, p_safe))
-    return _finish(MsgType.ACK, flags, seq, t_ns, int(rate_hz), int(watchdog_us), int(session), int(reason), *p)
+    return _finish(MsgType.ACK, flags, seq, t_ns, int(rate_hz), int(watchdog_us), int(nonce),
+                   int(reason), *p, int(session), key=key)
 
 
 def encode_command(
@@ -379,8 +437,10 @@ def encode_command(
     ack_seq: int = 0,
     echo_rig_t_ns: int = 0,
     flags: int = 0,
+    session: int = 0,
+    key: bytes | None = None,
 ) -> bytes:
-    """COMMAND packet (52 bytes).
+    """COMMAND packet (60 bytes).
 
     Parameters
     ----------
@@ -394,12 +454,17 @@ def encode_command(
         seq and rig time [ns] of the newest STATE the host has seen (0 if none).
     flags : int
         :class:`CommandFlag` bits.
+    session : int
+        The session id of the ACK (the rig ignores a COMMAND of another session).
+    key : bytes or None
+        Shared secret: append the HMAC-SHA256 tag.
     """
     _check_common(seq, t_ns)
     if flags & ~_ALLOWED_FLAGS[MsgType.COMMAND]:
         raise ValueError(f"unknown COMMAND flag bits 0x{flags:04x}")
     sp = _finite3("setpoints", setpoints)
-    return _finish(MsgType.COMMAND, int(flags), seq, t_ns, *sp, int(ack_seq), int(echo_rig_t_ns))
+    return _finish(MsgType.COMMAND, int(flags), seq, t_ns, *sp, int(ack_seq), int(echo_rig_t_ns),
+                   int(session), 0, key=key)
 
 
 def encode_state(
@@ -414,6 +479,7 @@ def encode_state(
     cmd_host_t_ns: int = 0,
     cmd_latency_ns: int = NO_LATENCY,
     rig_overruns: int = 0,
+    key: bytes | None = None,
 ) -> bytes:
     """STATE packet (84 bytes). ``t_ns`` is the rig time of the sample [ns]."""
     _check_common(seq, t_ns)
@@ -427,42 +493,46 @@ def encode_state(
     lat = min(int(cmd_latency_ns), NO_LATENCY)
     return _finish(
         MsgType.STATE, int(status), seq, t_ns, *c, *p, *pa,
-        int(cmd_seq), int(cmd_host_t_ns), lat, int(rig_overruns) & _SEQ_MASK,
+        int(cmd_seq), int(cmd_host_t_ns), lat, int(rig_overruns) & _SEQ_MASK, key=key,
     )
 
 
-def encode_stop(seq: int, t_ns: int, reason: int = StopReason.NORMAL) -> bytes:
-    """STOP packet (36 bytes)."""
+def encode_stop(seq: int, t_ns: int, reason: int = StopReason.NORMAL, session: int = 0, *,
+                key: bytes | None = None) -> bytes:
+    """STOP packet (36 bytes) of ``session`` (the ACK's id)."""
     _check_common(seq, t_ns)
-    return _finish(MsgType.STOP, 0, seq, t_ns, int(reason), 0)
+    return _finish(MsgType.STOP, 0, seq, t_ns, int(reason), int(session), key=key)
 
 
-def encode_ping(seq: int, t_ns: int) -> bytes:
+def encode_ping(seq: int, t_ns: int, *, key: bytes | None = None) -> bytes:
     """PING packet (28 bytes, empty payload)."""
     _check_common(seq, t_ns)
-    return _finish(MsgType.PING, 0, seq, t_ns)
+    return _finish(MsgType.PING, 0, seq, t_ns, key=key)
 
 
-def encode_pong(seq: int, t_ns: int, echo_seq: int, echo_t_ns: int) -> bytes:
+def encode_pong(seq: int, t_ns: int, echo_seq: int, echo_t_ns: int, *, key: bytes | None = None) -> bytes:
     """PONG packet (44 bytes) answering the PING ``echo_seq``."""
     _check_common(seq, t_ns)
-    return _finish(MsgType.PONG, 0, seq, t_ns, int(echo_seq), 0, int(echo_t_ns))
+    return _finish(MsgType.PONG, 0, seq, t_ns, int(echo_seq), 0, int(echo_t_ns), key=key)
 
 
-def decode(data) -> Packet:
+def decode(data, key: bytes | None = None) -> Packet:
     """Validate and decode one datagram.
 
     The checks run in the documented order, so every receiver classifies a bad datagram the
     same way: length >= 28 (else ``truncated``, or ``bad_magic`` if the bytes present already
-    disagree with the magic), magic, version, declared payload length against the datagram
-    length (``truncated`` if short, ``malformed`` if there are trailing bytes), CRC-32, type,
-    then per-type contents (payload size, flags, reserved fields, non-finite floats: all
-    ``malformed``).
+    disagree with the magic), magic, version, ``auth_len`` (0 or 32, else ``malformed``) and
+    the declared payload length against the datagram length (``truncated`` if short,
+    ``malformed`` if there are trailing bytes), CRC-32, the HMAC tag (``bad_auth``: missing,
+    wrong, or present while this end has no secret), type, then per-type contents (payload
+    size, flags, reserved fields, non-finite floats: all ``malformed``).
 
     Parameters
     ----------
     data : bytes-like
         One received datagram.
+    key : bytes or None
+        The shared secret; with it, only packets with a valid tag are accepted.
 
     Returns
     -------
@@ -479,29 +549,36 @@ def decode(data) -> Packet:
         if bytes(data[:k]) != MAGIC[:k]:
             raise ProtocolError("bad_magic", f"{n}-byte datagram does not start with {MAGIC!r}")
         raise ProtocolError("truncated", f"{n} bytes, a packet has at least {HEADER_SIZE + CRC_SIZE}")
-    magic, version, mtype, flags, plen, reserved, seq, t_ns = _HDR_UNPACK(data, 0)
+    magic, version, mtype, flags, plen, alen, seq, t_ns = _HDR_UNPACK(data, 0)
     if magic != MAGIC:
         raise ProtocolError("bad_magic", f"magic {magic!r}, expected {MAGIC!r}")
     if version != VERSION:
         raise ProtocolError("wrong_version", f"version {version}, this end speaks {VERSION}")
-    expected = _MIN_SIZE + plen
+    if alen != 0 and alen != AUTH_TAG_SIZE:
+        raise ProtocolError("malformed", f"auth_len {alen}, must be 0 or {AUTH_TAG_SIZE}")
+    expected = _MIN_SIZE + plen + alen
     if n != expected:
         if n < expected:
             raise ProtocolError("truncated", f"{n} bytes, header declares {expected}")
         raise ProtocolError("malformed", f"{n} bytes, header declares {expected} (trailing bytes)")
-    end = n - CRC_SIZE
+    end = n - CRC_SIZE - alen
     (crc,) = _CRC_UNPACK(data, end)
     calc = _crc32(data[:end])
     if crc != calc:
         raise ProtocolError("bad_checksum", f"CRC-32 0x{crc:08x}, computed 0x{calc:08x}")
+    if key is not None:
+        if not alen:
+            raise ProtocolError("bad_auth", "no HMAC tag, but this end requires the shared secret")
+        if not hmac.compare_digest(bytes(data[end + CRC_SIZE:]), _tag(key, data[:end + CRC_SIZE])):
+            raise ProtocolError("bad_auth", "HMAC-SHA256 tag does not match (wrong secret or altered)")
+    elif alen:
+        raise ProtocolError("bad_auth", "packet carries an HMAC tag, but this end has no shared secret")
     info = _INFO.get(mtype)
     if info is None:
         raise ProtocolError("unknown_type", f"message type {mtype}")
     t, psize, allowed, pst, _ = info
     if plen != psize:
         raise ProtocolError("malformed", f"{t.name} payload is {psize} bytes, header says {plen}")
-    if reserved != 0:
-        raise ProtocolError("malformed", f"reserved header field is 0x{reserved:04x}, must be 0")
     if flags & ~allowed:
         raise ProtocolError("malformed", f"{t.name} has undefined flag bits 0x{flags:04x}")
     f = pst.unpack_from(data, HEADER_SIZE)
@@ -519,7 +596,9 @@ def decode(data) -> Packet:
         sp = f[0:3]
         if not (_isfinite(sp[0]) and _isfinite(sp[1]) and _isfinite(sp[2])):
             raise ProtocolError("malformed", "COMMAND carries a non-finite setpoint")
-        body = _tnew(Command, (sp, f[3], f[4]))
+        if f[6] != 0:
+            raise ProtocolError("malformed", "COMMAND reserved field must be 0")
+        body = _tnew(Command, (sp, f[3], f[4], f[5]))
     elif mtype == 6:  # PING
         body = _PING_BODY
     elif mtype == 1:  # HELLO
@@ -533,9 +612,7 @@ def decode(data) -> Packet:
         if (body.reason != AckReason.OK) != bool(flags & AckFlag.REJECTED):
             raise ProtocolError("malformed", "ACK REJECTED flag disagrees with its reason code")
     else:  # STOP
-        if f[1] != 0:
-            raise ProtocolError("malformed", "STOP reserved field must be 0")
-        body = Stop(f[0])
+        body = Stop(f[0], f[1])
     return _tnew(Packet, (t, flags, seq, t_ns, body))
 
 
@@ -567,47 +644,73 @@ class SeqTracker:
     """Classify the sequence numbers of one packet stream.
 
     The first packet after :meth:`reset` is accepted whatever its number (sessions may start
-    anywhere). After that a packet is NEW if newer than the newest accepted one (a gap of g
-    counts g - 1 lost packets), DUPLICATE if equal to it and STALE (reordered, arriving after a
-    newer one) if older. Only NEW packets should be acted upon.
+    anywhere). After that, relative to the newest accepted packet, a packet is NEW if newer by
+    at most ``window`` (a gap of g counts g - 1 lost packets), DUPLICATE if equal and STALE
+    (reordered, arriving after a newer one) if older by at most ``window``. A packet further
+    away, either way, is OUT_OF_WINDOW and dropped -- unless it directly follows the previous
+    out-of-window packet, in which case the stream resynchronises there (counted in
+    ``resyncs``; it is NEW). So one wild sequence number (a forged or corrupted packet, a huge
+    forward jump) cannot lock the real stream out, and a sender that really restarted its
+    numbering is followed after two packets. Only NEW packets should be acted upon.
     """
 
-    __slots__ = ("last", "accepted", "lost", "duplicated", "reordered")
+    __slots__ = ("last", "accepted", "lost", "duplicated", "reordered", "out_of_window", "resyncs",
+                 "window", "_candidate")
 
     NEW = NEW
     DUPLICATE = DUPLICATE
     STALE = STALE
+    OUT_OF_WINDOW = 3
 
-    def __init__(self) -> None:
+    def __init__(self, window: int = SEQ_WINDOW) -> None:
         self.last: int | None = None
+        self.window = int(window)
+        self._candidate: int | None = None
         self.accepted = self.lost = self.duplicated = self.reordered = 0
+        self.out_of_window = self.resyncs = 0
 
     def reset(self) -> None:
         """Forget the stream position (new session); counters are kept."""
         self.last = None
+        self._candidate = None
 
     def classify(self, seq: int) -> int:
-        """Return NEW, DUPLICATE or STALE for ``seq`` and update the counters."""
+        """Return NEW, DUPLICATE, STALE or OUT_OF_WINDOW for ``seq``; update the counters."""
         last = self.last
         if last is None:
             self.last = seq
             self.accepted += 1
             return NEW
         d = seq_diff(seq, last)
-        if d > 0:
+        if 0 < d <= self.window:
             self.lost += d - 1
             self.last = seq
             self.accepted += 1
+            self._candidate = None
             return NEW
         if d == 0:
             self.duplicated += 1
             return DUPLICATE
-        self.reordered += 1
-        return STALE
+        if -self.window <= d < 0:
+            self.reordered += 1
+            return STALE
+        cand = self._candidate
+        if cand is not None and seq_diff(seq, cand) == 1:
+            self.resyncs += 1
+            self.last = seq
+            self.accepted += 1
+            self._candidate = None
+            return NEW
+        self._candidate = seq
+        self.out_of_window += 1
+        return 3
 
 
 class LinkCounters:
     """Packet counters of one end of the link (plain ints, cheap to update per packet).
+
+    ``wrong_session`` counts valid COMMAND/STOP packets from the session's address carrying
+    another session id.
 
     Attributes
     ----------
@@ -625,10 +728,12 @@ class LinkCounters:
         Socket errors (e.g. ICMP port unreachable on loopback when the peer is gone).
     """
 
-    __slots__ = ("sent", "received", "flooded", "late", "unexpected", "malformed", "send_errors", "rx_errors")
+    __slots__ = ("sent", "received", "flooded", "late", "unexpected", "malformed", "send_errors",
+                 "rx_errors", "wrong_session")
 
     def __init__(self) -> None:
         self.sent = self.received = self.flooded = self.late = self.unexpected = 0
+        self.wrong_session = 0
         self.send_errors = self.rx_errors = 0
         self.malformed = {k: 0 for k in ERROR_KINDS}
 
@@ -640,6 +745,7 @@ class LinkCounters:
             "flooded": self.flooded,
             "late": self.late,
             "unexpected": self.unexpected,
+            "wrong_session": self.wrong_session,
             "send_errors": self.send_errors,
             "rx_errors": self.rx_errors,
             "malformed": sum(self.malformed.values()),
@@ -651,5 +757,7 @@ class LinkCounters:
                 lost=tracker.lost,
                 duplicated=tracker.duplicated,
                 reordered=tracker.reordered,
+                out_of_window=tracker.out_of_window,
+                resyncs=tracker.resyncs,
             )
         return {prefix + k: v for k, v in d.items()}

@@ -12,12 +12,16 @@ real hardware:
 * ``plant.read() -> (counts, pressure_pa)`` -- encoder counts (3 ints) and regulator pressure
   readings (3 floats [Pa]).
 
-Each tick (absolute deadlines on ``perf_counter_ns``): take the newest valid COMMAND received
-since the previous tick, arm/disarm/clear as it asks, trip the watchdog if the session is armed
+Each tick (absolute deadlines on ``perf_counter_ns``): take the newest valid COMMAND of the
+session received since the previous tick, arm/disarm/clear as it asks, trip the watchdog if the session is armed
 and the last valid COMMAND is older than the watchdog time, clamp the setpoints to the safe
 range (or use the safe pressure when not armed), advance the plant, read it and send one STATE.
-Between ticks it waits in ``select`` on the socket, answering PING at once and queuing
-COMMANDs. Every bad datagram is counted and dropped; nothing a peer sends can stop the server.
+Between ticks it waits in ``select`` on the socket, answering the session's PING at once and
+queuing COMMANDs, but reads at most ``max_rx_per_tick`` datagrams per tick: under a flood the
+rest waits in (or overflows) a small kernel queue, so ticks, STATE and the watchdog keep their
+deadlines. Datagrams from an address other than the session's are dropped unread unless they
+are a HELLO. Every bad datagram is counted and dropped; nothing a peer sends can stop the
+server. The threat model is in ``docs/rig-protocol.md`` §1.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import math
 import os
 import pickle
 import contextlib
+import secrets
 import select
 import signal
 import socket
@@ -46,8 +51,8 @@ from .realtime import try_sched_fifo, try_timer_slack
 __all__ = ["RigServer", "LoopbackPlant", "RigProcess", "spawn_server", "serve"]
 
 _NS = 1_000_000_000
-#: the rig refuses a new host while the current one sent something this recently [s]
-_BUSY_S = 1.0
+#: default: a new host takes over a session only after it has been silent this long [s]
+_TAKEOVER_S = 1.0
 _RATE_RANGE_HZ = (1, 10_000)
 #: tick wake-up lateness histogram bin edges [ns]: <50 µs, <100, <200, <500, <1000, >= 1 ms
 _LATE_EDGES_NS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
@@ -101,9 +106,68 @@ class LoopbackPlant:
 
 def _is_loopback(host: str) -> bool:
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return host == "localhost"
+
+
+def _udp_addr(host: str, port: int) -> tuple[int, tuple]:
+    """(address family, sockaddr) of ``host`` (IPv4 or IPv6 literal, or a name)."""
+    infos = socket.getaddrinfo(host.strip("[]"), port, type=socket.SOCK_DGRAM)
+    fam, _, _, _, addr = infos[0]
+    return fam, addr
+
+
+def _url(host: str, port: int) -> str:
+    return f"udp://[{host}]:{port}" if ":" in host else f"udp://{host}:{port}"
+
+
+def kernel_drops(sock: socket.socket) -> int | None:
+    """Datagrams the kernel dropped for ``sock`` because its queue was full (Linux), else None.
+
+    Read from the ``drops`` column of ``/proc/net/udp`` / ``udp6`` for the socket's inode.
+    """
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+    except OSError:
+        return None
+    for name in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(name) as fh:
+                next(fh)
+                for line in fh:
+                    f = line.split()
+                    if len(f) >= 13 and f[9] == inode:
+                        return int(f[12])
+        except (OSError, ValueError, StopIteration):
+            continue
+    return None
+
+
+def read_secret(path: str | None = None, env: str = "SOFTARM_RIG_SECRET") -> bytes | None:
+    """The shared secret from a file (``path``) or, if None, the environment variable ``env``.
+
+    A file's trailing newline is dropped. Returns None when neither is given.
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read or the secret is shorter than 16 bytes.
+    """
+    if path is not None:
+        try:
+            key = open(path, "rb").read().rstrip(b"\r\n")
+        except OSError as exc:
+            raise ValueError(f"cannot read the secret file {path}: {exc.strerror}") from None
+        where = f"secret file {path}"
+    else:
+        v = os.environ.get(env)
+        if not v:
+            return None
+        key, where = v.encode(), f"${env}"
+    if len(key) < 16:
+        raise ValueError(f"{where}: the shared secret must be at least 16 bytes, got {len(key)}")
+    return key
 
 
 class RigServer:
@@ -114,8 +178,8 @@ class RigServer:
     plant : object
         Implements ``reset()``, ``advance(dt_s, setpoints_pa)``, ``read()`` (module docstring).
     host : str
-        Address to bind. Loopback only unless ``allow_remote`` (the protocol has no
-        authentication: anyone who can reach the port can drive the regulators).
+        Address to bind (IPv4 or IPv6). A non-loopback address requires ``secret``: without it
+        anyone who can reach the port can drive the regulators.
     port : int
         UDP port; 0 picks a free one (see :attr:`port`).
     rate_hz : float
@@ -131,7 +195,22 @@ class RigServer:
         Call ``plant.reset()`` on each accepted HELLO (a simulated rig starts every session
         from rest; a real rig cannot).
     allow_remote : bool
-        Permit a non-loopback ``host``.
+        Kept for compatibility; a non-loopback ``host`` needs ``secret`` in any case.
+    secret : bytes or None
+        Shared secret (>= 16 bytes): every datagram then carries an HMAC-SHA256 tag and any
+        datagram without a valid one is dropped (``malformed_bad_auth``).
+    takeover_s : float
+        [s] a HELLO from another address takes over the session only after the session's host
+        has been silent this long (never less than the watchdog); the takeover is reported
+        (``on_event``, :attr:`events`, ``takeovers``).
+    max_rx_per_tick : int
+        Datagrams read per tick at most (plus 16 just before the tick); the rest wait in the
+        kernel queue (``rcvbuf_bytes``), which drops what overflows (``kernel_drops``).
+    rcvbuf_bytes : int or None
+        SO_RCVBUF of the socket (small: under a flood the newest datagrams matter, not a
+        backlog); None keeps the OS default.
+    on_event : callable or None
+        ``f(line)`` for session events (takeover, session start/stop).
     initial_seq : int
         First STATE sequence number (tests use values near 2**32 to exercise the wrap).
     overrun_tol_s : float
@@ -157,6 +236,11 @@ class RigServer:
         overrun_tol_s: float = 2e-4,
         realtime: bool = False,
         rt_priority: int = 40,
+        secret: bytes | None = None,
+        takeover_s: float = _TAKEOVER_S,
+        max_rx_per_tick: int = 64,
+        rcvbuf_bytes: int | None = 32768,
+        on_event: Callable[[str], None] | None = None,
     ):
         missing = [n for n in ("reset", "advance", "read") if not callable(getattr(plant, n, None))]
         if missing:
@@ -164,11 +248,17 @@ class RigServer:
                 f"plant must implement reset(), advance(dt_s, setpoints_pa) and read(); "
                 f"{type(plant).__name__} lacks {', '.join(missing)}"
             )
-        if not allow_remote and not _is_loopback(host):
+        self._key = P._check_key(secret)
+        if self._key is None and not _is_loopback(host):
             raise ValueError(
-                f"refusing to bind the rig server to non-loopback address {host!r}: the protocol "
-                "is unauthenticated; pass allow_remote=True if the network is trusted"
+                f"refusing to bind the rig server to non-loopback address {host!r} without a "
+                "shared secret: anyone reaching the port could drive the regulators (give "
+                "secret=..., `softarm rig serve --secret-file PATH` or $SOFTARM_RIG_SECRET)"
             )
+        if not (int(max_rx_per_tick) >= 1):
+            raise ValueError(f"max_rx_per_tick must be >= 1, got {max_rx_per_tick}")
+        if not (takeover_s > 0 and math.isfinite(takeover_s)):
+            raise ValueError(f"takeover_s must be a positive number of seconds, got {takeover_s}")
         p_min, p_max = float(p_range[0]), float(p_range[1])
         if not (0 < p_min < p_max):
             raise ValueError(f"p_range must satisfy 0 < p_min < p_max, got {p_range}")
@@ -189,15 +279,28 @@ class RigServer:
         self._default_rate_hz = self.rate_hz
         self._default_watchdog_us = round(watchdog_s * 1e6)
 
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind((host, port))
+        fam, addr = _udp_addr(host, port)
+        self._sock = socket.socket(fam, socket.SOCK_DGRAM)
+        if rcvbuf_bytes is not None:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
+        self._sock.bind(addr)
         self._sock.setblocking(False)
         self.host, self.port = self._sock.getsockname()[:2]
+        self._rx_budget = int(max_rx_per_tick)
+        self._takeover_ns = int(takeover_s * _NS)
+        self._on_event = on_event
+        #: session events (takeovers, starts, stops): (rig time [s], text)
+        self.events: list[tuple[float, str]] = []
+        self._session = 0
+        self._nonce = 0
+        self.takeovers = 0
+        self.rx_budget_exhausted = 0
         self._rx_buf = bytearray(2048)
         self._rx_mv = memoryview(self._rx_buf)
-        self._pong_buf = bytearray(P.PACKET_SIZE[P.MsgType.PONG])
+        tag = P.AUTH_TAG_SIZE if self._key is not None else 0
+        self._pong_buf = bytearray(P.PACKET_SIZE[P.MsgType.PONG] + tag)
         self._pong_mv = memoryview(self._pong_buf)
-        self._state_buf = bytearray(P.PACKET_SIZE[P.MsgType.STATE])
+        self._state_buf = bytearray(P.PACKET_SIZE[P.MsgType.STATE] + tag)
         self._state_mv = memoryview(self._state_buf)
 
         self.link = P.LinkCounters()
@@ -262,8 +365,22 @@ class RigServer:
 
     @property
     def url(self) -> str:
-        """``udp://host:port`` to give to :class:`~softarm.rig.udp.UdpRig`."""
-        return f"udp://{self.host}:{self.port}"
+        """``udp://host:port`` (``udp://[::1]:port`` for IPv6) for :class:`~softarm.rig.udp.UdpRig`."""
+        return _url(self.host, self.port)
+
+    @property
+    def session(self) -> int:
+        """Id of the session in force (0: none)."""
+        return self._session
+
+    def _event(self, text: str) -> None:
+        self.events.append((self._rig_ns() * 1e-9, text))
+        del self.events[:-100]
+        if self._on_event is not None:
+            try:
+                self._on_event(text)
+            except Exception:  # a broken printer must not stop the rig
+                pass
 
     @property
     def watchdog_s(self) -> float:
@@ -308,9 +425,12 @@ class RigServer:
         self._done.clear()
         self._loop()
 
+    _final_drops: int | None = None
+
     def close(self) -> None:
         """Close the socket (once the loop has ended; idempotent)."""
         if self._done.is_set() and self._sock.fileno() != -1:
+            self._final_drops = kernel_drops(self._sock)
             self._sock.close()
 
     def __enter__(self) -> "RigServer":
@@ -336,18 +456,27 @@ class RigServer:
         else:
             parts.insert(0, "SCHED_FIFO not requested")
         self.realtime_status = "; ".join(parts)
+        if self._on_event is not None:
+            self._event(f"real-time: {self.realtime_status}")
         try:
             self.plant.reset()
             deadline = time.perf_counter_ns() + self._period_ns
             while self._running:
                 # Wait for the deadline in select() so commands are taken as they arrive.
+                budget = self._rx_budget
                 while True:
                     rem = deadline - time.perf_counter_ns()
                     if rem <= 0:
                         break
+                    if budget <= 0:
+                        # Budget spent: leave the rest queued until the tick (the small kernel
+                        # queue drops what overflows) instead of letting a flood eat the tick.
+                        self.rx_budget_exhausted += 1
+                        time.sleep(rem * 1e-9)
+                        continue
                     r, _, _ = select.select(sel, (), (), rem * 1e-9)
                     if r:
-                        self._drain()
+                        budget -= self._drain(budget)
                     if self._rate_changed:
                         self._rate_changed = False
                         deadline = time.perf_counter_ns() + self._period_ns
@@ -370,13 +499,14 @@ class RigServer:
                 if late > self._overrun_tol_ns:
                     self.overruns += 1
                     self._overrun_flag = True
-                self._drain()
+                self._drain(16)  # what arrived at the deadline, within a small reserve
                 self._tick(n)
                 deadline += n * period
         finally:
             self._running = False
             if self._client is not None:
-                self._send(P.encode_stop(self._next_tx(), self._rig_ns(), P.StopReason.SHUTDOWN), self._client)
+                self._send(P.encode_stop(self._next_tx(), self._rig_ns(), P.StopReason.SHUTDOWN,
+                                         self._session, key=self._key), self._client)
             for r in reversed(restores):
                 r()
             self._loop_ident = None
@@ -386,21 +516,28 @@ class RigServer:
 
     # -- receive path -------------------------------------------------------------------------
 
-    def _drain(self) -> None:
+    def _drain(self, limit: int) -> int:
+        """Read and handle at most ``limit`` datagrams; returns how many were read."""
         sock, buf, mv, c = self._sock, self._rx_buf, self._rx_mv, self.link
-        decode, PErr = P.decode, P.ProtocolError
-        while True:
+        decode, PErr, key = P.decode, P.ProtocolError, self._key
+        n = 0
+        while n < limit:
             try:
                 nbytes, addr = sock.recvfrom_into(buf)
             except (BlockingIOError, InterruptedError):
-                return
+                return n
             except OSError:
                 c.rx_errors += 1
-                return
+                return n
+            n += 1
             rx_ns = _perf_ns()
             c.received += 1
+            if addr != self._client and (nbytes < 6 or buf[5] != 1):
+                # not the session's host and not a HELLO: dropped unread (cheap under a flood)
+                c.unexpected += 1
+                continue
             try:
-                pkt = decode(mv[:nbytes])
+                pkt = decode(mv[:nbytes], key)
             except PErr as exc:
                 c.malformed[exc.kind] += 1
                 continue
@@ -410,26 +547,30 @@ class RigServer:
             elif t is _T_PING:
                 # answer at once, from a preallocated buffer (our own, valid values)
                 self.pings += 1
+                self._client_last_rx_ns = rx_ns
                 tx = self._tx_seq
                 self._tx_seq = (tx + 1) & 0xFFFFFFFF
                 P._pack_pong_into(self._pong_buf, self._pong_mv, tx, _perf_ns() - self._epoch_ns,
-                                  pkt[2], pkt[3])
+                                  pkt[2], pkt[3], key)
                 self._send(self._pong_buf, addr)
             elif t is _T_HELLO:
                 self._on_hello(pkt, addr, rx_ns)
             elif t is _T_STOP:
-                if addr == self._client:
-                    self.stops += 1
-                    self._client = None
-                    self._reset_session()
-                else:
-                    c.unexpected += 1
+                if pkt[4][1] != self._session:
+                    c.wrong_session += 1
+                    continue
+                self.stops += 1
+                self._event(f"session {self._session:08x} of {_fmt(addr)} stopped by its host")
+                self._client = None
+                self._session = 0
+                self._reset_session()
             else:
                 c.unexpected += 1
+        return n
 
     def _on_command(self, pkt: P.Packet, addr, rx_ns: int) -> None:
-        if addr != self._client:
-            self.link.unexpected += 1
+        if pkt[4][3] != self._session:  # a COMMAND of another (e.g. an earlier) session
+            self.link.wrong_session += 1
             return
         self._client_last_rx_ns = rx_ns
         if self.cmd_tracker.classify(pkt.seq) == 0:  # SeqTracker.NEW
@@ -444,20 +585,34 @@ class RigServer:
         reason = P.AckReason.OK
         rate = h.rate_hz or self._default_rate_hz
         wd_us = h.watchdog_us or self._default_watchdog_us
-        if (
-            self._client is not None
-            and addr != self._client
-            and rx_ns - self._client_last_rx_ns < _BUSY_S * _NS
-        ):
+        other = self._client is not None and addr != self._client
+        silent_ns = rx_ns - self._client_last_rx_ns
+        if not other and self._session and h.nonce == self._nonce:
+            # the host repeated its HELLO before our ACK reached it: same session, same answer
+            self._client_last_rx_ns = rx_ns
+            self._send(P.encode_ack(self._next_tx(), self._rig_ns(), int(round(self.rate_hz)),
+                                    round(self._watchdog_ns / 1000), h.nonce, self.p_min, self.p_max,
+                                    self.safe_pressure, P.AckReason.OK, self._session, key=self._key),
+                       addr)
+            return
+        if other and silent_ns < max(self._takeover_ns, self._watchdog_ns):
             reason = P.AckReason.BUSY
         elif not (_RATE_RANGE_HZ[0] <= rate <= _RATE_RANGE_HZ[1]):
             reason = P.AckReason.BAD_RATE
         elif not (max(_WATCHDOG_RANGE_US[0], 2e6 / rate) <= wd_us <= _WATCHDOG_RANGE_US[1]):
             reason = P.AckReason.BAD_WATCHDOG
         if reason == P.AckReason.OK:
+            if other:
+                self.takeovers += 1
+                self._event(f"session {self._session:08x} of {_fmt(self._client)} taken over by "
+                            f"{_fmt(addr)} after {silent_ns * 1e-9:.3f} s of silence (takeover "
+                            f"timeout {max(self._takeover_ns, self._watchdog_ns) * 1e-9:g} s)")
             self._client = addr
             self._client_last_rx_ns = rx_ns
+            self._session = secrets.randbits(32) or 1
+            self._nonce = h.nonce
             self._reset_session()
+            self._event(f"session {self._session:08x} started by {_fmt(addr)}")
             if rate != self.rate_hz:
                 self._set_rate(rate)
                 self._rate_changed = True
@@ -466,9 +621,10 @@ class RigServer:
                 self.plant.reset()
         else:
             self.rejected_hellos += 1
+        # a rejected ACK carries zeros (encode_ack): no limits for an unknown address
         ack = P.encode_ack(
             self._next_tx(), self._rig_ns(), int(round(self.rate_hz)), round(self._watchdog_ns / 1000),
-            h.session, self.p_min, self.p_max, self.safe_pressure, reason,
+            h.nonce, self.p_min, self.p_max, self.safe_pressure, reason, self._session, key=self._key,
         )
         self._send(ack, addr)
 
@@ -567,7 +723,7 @@ class RigServer:
             P._pack_state_into(
                 self._state_buf, self._state_mv, seq, _perf_ns() - self._epoch_ns, int(status),
                 c0, c1, c2, p0, p1, p2, a0, a1, a2, self._cmd_seq, self._cmd_host_t_ns,
-                self._cmd_latency_ns, self.overruns,
+                self._cmd_latency_ns, self.overruns, self._key,
             )
             self._send(self._state_buf, self._client)
 
@@ -605,6 +761,11 @@ class RigServer:
             "latched": int(self._latched),
             "last_fault": self.last_fault,
             "realtime": self.realtime_status,
+            "takeovers": self.takeovers,
+            "rx_budget_exhausted": self.rx_budget_exhausted,
+            "kernel_drops": (kernel_drops(self._sock) if self._sock.fileno() != -1
+                             else self._final_drops),
+            "authenticated": self._key is not None,
         }
         names = ("lt50us", "lt100us", "lt200us", "lt500us", "lt1ms", "ge1ms")
         d.update({f"lateness_{k}": v for k, v in zip(names, self._late_hist)})
@@ -638,6 +799,13 @@ def _child_main() -> int:
     return 0
 
 
+def _fmt(addr) -> str:
+    if addr is None:
+        return "nobody"
+    host, port = addr[0], addr[1]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 class RigProcess:
     """Handle to a :class:`RigServer` running in a child process (see :func:`spawn_server`)."""
 
@@ -647,7 +815,7 @@ class RigProcess:
 
     @property
     def url(self) -> str:
-        return f"udp://{self.host}:{self.port}"
+        return _url(self.host, self.port)
 
     @property
     def pid(self) -> int:
@@ -780,6 +948,7 @@ def serve(
     dict
         Final :meth:`RigServer.stats`.
     """
+    server_kwargs.setdefault("on_event", lambda line: print_fn(f"softarm rig: {line}"))
     server = RigServer(plant, host=host, port=port, rate_hz=rate_hz, watchdog_s=watchdog_s,
                        safe_pressure=safe_pressure, p_range=p_range, realtime=realtime,
                        **server_kwargs)
@@ -791,7 +960,9 @@ def serve(
         old_term = signal.signal(signal.SIGTERM, _on_term)
     print_fn(
         f"softarm rig: serving {server.url} (rate {server.rate_hz:g} Hz, watchdog "
-        f"{server.watchdog_s * 1e3:g} ms, safe {server.safe_pressure:g} Pa); Ctrl-C to stop"
+        f"{server.watchdog_s * 1e3:g} ms, safe {server.safe_pressure:g} Pa, "
+        f"{'HMAC-authenticated' if server.stats()['authenticated'] else 'no shared secret'}); "
+        f"Ctrl-C to stop"
     )
     if hasattr(sys.stdout, "flush"):
         sys.stdout.flush()
@@ -811,7 +982,10 @@ def serve(
         f"softarm rig: {how} after {stats['ticks']} ticks; overruns {stats['overruns']}, "
         f"missed {stats['missed_ticks']}, watchdog trips {stats['watchdog_trips']}, "
         f"commands {stats['commands_applied']} (lost {stats['cmd_lost']}, dup {stats['cmd_duplicated']}, "
-        f"reordered {stats['cmd_reordered']}, flooded {stats['cmd_flooded']}, malformed {m})"
+        f"reordered {stats['cmd_reordered']}, flooded {stats['cmd_flooded']}, malformed {m}, "
+        f"wrong session {stats['cmd_wrong_session']}, foreign {stats['cmd_unexpected']}); "
+        f"session takeovers {stats['takeovers']}; rx budget exhausted on "
+        f"{stats['rx_budget_exhausted']} waits, kernel drops {stats['kernel_drops']}"
     )
     print_fn(f"softarm rig: real-time: {stats['realtime']}")
     return stats

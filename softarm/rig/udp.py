@@ -41,17 +41,23 @@ _RCVTIMEO_MARGIN_US = 5_000
 
 
 def parse_url(url: str) -> tuple[str, int]:
-    """Split ``udp://host:port`` into (host, port).
+    """Split ``udp://host:port`` (``udp://[::1]:port`` for IPv6) into (host, port).
 
     Raises
     ------
     ValueError
         With the expected form, if the URL is not a ``udp://`` URL with a port.
     """
-    u = urllib.parse.urlsplit(url)
-    if u.scheme != "udp" or not u.hostname or u.port is None:
-        raise ValueError(f"rig URL must look like udp://127.0.0.1:47000, got {url!r}")
-    return u.hostname, u.port
+    try:
+        u = urllib.parse.urlsplit(url)
+        port = u.port
+    except ValueError:  # e.g. a port out of range or an unbracketed IPv6 address
+        port = None
+        u = None
+    if u is None or u.scheme != "udp" or not u.hostname or port is None:
+        raise ValueError(f"rig URL must look like udp://127.0.0.1:47000 (IPv6: udp://[::1]:47000),"
+                         f" got {url!r}")
+    return u.hostname, port
 
 
 class UdpRig(AbstractRig):
@@ -87,6 +93,9 @@ class UdpRig(AbstractRig):
         Perform the handshake now.
     initial_seq : int
         First COMMAND sequence number.
+    secret : bytes or None
+        Shared secret of the rig (>= 16 bytes): every datagram is then authenticated with an
+        HMAC-SHA256 tag both ways (see ``docs/rig-protocol.md``).
     """
 
     def __init__(
@@ -102,7 +111,12 @@ class UdpRig(AbstractRig):
         late_threshold_s: float | None = None,
         connect: bool = True,
         initial_seq: int = 0,
+        secret: bytes | None = None,
     ):
+        self._key = P._check_key(secret)
+        for name, v in (("rate_hz", rate_hz), ("watchdog_s", watchdog_s)):
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be None or a positive finite number, got {v!r}")
         self.url = url
         self.host, self.port = parse_url(url)
         self._req_rate = int(round(rate_hz)) if rate_hz else 0
@@ -124,9 +138,10 @@ class UdpRig(AbstractRig):
         self._sock: socket.socket | None = None
         self._rx_buf = bytearray(2048)
         self._rx_mv = memoryview(self._rx_buf)
-        self._cmd_buf = bytearray(P.PACKET_SIZE[P.MsgType.COMMAND])
+        tag = P.AUTH_TAG_SIZE if self._key is not None else 0
+        self._cmd_buf = bytearray(P.PACKET_SIZE[P.MsgType.COMMAND] + tag)
         self._cmd_mv = memoryview(self._cmd_buf)
-        self._ping_buf = bytearray(P.PACKET_SIZE[P.MsgType.PING])
+        self._ping_buf = bytearray(P.PACKET_SIZE[P.MsgType.PING] + tag)
         self._ping_mv = memoryview(self._ping_buf)
         self._rcvtimeo_us = -1  # SO_RCVTIMEO in force on the socket (-1: unknown)
         self._armed = False
@@ -134,6 +149,7 @@ class UdpRig(AbstractRig):
         self._rig_stop: int | None = None
         self._ack: P.Packet | None = None
         self._session = 0
+        self._nonce = 0
         self._pong: dict[int, int] = {}
         self._reset_stream()
         if connect:
@@ -161,26 +177,38 @@ class UdpRig(AbstractRig):
             The rig refused the session (busy, unsupported rate or watchdog).
         """
         if self._sock is None:
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                fam, _, _, _, addr = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)[0]
+            except socket.gaierror as exc:
+                raise RigError(f"cannot resolve the rig address {self.host!r} of {self.url}: {exc}") from None
+            self._sock = socket.socket(fam, socket.SOCK_DGRAM)
             # connect() filters datagrams to the rig's address and lets send() skip the lookup
-            self._sock.connect((self.host, self.port))
+            self._sock.connect(addr)
             # Blocking fd: ping() waits in recv() itself (one syscall instead of select + recv);
             # every other receive and every send passes MSG_DONTWAIT, so nothing else blocks.
             self._blocking_rx = bool(_DONTWAIT) and _SO_RCVTIMEO is not None
             self._sock.setblocking(self._blocking_rx)
             self._rcvtimeo_us = -1
-        self._session = random.getrandbits(32)
+        self._nonce = random.getrandbits(32)
+        self._session = 0
         self._ack = None
         self._rig_stop = None
         deadline = time.perf_counter() + self.timeout
+        try:
+            hello = P.encode_hello(0, 0, self._req_rate, self._req_wd_us, self._nonce)
+        except ValueError:
+            raise RigError(f"cannot ask the rig for rate {self._req_rate} Hz / watchdog "
+                           f"{self._req_wd_us} µs: out of the protocol's range") from None
+        del hello
         while self._ack is None:
             self._send(P.encode_hello(self._next_tx(), time.perf_counter_ns(), self._req_rate,
-                                      self._req_wd_us, self._session))
+                                      self._req_wd_us, self._nonce, key=self._key))
             self._wait(lambda: self._ack is not None, min(0.05, max(0.0, deadline - time.perf_counter())))
             if self._ack is None and time.perf_counter() >= deadline:
                 raise RigTimeout(
                     f"no ACK from rig at {self.url} within {self.timeout:g} s "
-                    f"(is `softarm rig serve` running on that port?)"
+                    f"(is `softarm rig serve` running on that port? same shared secret, or none "
+                    f"on both ends? protocol version {P.VERSION}?)"
                 )
         a: P.Ack = self._ack.body
         if a.reason != P.AckReason.OK:
@@ -188,6 +216,7 @@ class UdpRig(AbstractRig):
                    P.AckReason.BAD_RATE: f"rate {self._req_rate} Hz not supported",
                    P.AckReason.BAD_WATCHDOG: f"watchdog {self._req_wd_us} µs not supported"}
             raise RigError(f"rig at {self.url} refused the session: {why.get(a.reason, f'reason {a.reason}')}")
+        self._session = a.session
         self.rate_hz = float(a.rate_hz)
         self.watchdog_s = a.watchdog_us * 1e-6
         self.p_min = max(self._host_p_range[0], a.p_min)
@@ -265,7 +294,8 @@ class UdpRig(AbstractRig):
                 if self._armed:
                     self.disarm()
                 for _ in range(2):
-                    self._send(P.encode_stop(self._next_tx(), time.perf_counter_ns(), P.StopReason.NORMAL))
+                    self._send(P.encode_stop(self._next_tx(), time.perf_counter_ns(), P.StopReason.NORMAL,
+                                             self._session, key=self._key))
         finally:
             self._sock.close()
             self._sock = None
@@ -368,7 +398,7 @@ class UdpRig(AbstractRig):
         self._tx_seq = (seq + 1) & 0xFFFFFFFF
         pong = self._pong
         t0 = _perf_ns()
-        P._pack_ping_into(self._ping_buf, self._ping_mv, seq, t0)
+        P._pack_ping_into(self._ping_buf, self._ping_mv, seq, t0, self._key)
         self._send(self._ping_buf)
         if not self._blocking_rx:
             if self._wait(lambda: seq in pong, timeout):
@@ -434,7 +464,8 @@ class UdpRig(AbstractRig):
             ack_seq, echo = last.seq, last.t_ns
         else:
             ack_seq = echo = 0
-        P._pack_command_into(self._cmd_buf, self._cmd_mv, seq, _perf_ns(), a, b, c, ack_seq, echo, flags)
+        P._pack_command_into(self._cmd_buf, self._cmd_mv, seq, _perf_ns(), a, b, c, ack_seq, echo, flags,
+                             self._session, self._key)
         self._send(self._cmd_buf)
 
     def _wait(self, pred: Callable[[], bool], timeout: float) -> bool:
@@ -470,7 +501,7 @@ class UdpRig(AbstractRig):
         c = self.link
         c.received += 1
         try:
-            pkt = P.decode(self._rx_mv[:nbytes])
+            pkt = P.decode(self._rx_mv[:nbytes], self._key)
         except P.ProtocolError as exc:
             c.malformed[exc.kind] += 1
             return
@@ -483,12 +514,14 @@ class UdpRig(AbstractRig):
             if len(pong) > 64:  # answers nobody waits for any more
                 pong.clear()
         elif t is _T_ACK:
-            if pkt.body.session == self._session and self._ack is None:
+            if pkt.body.nonce == self._nonce and self._ack is None:
                 self._ack = pkt
             else:
                 c.unexpected += 1
         elif t is _T_STOP:
-            if self._connected:
+            if pkt.body.session != self._session:
+                c.wrong_session += 1
+            elif self._connected:
                 self._rig_stop = pkt.body.reason
         else:
             c.unexpected += 1
