@@ -133,11 +133,15 @@ def bench_identification(quick: bool = False) -> dict:
     return run(quick)
 
 
-@benchmark("rig", "20 s AP run at 1 kHz over UDP against a simulated rig server")
+@benchmark("rig", "20 s AP run at 1 kHz over UDP against a simulated rig server; vent under a flood")
 def bench_rig(quick: bool = False) -> dict:
     from .rig.experiment import BENCH_UNITS, bench_rig as run
+    from .rig.flood import FLOOD_UNITS, bench_flood_vent
     UNITS.update(BENCH_UNITS)
-    return run(quick)
+    UNITS.update(FLOOD_UNITS)
+    out = run(quick)
+    out.update(bench_flood_vent(quick))
+    return out
 
 
 _WARMUP = "import softarm; softarm.warmup()"
