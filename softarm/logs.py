@@ -1142,6 +1142,7 @@ class LogStream:
         m.setdefault("extra", {})
         self.meta = m
         self.rows = 0
+        self.flushed_rows = 0
         self.closed = False
         self.csv_path.parent.mkdir(parents=True, exist_ok=True)
         _write_json_atomic(self.json_path, {**m, "complete": False})
@@ -1152,12 +1153,17 @@ class LogStream:
 
     def write_row(self, values) -> None:
         """Append one row: Python floats/ints in column order (NaN = blank cell)."""
-        self._fh.write(",".join(map(_cell, values)) + "\n")
+        self.write_line(",".join(map(_cell, values)))
+
+    def write_line(self, line: str) -> None:
+        """Append one already formatted row (no newline; cells as :meth:`write_row` makes)."""
+        self._fh.write(line + "\n")
         self.rows += 1
 
     def flush(self) -> None:
         """Hand the buffered rows to the OS (they survive a kill of this process)."""
         self._fh.flush()
+        self.flushed_rows = self.rows
 
     def close(self, *, extra: dict | None = None, meta: dict | None = None) -> tuple[Path, Path]:
         """Flush, close the CSV and write the final sidecar (``"complete": true``).

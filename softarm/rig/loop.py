@@ -385,10 +385,16 @@ class _Scheduler:
     def start(self) -> None:
         self.t0 = time.perf_counter_ns() + self.period_ns
 
-    def wait(self, i: int) -> tuple[int, int]:
-        """Wait for tick ``i``'s deadline; returns ``(wake, lateness)`` [ns]."""
+    def wait(self, i: int, idle: Callable[[int], None] | None = None) -> tuple[int, int]:
+        """Wait for tick ``i``'s deadline; returns ``(wake, lateness)`` [ns].
+
+        ``idle(until_ns)`` may use the time before the spin phase (the log writer formats rows
+        there); it must return by ``until_ns``.
+        """
         deadline = self.t0 + i * self.period_ns
         perf = time.perf_counter_ns
+        if idle is not None:
+            idle(deadline - self.spin_ns)
         rem = deadline - perf() - self.spin_ns
         if rem > 0:
             time.sleep(rem * 1e-9)
@@ -469,11 +475,14 @@ class _TickLog:
     """The loop's log writer: one row per scheduled tick, streamed to disk as it is final.
 
     Rows live in two preallocated matrices (floats, ints; the per-column arrays are views, so
-    the loop writes in place and nothing allocates per tick). A row is written to the
-    :class:`~softarm.logs.LogStream` once final (at the end of its tick, or when missed ticks
-    are filled), and the stream is flushed at least every 100 ms of loop time, so a killed
-    process leaves a log valid up to the last flush. The matrices also give
-    :attr:`LoopResult.columns`.
+    the loop writes in place and nothing allocates per tick). A row is final at the end of its
+    tick (or when missed ticks are filled); final rows are formatted into the
+    :class:`~softarm.logs.LogStream` in the idle time before the next deadline (a row of ~50
+    floats at shortest round-trip precision costs ~0.1 ms: kept off the sample-to-actuation
+    path), and the stream is flushed at least every 100 ms, so a killed process leaves a log
+    valid up to the last flush. If the loop has no idle time (a rate too high for the machine)
+    and more than 100 ms of rows wait, one row per tick is formatted after the command went
+    out. The matrices also give :attr:`LoopResult.columns`.
     """
 
     def __init__(self, n: int, dt: float, extra_names: tuple, path, meta: dict | None):
@@ -500,9 +509,12 @@ class _TickLog:
         self.counts = I[:, 0:3]
         (self.rig_seq, self.fresh, self.missed, self.late, self.overrun, self.stop,
          self.status) = (I[:, j] for j in range(4, 11))
-        self.written = 0
+        self.written = 0  # rows formatted into the stream
+        self.final = 0  # rows that will not change any more
         self.stream = None
         self._last_flush = time.perf_counter_ns()
+        self._row_ns = 400_000  # cost estimate of formatting one row (updated as measured)
+        self._backlog = max(1, int(round(0.1 / dt)))
         if path is not None:
             from softarm.logs import LogStream  # pandas: not imported before the loop needs it
 
@@ -525,21 +537,39 @@ class _TickLog:
                 self.p_app[a:b] = prev.p_applied
 
     def commit(self, upto: int) -> None:
-        """Rows [written, upto) are final: stream them, flushing at least every 100 ms."""
-        st = self.stream
-        if st is None:
-            self.written = max(self.written, upto)
-            return
-        F, I, cell, w = self.F, self.I, _cell, st._fh.write
-        for r in range(self.written, upto):
-            w(",".join(map(cell, F[r].tolist())) + "," + ",".join(map(str, I[r].tolist())) + "\n")
-        if upto > self.written:
-            st.rows += upto - self.written
-            self.written = upto
-        now = time.perf_counter_ns()
+        """Rows before ``upto`` are final (they are streamed in idle time)."""
+        if upto > self.final:
+            self.final = upto
+        if self.stream is None:
+            self.written = self.final
+        elif self.final - self.written > self._backlog:  # no idle time: keep the file moving
+            self._format_row()
+            self._maybe_flush(time.perf_counter_ns())
+
+    def _format_row(self) -> None:
+        r = self.written
+        self.stream.write_line(",".join(map(_cell, self.F[r].tolist())) + ","
+                               + ",".join(map(str, self.I[r].tolist())))
+        self.written = r + 1
+
+    def _maybe_flush(self, now: int) -> None:
         if now - self._last_flush >= _FLUSH_NS:
-            st.flush()
+            if self.written > self.stream.flushed_rows:
+                self.stream.flush()
             self._last_flush = now
+
+    def idle(self, until_ns: int) -> None:
+        """Format final rows while a row still fits before ``until_ns``; flush when due."""
+        if self.stream is None:
+            return
+        perf = time.perf_counter_ns
+        now = perf()
+        while self.written < self.final and now + 2 * self._row_ns < until_ns:
+            self._format_row()
+            t = perf()
+            self._row_ns += (t - now - self._row_ns) >> 3  # running mean of the row cost
+            now = t
+        self._maybe_flush(now)
 
     #: columns returned as (m, 3) groups instead of one by one
     _GROUPED = frozenset(("t", "p_cmd_1", "p_cmd_2", "p_cmd_3", "p_meas_1", "p_meas_2", "p_meas_3",
@@ -562,6 +592,8 @@ class _TickLog:
         if self.stream is None:
             return None
         self.commit(m)
+        while self.written < self.final:
+            self._format_row()
         return self.stream.close(extra=meta_extra)
 
     def abandon(self) -> None:
@@ -729,7 +761,7 @@ def run_loop(
                     checks.prev_fresh = prev
                     sched.start()
                     while i < n:
-                        wake, lateness = sched.wait(i)
+                        wake, lateness = sched.wait(i, log.idle)
                         if lateness >= period_ns:
                             # skip ahead instead of bursting; the skipped rows repeat the last values
                             k = min(lateness // period_ns, n - i)
