@@ -76,21 +76,23 @@ def test_loop_elongations_use_the_rig_descriptions_encoder():
 def test_log_is_on_disk_while_the_loop_runs(tmp_path):
     seen = {}
 
-    def peek(n):  # at read 400 (>= 0.4 s of loop time), what is in the file already?
-        if n == 400:
+    def peek(n):  # 0.4 s after the first read, what is in the file already?
+        now = time.monotonic()
+        seen.setdefault("t0", now)
+        if "rows" not in seen and now - seen["t0"] >= 0.4:
             text = (tmp_path / "live.csv").read_text()
             seen["rows"] = text.count("\n") - 1
             seen["sidecar"] = json.loads((tmp_path / "live.json").read_text())
 
-    res = run_loop(CountingRig(peek), HoldPolicy(2e4), duration_s=0.6, log_path=tmp_path / "live",
+    res = run_loop(CountingRig(peek), HoldPolicy(2e4), duration_s=1.0, log_path=tmp_path / "live",
                    realtime=False, print_fn=None,
                    stop=StopConditions(max_consecutive_stale=10**6, max_stale_fraction=1.0))
     assert res.stop_reason == "completed"
-    # flushed at least every 100 ms: rows written before the last 100 ms are in the file
+    # flushed at least every 100 ms: rows of the first 0.3 s are in the file 0.4 s in
     assert seen["rows"] >= 1 and seen["sidecar"]["complete"] is False
     back = ExperimentLog.read(tmp_path / "live.csv")
-    assert back.meta["complete"] is True and len(back) == 600
-    assert np.array_equal(back.data["tick"].to_numpy(), np.arange(600))
+    assert back.meta["complete"] is True and len(back) == 1000
+    assert np.array_equal(back.data["tick"].to_numpy(), np.arange(1000))
     np.testing.assert_array_equal(back.q, res.columns["q"])  # same numbers as in memory
 
 
