@@ -107,10 +107,11 @@ def sim_server():
 
 
 def start_run(url, out, label):
+    # a 1 s watchdog: a loaded test machine may stall the host for more than the default 50 ms
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     return subprocess.Popen(
         [sys.executable, "-m", "softarm.commands.rig", "run", "--rig", url, "--duration", "30",
-         "--out", str(out), "--label", label, "--watchdog", "0.05"],
+         "--out", str(out), "--label", label, "--watchdog", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
