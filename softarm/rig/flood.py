@@ -36,10 +36,14 @@ FLOOD_UNITS = {
     "rig_flood_vent_max_ms": "ms, same, worst trial",
     "rig_flood_vent_target_ms": "ms, target: watchdog + 2 ticks",
     "rig_vent_no_flood_ms": "ms, the same vent latency without a flood",
-    "rig_flood_read_foreign": "flood datagrams read and dropped unread-by-decode (median per trial)",
+    "rig_flood_read_foreign": "flood datagrams read and dropped undecoded (foreign address; median per trial)",
     "rig_flood_kernel_drops": "flood datagrams the kernel dropped at the full socket queue (median per trial)",
     "rig_flood_budget_exhausted": "server waits whose per-tick read budget ran out (median per trial)",
     "rig_flood_missed_ticks": "rig ticks missed during the trial (median)",
+    "rig_flood_fifo_vent_median_ms": "ms, vent latency under the flood with the server under SCHED_FIFO, median",
+    "rig_flood_fifo_vent_max_ms": "ms, same, worst trial",
+    "rig_flood_fifo_missed_ticks": "rig ticks missed during the SCHED_FIFO trial (median)",
+    "rig_flood_fifo_granted": "whether the OS granted SCHED_FIFO to the server thread (else NaN figures)",
 }
 
 _FLOODER = r"""
@@ -75,7 +79,7 @@ def _flooder(host: str, port: int, n: int) -> subprocess.Popen:
 
 
 def vent_latency_trial(n_flood: int = 50_000, *, watchdog_s: float = 0.005, rate_hz: float = 1000.0,
-                       timeout_s: float = 2.0) -> dict:
+                       timeout_s: float = 2.0, realtime: bool = False) -> dict:
     """One trial on a fresh server: arm, go silent, flood (if ``n_flood``), time the vent.
 
     Returns
@@ -88,7 +92,7 @@ def vent_latency_trial(n_flood: int = 50_000, *, watchdog_s: float = 0.005, rate
     from .server import LoopbackPlant, spawn_server
     from .udp import UdpRig
 
-    proc = spawn_server(LoopbackPlant, rate_hz=rate_hz)
+    proc = spawn_server(LoopbackPlant, rate_hz=rate_hz, realtime=realtime)
     flood = _flooder(proc.host, proc.port, n_flood) if n_flood else None
     vent_ms = math.nan
     sent = 0
@@ -131,7 +135,8 @@ def vent_latency_trial(n_flood: int = 50_000, *, watchdog_s: float = 0.005, rate
 
 def bench_flood_vent(quick: bool = False, *, n_flood: int = 50_000, trials: int | None = None,
                      watchdog_s: float = 0.005, rate_hz: float = 1000.0) -> dict:
-    """Vent latency under a flood (median over ``trials``, default 3; 2 when quick).
+    """Vent latency under a flood (median over ``trials``, default 3; 2 when quick), with the
+    server at normal priority and under SCHED_FIFO (when the OS grants it).
 
     Returns
     -------
@@ -142,13 +147,23 @@ def bench_flood_vent(quick: bool = False, *, n_flood: int = 50_000, trials: int 
     base = vent_latency_trial(0, watchdog_s=watchdog_s, rate_hz=rate_hz)
     runs = [vent_latency_trial(n_flood, watchdog_s=watchdog_s, rate_hz=rate_hz) for _ in range(k)]
     v = np.array([r["vent_ms"] for r in runs])
+    # the same with the server thread under SCHED_FIFO (`softarm rig serve --realtime`), which
+    # keeps other processes (the flooder among them) from preempting its ticks
+    fifo = [vent_latency_trial(n_flood, watchdog_s=watchdog_s, rate_hz=rate_hz, realtime=True)
+            for _ in range(k)]
+    granted = all(r["server"].get("realtime", "").startswith("SCHED_FIFO granted") for r in fifo)
+    vf = np.array([r["vent_ms"] for r in fifo]) if granted else np.full(k, math.nan)
 
-    def med(key):
-        vals = [r["server"].get(key) for r in runs]
+    def med(key, rs=runs):
+        vals = [r["server"].get(key) for r in rs]
         vals = [x for x in vals if isinstance(x, (int, float))]
         return float(np.median(vals)) if vals else math.nan
 
     return {
+        "rig_flood_fifo_vent_median_ms": float(np.nanmedian(vf)) if np.isfinite(vf).any() else math.nan,
+        "rig_flood_fifo_vent_max_ms": float(np.max(vf)),
+        "rig_flood_fifo_missed_ticks": med("missed_ticks", fifo) if granted else math.nan,
+        "rig_flood_fifo_granted": granted,
         "rig_flood_datagrams": n_flood,
         "rig_flood_trials": k,
         "rig_flood_vent_median_ms": float(np.nanmedian(v)) if np.isfinite(v).any() else math.nan,
