@@ -96,6 +96,25 @@ def test_log_is_on_disk_while_the_loop_runs(tmp_path):
     np.testing.assert_array_equal(back.q, res.columns["q"])  # same numbers as in memory
 
 
+def test_streamed_log_is_not_held_in_memory(tmp_path, monkeypatch):
+    import softarm.rig.loop as L
+
+    monkeypatch.setattr(L, "_RING_S", 0.0)
+    monkeypatch.setattr(L, "_RING_MIN_ROWS", 64)  # a 64-row ring for a 700-row run
+    rig = CountingRig()
+    res = run_loop(rig, HoldPolicy(2e4), duration_s=0.7, log_path=tmp_path / "ring",
+                   realtime=False, print_fn=None,
+                   stop=StopConditions(max_consecutive_stale=10**6, max_stale_fraction=1.0))
+    assert res.stop_reason == "completed" and res.ticks_logged == 700
+    back = ExperimentLog.read(tmp_path / "ring.csv")
+    assert np.array_equal(back.data["tick"].to_numpy(), np.arange(700))
+    # every executed row holds what was read at its tick, across the ring's wrap-arounds
+    d = back.data[back.data["missed"] == 0]
+    assert np.array_equal(d["counts_3"].to_numpy() + d["counts_1"].to_numpy(), np.full(len(d), 3000))
+    assert np.array_equal(res.columns["counts"], back.group("counts"))
+    assert res.log is not None and len(res.log) == 700
+
+
 # --- real processes -----------------------------------------------------------------------------
 
 

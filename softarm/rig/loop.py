@@ -73,6 +73,9 @@ STOP_REASONS = (
 _NS = 1_000_000_000
 #: the streamed log reaches the file at least this often [ns] while the loop runs
 _FLUSH_NS = 100_000_000
+#: a streamed log keeps this much of the newest rows in memory [s] (at least _RING_MIN_ROWS)
+_RING_S = 5.0
+_RING_MIN_ROWS = 2048
 
 
 @dataclasses.dataclass
@@ -490,12 +493,16 @@ class _TickLog:
         self.extra_names = extra_names
         self.float_names = ("t",) + _FLOAT_COLS + tuple(extra_names)
         self.int_names = _INT_COLS
+        # Streamed to disk, the log is held in memory only as a ring of the last 5 s of rows
+        # (the rows not yet formatted live there); without a file, all rows are kept.
+        cap = n if path is None else min(n, max(_RING_MIN_ROWS, int(round(_RING_S / dt))))
+        self.cap = cap
         # np.full writes every page now, not during the loop
-        self.F = np.full((n, len(self.float_names)), math.nan)
-        self.I = np.zeros((n, len(self.int_names)), dtype=np.int64)
-        self.F[:, 0] = np.arange(n, dtype=np.int64) * dt
-        self.I[:, 3] = np.arange(n, dtype=np.int64)
-        self.I[:, 4] = -1  # rig_seq unknown
+        self.F = np.full((cap, len(self.float_names)), math.nan)
+        self.I = np.zeros((cap, len(self.int_names)), dtype=np.int64)
+        self._blank_f = np.full(len(self.float_names), math.nan)
+        self._blank_i = np.zeros(len(self.int_names), dtype=np.int64)
+        self._blank_i[4] = -1  # rig_seq unknown
         f = {name: j for j, name in enumerate(self.float_names)}
         F, I = self.F, self.I
         self.p_cmd, self.p_meas, self.q = F[:, f["p_cmd_1"]:f["p_cmd_1"] + 3], \
@@ -521,20 +528,38 @@ class _TickLog:
             self.stream = LogStream(path, self.float_names + self.int_names, meta=meta,
                                     units=dict(_EXTRA_UNITS, **{k: "" for k in extra_names}))
 
-    def fill_from_prev(self, a: int, b: int, last_cmd, last_extra, prev: Sample | None, q_prev) -> None:
+    def slot(self, i: int) -> int:
+        """Start row ``i``: its index in the ring, reset to blanks (``t``, ``tick`` set)."""
+        j = i % self.cap
+        if i >= self.cap:
+            while self.written <= i - self.cap:  # never overwrite a row not yet on its way to disk
+                self._format_row()
+        F, I = self.F, self.I
+        F[j] = self._blank_f
+        I[j] = self._blank_i
+        F[j, 0] = i * self.dt
+        I[j, 3] = i
+        return j
+
+    def fill_from_prev(self, a: int, b: int, last_cmd, last_extra, prev: Sample | None, q_prev,
+                       missed: bool = False) -> None:
         """Rows [a, b) repeat the last known measurement and command (missed / stop rows)."""
-        self.p_cmd[a:b] = last_cmd
-        if self.extra_names:
-            self.extra[a:b] = last_extra
-        if prev is not None:
-            self.rig_t[a:b] = prev.t
-            self.rig_seq[a:b] = prev.seq
-            self.status[a:b] = int(prev.status)
-            self.p_meas[a:b] = prev.pressure
-            self.counts[a:b] = prev.counts
-            self.q[a:b] = q_prev
-            if prev.p_applied is not None:
-                self.p_app[a:b] = prev.p_applied
+        for r in range(a, b):
+            j = self.slot(r)
+            self.p_cmd[j] = last_cmd
+            if self.extra_names:
+                self.extra[j] = last_extra
+            if missed:
+                self.missed[j] = 1
+            if prev is not None:
+                self.rig_t[j] = prev.t
+                self.rig_seq[j] = prev.seq
+                self.status[j] = int(prev.status)
+                self.p_meas[j] = prev.pressure
+                self.counts[j] = prev.counts
+                self.q[j] = q_prev
+                if prev.p_applied is not None:
+                    self.p_app[j] = prev.p_applied
 
     def commit(self, upto: int) -> None:
         """Rows before ``upto`` are final (they are streamed in idle time)."""
@@ -548,8 +573,9 @@ class _TickLog:
 
     def _format_row(self) -> None:
         r = self.written
-        self.stream.write_line(",".join(map(_cell, self.F[r].tolist())) + ","
-                               + ",".join(map(str, self.I[r].tolist())))
+        j = r % self.cap
+        self.stream.write_line(",".join(map(_cell, self.F[j].tolist())) + ","
+                               + ",".join(map(str, self.I[j].tolist())))
         self.written = r + 1
 
     def _maybe_flush(self, now: int) -> None:
@@ -576,16 +602,23 @@ class _TickLog:
                           "q_1", "q_2", "q_3", "counts_1", "counts_2", "counts_3"))
 
     def columns(self, m: int) -> dict:
-        """The first ``m`` rows: ``t``, groups ``p_cmd``/``p_meas``/``q``/``counts`` (m, 3), the
-        other columns (m,)."""
-        F, I = self.F, self.I
-        cols = {"t": F[:m, 0].copy(), "p_cmd": self.p_cmd[:m], "p_meas": self.p_meas[:m],
-                "q": self.q[:m], "counts": self.counts[:m]}
-        for mat, names in ((F, self.float_names), (I, self.int_names)):
-            for j, name in enumerate(names):
-                if name not in self._GROUPED:
-                    cols[name] = mat[:m, j]
-        return cols
+        """The rows in memory of the first ``m`` (all of them without a file; the last
+        ``cap`` otherwise): ``t``, groups ``p_cmd``/``p_meas``/``q``/``counts`` (k, 3), the
+        other columns (k,)."""
+        a = max(0, m - self.cap)
+        idx = np.arange(a, m) % self.cap
+        F, I = self.F[idx], self.I[idx]
+        return _columns_of(F, I, self.float_names, self.int_names)
+
+    def finish(self, m: int):
+        """Stream every row, flush, and read the file back (the result's columns and log)."""
+        from softarm.logs import ExperimentLog
+
+        self.commit(m)
+        while self.written < self.final:
+            self._format_row()
+        self.stream.flush()
+        return ExperimentLog.read(self.stream.csv_path, allow_incomplete=True, check_units=False)
 
     def close(self, meta_extra: dict, m: int) -> tuple | None:
         """Stream the last rows and write the final sidecar; returns the paths (or None)."""
@@ -599,6 +632,22 @@ class _TickLog:
     def abandon(self) -> None:
         if self.stream is not None:
             self.stream.abandon()
+
+
+def _columns_of(F: np.ndarray, I: np.ndarray, float_names, int_names) -> dict:
+    cols = {"t": F[:, 0].copy(), "p_cmd": F[:, 1:4], "p_meas": F[:, 4:7], "q": F[:, 7:10],
+            "counts": I[:, 0:3]}
+    for mat, names in ((F, float_names), (I, int_names)):
+        for j, name in enumerate(names):
+            if name not in _TickLog._GROUPED:
+                cols[name] = mat[:, j]
+    return cols
+
+
+def _columns_of_frame(data, float_names, int_names) -> dict:
+    F = data[list(float_names)].to_numpy(dtype=float)
+    I = data[list(int_names)].to_numpy(dtype=np.int64)
+    return _columns_of(F, I, float_names, int_names)
 
 
 def _cell(v: float) -> str:
@@ -765,8 +814,8 @@ def run_loop(
                         if lateness >= period_ns:
                             # skip ahead instead of bursting; the skipped rows repeat the last values
                             k = min(lateness // period_ns, n - i)
-                            log.fill_from_prev(i, i + k, last_cmd, last_extra, prev, q_prev)
-                            log.missed[i:i + k] = 1
+                            log.fill_from_prev(i, i + k, last_cmd, last_extra, prev, q_prev,
+                                               missed=True)
                             missed += k
                             i += k
                             logged = i
@@ -786,29 +835,30 @@ def run_loop(
                         t_read = perf()
                         qv = np.asarray(q_fn(s.counts), dtype=float)
                         prev, q_prev = s, qv
-                        log.t_wake[i] = (wake - sched.t0) * 1e-9
-                        log.lateness[i] = lateness * 1e-3
-                        log.rig_t[i] = s.t
-                        log.rig_seq[i] = s.seq
-                        log.status[i] = int(s.status)
-                        log.p_meas[i] = s.pressure
-                        log.counts[i] = s.counts
-                        log.q[i] = qv
+                        j = log.slot(i)
+                        log.t_wake[j] = (wake - sched.t0) * 1e-9
+                        log.lateness[j] = lateness * 1e-3
+                        log.rig_t[j] = s.t
+                        log.rig_seq[j] = s.seq
+                        log.status[j] = int(s.status)
+                        log.p_meas[j] = s.pressure
+                        log.counts[j] = s.counts
+                        log.q[j] = qv
                         if s.p_applied is not None:
-                            log.p_app[i] = s.p_applied
-                        log.p_cmd[i] = last_cmd
+                            log.p_app[j] = s.p_applied
+                        log.p_cmd[j] = last_cmd
                         if get_extra is not None:
-                            log.extra[i] = last_extra
+                            log.extra[j] = last_extra
                         logged = i + 1
                         if lateness > late_tol_ns:
-                            log.late[i] = 1
+                            log.late[j] = 1
                             late += 1
                         if s.fresh:
-                            log.fresh[i] = 1
+                            log.fresh[j] = 1
                             if not math.isnan(s.cmd_latency):
-                                log.lat[i] = s.cmd_latency * 1e6
+                                log.lat[j] = s.cmd_latency * 1e6
                             if not math.isnan(s.rtt):
-                                log.rtt[i] = s.rtt * 1e6
+                                log.rtt[j] = s.rtt * 1e6
                         else:
                             stale += 1
 
@@ -827,7 +877,7 @@ def run_loop(
                         if u.shape != (N_ACTUATORS,) or not np.all(np.isfinite(u)):
                             raise _Stop("policy_nonfinite", f"policy returned {u!r} (need 3 finite pressures in Pa)")
                         if get_extra is not None:
-                            log.extra[i] = last_extra = get_extra()
+                            log.extra[j] = last_extra = get_extra()
 
                         # -- actuate ------------------------------------------------------------
                         try:
@@ -836,11 +886,11 @@ def run_loop(
                             raise _Stop("rig_error", f"write failed: {type(exc).__name__}: {exc}") from exc
                         tw = perf()
                         last_cmd = sent
-                        log.p_cmd[i] = sent
-                        log.compute[i] = (tc1 - tc0) * 1e-3
-                        log.io[i] = ((t_read - wake) + (tw - tc1)) * 1e-3
+                        log.p_cmd[j] = sent
+                        log.compute[j] = (tc1 - tc0) * 1e-3
+                        log.io[j] = ((t_read - wake) + (tw - tc1)) * 1e-3
                         if tw > deadline + period_ns:
-                            log.overrun[i] = 1
+                            log.overrun[j] = 1
                         executed += 1
                         i += 1
                         # -- log (after the command went out: off the sample->actuation path) ----
@@ -878,47 +928,66 @@ def run_loop(
                 log.fill_from_prev(i, i + 1, last_cmd, last_extra, prev, q_prev)
             logged = i + 1
         if reason != "completed" and logged > log.written:
-            log.stop[logged - 1] = 1
-            log.p_cmd[logged - 1] = safe
+            jj = (logged - 1) % log.cap
+            log.stop[jj] = 1
+            log.p_cmd[jj] = safe
         m = logged
-        columns = log.columns(m)
-        result = _loop_result(log, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
-                              stale, rig, counters0, rt_status, columns, wall)
+        disk = None
         if m and log.stream is not None:
+            try:
+                disk = log.finish(m)  # every row on disk, read back: the file is the result
+                columns = _columns_of_frame(disk.data, log.float_names, log.int_names)
+            except Exception as exc:  # never lose the result because the disk failed
+                msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
+                out(f"loop: WARNING: {msg}")
+                warnings.warn(msg, RuntimeWarning, stacklevel=2)
+                columns = log.columns(m)
+        else:
+            columns = log.columns(m)
+        result = _loop_result(columns, m, dt, reason, detail, err, rate_hz, n, executed, missed,
+                              late, stale, rig, counters0, rt_status, wall)
+        if disk is not None:
             closing = {"loop": _json_safe(result.figures()), "stop_reason": reason,
                        "stop_detail": detail, "realtime": rt_status.as_dict(),
                        "rig_counters": result.rig_counters, "signals_ignored": guard.ignored}
             try:
                 result.log_paths = log.close(closing, m)
-            except Exception as exc:  # never lose the in-memory result because the disk failed
-                msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
+                from softarm.logs import ExperimentLog
+
+                meta = dict(log.stream.meta)
+                meta["units"] = disk.meta["units"]
+                result.log = ExperimentLog(disk.data, meta)
+            except Exception as exc:
+                msg = f"could not close the log {log_path}: {type(exc).__name__}: {exc}"
                 out(f"loop: WARNING: {msg}")
                 warnings.warn(msg, RuntimeWarning, stacklevel=2)
         elif log.stream is not None:
             log.abandon()
-        if m:
+        if m and result.log is None and log.cap >= m:
             result.log = _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detail)
     out(result.summary())
     return result
 
 
-def _loop_result(log: _TickLog, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
-                 stale, rig, counters0, rt_status, columns, wall) -> LoopResult:
-    executed_rows = log.missed[:m] == 0
-    wakes = log.t_wake[:m]
+def _loop_result(columns: dict, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
+                 stale, rig, counters0, rt_status, wall) -> LoopResult:
+    c = columns
+    k = len(c["t"])  # m, or the rows still in memory if the file failed
+    executed_rows = c["missed"] == 0
+    wakes = c["t_wake"]
     consecutive = executed_rows[1:] & executed_rows[:-1]
-    jitter = np.abs(np.diff(wakes) - dt)[consecutive] * 1e6 if m > 1 else np.empty(0)
-    met = int(np.count_nonzero(executed_rows & (log.overrun[:m] == 0) & ~np.isnan(log.compute[:m])))
+    jitter = np.abs(np.diff(wakes) - dt)[consecutive] * 1e6 if k > 1 else np.empty(0)
+    met = int(np.count_nonzero(executed_rows & (c["overrun"] == 0) & ~np.isnan(c["compute_us"])))
     counters1 = _numeric(rig.counters())
     rig_delta = {k: counters1[k] - counters0.get(k, 0) for k in counters1}
     return LoopResult(
         stop_reason=reason, stop_detail=detail, rate_hz=float(rate_hz), ticks_planned=n,
         ticks_logged=m, ticks_executed=executed, missed_ticks=missed, late_ticks=late,
-        overrun_ticks=int(np.count_nonzero(log.overrun[:m])), stale_ticks=stale,
-        deadline_met_fraction=met / m if m else 0.0,
-        jitter_us=_stats(jitter), lateness_us=_stats(log.lateness[:m]),
-        compute_us=_stats(log.compute[:m]), io_us=_stats(log.io[:m]),
-        ctrl_rtt_us=_stats(log.lat[:m]), cmd_rtt_us=_stats(log.rtt[:m]),
+        overrun_ticks=int(np.count_nonzero(c["overrun"])), stale_ticks=stale,
+        deadline_met_fraction=met / k if k else 0.0,
+        jitter_us=_stats(jitter), lateness_us=_stats(c["lateness_us"]),
+        compute_us=_stats(c["compute_us"]), io_us=_stats(c["io_us"]),
+        ctrl_rtt_us=_stats(c["latency_us"]), cmd_rtt_us=_stats(c["rtt_us"]),
         rig_counters=rig_delta, realtime=rt_status, columns=columns, error=err, wall_s=wall,
     )
 
