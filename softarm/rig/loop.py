@@ -1,11 +1,15 @@
 """The host's real-time control loop: read the rig, run a policy, write setpoints, log every tick.
 
-:func:`run_loop` keeps absolute deadlines (``perf_counter_ns``; sleep until ~200 µs before the
-deadline, then spin), never bursts to catch up (a tick more than one period late skips ahead and
-the skipped ticks are logged as ``missed``), logs every scheduled tick into preallocated arrays
-and stops safely -- safe pressure, disarm, log flushed -- on Ctrl-C, SIGTERM, an encoder jump,
-an out-of-range elongation, too many ticks without a fresh rig sample, a rig fault (watchdog,
-FAULT, disarmed) or a diverging policy. :attr:`LoopResult.stop_reason` says which.
+:func:`run_loop` is three parts and the tick that uses them: a scheduler (:class:`_Scheduler`:
+absolute deadlines on ``perf_counter_ns``, sleep until ~200 µs before the deadline, then spin;
+never bursts to catch up: a tick more than one period late skips ahead and the skipped ticks
+are logged as ``missed``), the stop conditions (:class:`_SafetyChecks` applying
+:class:`StopConditions`) and a log writer (:class:`_TickLog`: one row per scheduled tick,
+streamed to disk while the loop runs and flushed at least every 100 ms, the newest rows only
+held in memory). It stops safely -- safe pressure, disarm, log closed -- on Ctrl-C, SIGTERM,
+an encoder jump, an out-of-range elongation, too many ticks without a fresh rig sample, a rig
+fault (watchdog, FAULT, disarmed) or a diverging policy; :attr:`LoopResult.stop_reason` says
+which. Repeated Ctrl-C during that safe stop are ignored (:class:`InterruptGuard`).
 
 A *policy* is any object with
 
