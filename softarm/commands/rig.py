@@ -23,6 +23,40 @@ def _payload(payload_kg: float, loose: bool):
     return Payload.loose(payload_kg) if loose else Payload.rigid(payload_kg)
 
 
+#: the rig server's watchdog range [s] (softarm.rig.server: 1 ms .. 10 s, and >= 2 tick periods)
+_WATCHDOG_RANGE_S = (1e-3, 10.0)
+
+
+def _check_watchdog(watchdog_s, rate_hz: float) -> float:
+    """``--watchdog`` as a float within the rig's range, or a click error naming ``--watchdog``."""
+    lo, hi = max(_WATCHDOG_RANGE_S[0], 2.0 / rate_hz), _WATCHDOG_RANGE_S[1]
+    w = float(watchdog_s)
+    if not (lo <= w <= hi):  # also refuses NaN (every comparison is False)
+        raise click.BadParameter(
+            f"{watchdog_s!r} s is outside {lo:g} .. {hi:g} s (at least two tick periods at "
+            f"{rate_hz:g} Hz and 1 ms, at most 10 s; 0 does not mean 'default')",
+            param_hint="--watchdog")
+    return w
+
+
+def _secret(path):
+    """The shared secret from ``--secret-file`` or $SOFTARM_RIG_SECRET (None if neither)."""
+    from ..rig.server import read_secret
+
+    try:
+        return read_secret(path)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--secret-file") from None
+
+
+_SECRET_HELP = ("File holding the shared secret (>= 16 bytes) that authenticates every datagram "
+                "(HMAC-SHA256); default $SOFTARM_RIG_SECRET. Required for a non-loopback --host. "
+                "Both ends need the same one.")
+
+_REALTIME_HELP = ("Opt in to SCHED_FIFO and mlockall (need CAP_SYS_NICE / CAP_IPC_LOCK or "
+                  "`ulimit -r/-l`); one line says what the OS granted. Off by default.")
+
+
 @click.group("rig")
 def rig() -> None:
     """The rig side: serve a (simulated) rig over UDP (docs/rig-howto.md)."""
@@ -44,20 +78,23 @@ def rig() -> None:
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to bind (non-loopback needs --allow-remote).")
 @click.option("--allow-remote", is_flag=True,
-              help="Permit a non-loopback --host: the protocol is unauthenticated, use a trusted link.")
+              help="Kept for old scripts: a non-loopback --host needs --secret-file in any case.")
+@click.option("--secret-file", "secret_file", default=None, type=click.Path(dir_okay=False),
+              help=_SECRET_HELP)
 @click.option("--rate", "rate_hz", default=1000.0, show_default=True,
               type=click.FloatRange(1, 10000), help="Default tick rate [Hz] (a host may ask for another).")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
-              help="Default watchdog [s]: longest gap between commands before venting.")
+              help="Default watchdog [s]: longest gap between commands before venting "
+                   "(1 ms .. 10 s, and at least two tick periods).")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seeds the sensor noise and the loose payload's initial swing.")
 @click.option("--dt", "dt", default=1e-3, show_default=True, type=click.FloatRange(min=1e-6),
               help="RK4 step of the simulated plant [s].")
-@click.option("--realtime/--no-realtime", default=True, show_default=True,
-              help="Ask for SCHED_FIFO for the server thread.")
+@click.option("--realtime/--no-realtime", default=False, show_default=True,
+              help=_REALTIME_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the server to this CPU (keep it apart from the host loop's).")
-def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, rate_hz,
+def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, secret_file, rate_hz,
           watchdog_s, seed, dt, realtime, cpu):
     """Serve a rig over UDP until Ctrl-C or SIGTERM; prints its URL first.
 
@@ -74,6 +111,15 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
             "(firmware speaking docs/rig-protocol.md, see docs/rig-howto.md).")
     if preset is not None and rig_file is not None:
         raise click.UsageError("give either --preset or --rig, not both")
+    watchdog_s = _check_watchdog(watchdog_s, rate_hz)
+    secret = _secret(secret_file)
+    from ..rig.server import _is_loopback
+
+    if secret is None and not _is_loopback(host):
+        raise click.BadParameter(
+            f"{host!r} is not a loopback address: a shared secret is required (--secret-file "
+            "PATH or $SOFTARM_RIG_SECRET), or anyone on that network could drive the regulators",
+            param_hint="--host")
     spec = rig_file if rig_file is not None else (preset or "paper-rig")
     try:
         model = load_rig(spec)
@@ -97,7 +143,8 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
         _pin(cpu)
     try:
         stats = serve_plant(plant, port=port, host=host, rate_hz=rate_hz, watchdog_s=watchdog_s,
-                            realtime=realtime, allow_remote=allow_remote, print_fn=say)
+                            realtime=realtime, allow_remote=allow_remote, secret=secret,
+                            print_fn=say)
     except (OSError, ValueError) as exc:
         raise click.ClickException(f"cannot serve on {host}:{port}: {exc}") from None
     if stats.get("faults"):  # the protocol carries only the FAULT bit: say why here
@@ -119,8 +166,8 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
               help="Run length [s].")
 @click.option("--out", "out_dir", default="rig-out", show_default=True,
               type=click.Path(file_okay=False), help="Output directory.")
-@click.option("--realtime/--no-realtime", default=True, show_default=True,
-              help="Ask for SCHED_FIFO and mlockall for the loop (outcome printed).")
+@click.option("--realtime/--no-realtime", default=False, show_default=True,
+              help=_REALTIME_HELP)
 @click.option("--model", "model", default="nominal", show_default=True,
               help="Controllers' model: preset or TOML file (e.g. an identified.toml).")
 @click.option("--rig-model", "rig_model", default="paper-rig", show_default=True,
@@ -130,12 +177,14 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, ra
 @click.option("--ramp", default=2.0, show_default=True, type=click.FloatRange(min=0.0),
               help="Smooth start onto the path [s].")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
-              help="Rig watchdog to request [s].")
+              help="Rig watchdog to request [s] (1 ms .. 10 s, and at least two tick periods).")
 @click.option("--label", default=None, help="Run name [default: the paper's code, e.g. AP-L2-1].")
+@click.option("--secret-file", "secret_file", default=None, type=click.Path(dir_okay=False),
+              help=_SECRET_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the control loop to this CPU (keep it apart from the rig server's).")
 def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
-        rig_model, rate_hz, ramp, watchdog_s, label, cpu):
+        rig_model, rate_hz, ramp, watchdog_s, label, secret_file, cpu):
     """Track the paper's circle on a rig over UDP; writes what `softarm track` writes plus timing.json.
 
     Stops safely (vent, disarm, log flushed) on Ctrl-C, SIGTERM, an encoder jump, an
@@ -149,6 +198,8 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
     from ..rig.base import RigError
     from ..rig.experiment import run_experiment
 
+    watchdog_s = _check_watchdog(watchdog_s, rate_hz)
+    secret = _secret(secret_file)
     try:
         if model in ("nominal", "paper-rig"):
             arm = RigModel.preset(model).arm
@@ -169,7 +220,7 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
                                 _payload(payload_kg, loose), duration, out_dir,
                                 rig_model=sensing, rate_hz=rate_hz, ramp=ramp,
                                 watchdog_s=watchdog_s, label=label, realtime=realtime,
-                                print_fn=click.echo, cpu=cpu)
+                                print_fn=click.echo, cpu=cpu, secret=secret)
     except (RigError, OSError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if not result.stable:
