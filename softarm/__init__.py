@@ -6,9 +6,10 @@ to run the same controllers on real hardware.
 """
 
 from ._version import __version__
+from .multisection import MultiSectionArm
 from .parameters import Arm
 
-__all__ = ["Arm", "__version__"]
+__all__ = ["Arm", "MultiSectionArm", "__version__"]
 
 
 def warmup() -> None:

@@ -41,7 +41,8 @@ from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
            "hysteresis_rate", "forward_dynamics", "forward_dynamics_alloc", "potential_energy",
-           "model_z_into", "mass_gravity_into", "velocity_product_into",
+           "model_z_into", "mass_gravity_into", "velocity_product_into", "section_rhs",
+           "coefficients_g", "z_to_q_into",
            "NWORK"]
 
 _DYN = _series.DYN
@@ -238,6 +239,13 @@ def _coefficients(p, u, v, s):
     Returns a, b, e, c; their x-derivatives a_x, b_x, e_x, c_x and s-derivatives a_s, b_s,
     e_s (c_s = 0); and dV/dz = (g_u, g_v, g_s). See the module docstring for the definitions.
     """
+    return coefficients_g(p, u, v, s, p[P_G], p[P_G + 1], p[P_G + 2])
+
+
+@jit
+def coefficients_g(p, u, v, s, gx, gy, gz):
+    """`_coefficients` with the gravity vector (gx, gy, gz) [m/s^2] given in the section's base
+    frame (a section of a multi-section arm sees the base-frame g rotated into its own base)."""
     m, ixx, izz = p[P_M], p[P_IXX], p[P_IZZ]
     x = u * u + v * v
     n = n_terms(x, _DCUTS)
@@ -275,7 +283,6 @@ def _coefficients(p, u, v, s):
     as_ = 2.0 * m * s * a1
     bs = 2.0 * m * s * a2
     es = m * a3
-    gx, gy, gz = p[P_G], p[P_G + 1], p[P_G + 2]
     gp = gx * u + gy * v
     w = 2.0 * (F1x * gp + F2x * gz)
     gu = -m * s * (u * w + F1 * gx)
@@ -306,7 +313,7 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
 
 
 @jit
-def _state_terms(p, q, qd):
+def _state_terms(p, q, qd, gx, gy, gz):
     """z = (u, v, s), the inertia coefficients a, b, e, c, dV/dz and C_z zd at (q, qd)."""
     ir = 1.0 / p[P_R]
     u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
@@ -315,9 +322,37 @@ def _state_terms(p, q, qd):
     ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
     vd = (qd[2] - qd[1]) * (ir / _SQ3)
     sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
-    a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = _coefficients(p, u, v, s)
+    a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = coefficients_g(p, u, v, s, gx, gy, gz)
     hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
     return u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs
+
+
+@jit
+def section_rhs(p, q, qd, tau, h, f_tip, gx, gy, gz, tip):
+    """One section's own terms of the equation of motion in z = (u, v, s); scalars only.
+
+    Returns u, v, s, the right-hand side (f_u, f_v, f_s) of ``M_z zdd = f`` and the entries
+    m00, m01, m02, m11, m12, m22 of the symmetric M_z. f = A^-T (tau - D qd - K q - H)
+    - dV/dz - C_z zd (+ J_z^T f_tip if `tip`), with gravity (gx, gy, gz) [m/s^2] in the
+    section's base frame. `forward_dynamics` and `multisection_dynamics` share it.
+    """
+    r = p[P_R]
+    u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd, gx, gy, gz)
+    # generalised non-conservative forces in q, pulled back to z by A^-T
+    fu, fv, fs = -gu - hu, -gv - hv, -gs - hs
+    for i in range(3):
+        fq = tau[i] - p[P_D + i] * qd[i] - p[P_K + i] * q[i] - h[i]
+        fu -= r * _COSB[i] * fq
+        fv -= r * _SINB[i] * fq
+        fs += fq
+    if tip and (f_tip[0] != 0.0 or f_tip[1] != 0.0 or f_tip[2] != 0.0):
+        f1, f2, _, f1p, f2p, _, _, _ = shape_scalars(u * u + v * v)
+        fu += s * ((f1 + 2.0 * u * u * f1p) * f_tip[0] + 2.0 * u * v * f1p * f_tip[1]
+                   + 2.0 * u * f2p * f_tip[2])
+        fv += s * (2.0 * u * v * f1p * f_tip[0] + (f1 + 2.0 * v * v * f1p) * f_tip[1]
+                   + 2.0 * v * f2p * f_tip[2])
+        fs += f1 * u * f_tip[0] + f1 * v * f_tip[1] + f2 * f_tip[2]
+    return (u, v, s, fu, fv, fs, a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c)
 
 
 @jit
@@ -340,24 +375,8 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     qdd = A^-1 zdd, with M_z = [[a I + b rho rho^T, e rho], [e rho^T, c]].
     """
     r = p[P_R]
-    u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd)
-    # generalised non-conservative forces in q, pulled back to z by A^-T
-    fu, fv, fs = -gu - hu, -gv - hv, -gs - hs
-    for i in range(3):
-        fq = tau[i] - p[P_D + i] * qd[i] - p[P_K + i] * q[i] - h[i]
-        fu -= r * _COSB[i] * fq
-        fv -= r * _SINB[i] * fq
-        fs += fq
-    if f_tip[0] != 0.0 or f_tip[1] != 0.0 or f_tip[2] != 0.0:
-        f1, f2, _, f1p, f2p, _, _, _ = shape_scalars(u * u + v * v)
-        fu += s * ((f1 + 2.0 * u * u * f1p) * f_tip[0] + 2.0 * u * v * f1p * f_tip[1]
-                   + 2.0 * u * f2p * f_tip[2])
-        fv += s * (2.0 * u * v * f1p * f_tip[0] + (f1 + 2.0 * v * v * f1p) * f_tip[1]
-                   + 2.0 * v * f2p * f_tip[2])
-        fs += f1 * u * f_tip[0] + f1 * v * f_tip[1] + f2 * f_tip[2]
-    # M_z zdd = f, M_z symmetric
-    m00, m01, m02 = a + b * u * u, b * u * v, e * u
-    m11, m12, m22 = a + b * v * v, e * v, c
+    _, _, _, fu, fv, fs, m00, m01, m02, m11, m12, m22 = section_rhs(
+        p, q, qd, tau, h, f_tip, p[P_G], p[P_G + 1], p[P_G + 2], True)
     uu, vv, ss = solve3_scalars(m00, m01, m02, m01, m11, m12, m02, m12, m22, fu, fv, fs)
     for i in range(3):
         qdd[i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
@@ -379,8 +398,15 @@ def mass_gravity_into(p, q, mq, gq):
     v = (q[2] - q[1]) * (ir / _SQ3)
     s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
     a, b, e, c, _, _, _, _, _, _, _, gu, gv, gs = _coefficients(p, u, v, s)
-    m00, m01, m02 = a + b * u * u, b * u * v, e * u
-    m11, m12, m22 = a + b * v * v, e * v, c
+    z_to_q_into(p, a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c, gu, gv, gs,
+                mq, gq, 0)
+
+
+@jit
+def z_to_q_into(p, m00, m01, m02, m11, m12, m22, gu, gv, gs, mq, gq, o):
+    """mq[o:o+3, o:o+3] = A^T M_z A and gq[o:o+3] = A^T g_z for a symmetric M_z given by its
+    upper entries (A = dz/dq of section `p`); scalars only."""
+    ir = 1.0 / p[P_R]
     ku, kv = ir / 3.0, ir / _SQ3
     # columns i of A = dz/dq
     au = (-2.0 * ku, ku, ku)
@@ -392,16 +418,17 @@ def mass_gravity_into(p, q, mq, gq):
         bs = m02 * au[i] + m12 * av[i] + m22 * t
         for j in range(i, 3):
             val = au[j] * bu + av[j] * bv + t * bs
-            mq[i, j] = val
-            mq[j, i] = val
-        gq[i] = au[i] * gu + av[i] * gv + t * gs
+            mq[o + i, o + j] = val
+            mq[o + j, o + i] = val
+        gq[o + i] = au[i] * gu + av[i] * gv + t * gs
 
 
 @jit
 def velocity_product_into(p, q, qd, out):
     """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
     ir = 1.0 / p[P_R]
-    _, _, _, _, _, _, _, _, _, _, hu, hv, hs = _state_terms(p, q, qd)
+    _, _, _, _, _, _, _, _, _, _, hu, hv, hs = _state_terms(p, q, qd, p[P_G], p[P_G + 1],
+                                                           p[P_G + 2])
     # generalised forces pull back by A^T
     ku, kv = ir / 3.0, ir / _SQ3
     out[0] = -2.0 * ku * hu + hs / 3.0

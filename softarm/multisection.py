@@ -10,16 +10,18 @@ every T_j the singularity-free one-section transform of `softarm.kinematics`. Th
 uses the point Jacobian of one section: with c_j the tip expressed in section j's end frame,
 d tip / d q_j = R_{<j} J_point(section j, q_j, c_j), R_{<j} the rotation of section j's base.
 
-This is kinematics only (forward, Jacobian, inverse by damped least squares). The dynamics of
-coupled sections, like everything else in softarm, is one-section for now.
+The dynamics (MODEL.md §7: mass matrix, Christoffel matrix, gravity, Bouc–Wen, forward
+dynamics) are the compiled kernels of `softarm.multisection_dynamics`, which take the stacked
+parameter array `MultiSectionArm.vector` (N, N_PARAMS).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import multisection_dynamics as _msd
 from .kinematics import point_jacobian, transform
 from .parameters import Arm
 
@@ -30,19 +32,40 @@ __all__ = ["MultiSectionArm"]
 class MultiSectionArm:
     """N PCC sections in series, base of section j on the end plate of section j - 1.
 
+    The methods mirror those of `Arm` on stacked arrays of shape (3N,) (q = [q_1, ..., q_N],
+    section 1 at the base). The dynamics are exact (series moment integrals, no quadrature)
+    and go through one general compiled path (`softarm.multisection_dynamics`) for every N;
+    for N = 1 its coupling terms are exact zeros, so the results are bit for bit `Arm`'s.
+
     Parameters
     ----------
-    sections : tuple of Arm
-        The sections, from the base out (each with its own L0, r, ...).
+    sections : sequence of Arm
+        The sections, from the base out (each with its own L0, r, m, ...). All must have the
+        same `gravity` (the base-frame gravity vector).
+
+    Raises
+    ------
+    ValueError
+        If `sections` is empty, holds something other than `Arm`, or the gravities differ.
     """
 
     sections: tuple
+    vector: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         secs = tuple(self.sections)
         if not secs or not all(isinstance(s, Arm) for s in secs):
             raise ValueError("sections must be a non-empty sequence of Arm")
+        bad = [j for j, s in enumerate(secs) if s.gravity != secs[0].gravity]
+        if bad:
+            raise ValueError(
+                "all sections must share one base-frame gravity [m/s^2]: section 1 has "
+                f"{list(secs[0].gravity)}, " + ", ".join(
+                    f"section {j + 1} has {list(secs[j].gravity)}" for j in bad))
         object.__setattr__(self, "sections", secs)
+        vec = np.ascontiguousarray(np.stack([s.vector for s in secs]))
+        vec.setflags(write=False)
+        object.__setattr__(self, "vector", vec)
 
     @property
     def n_sections(self) -> int:
@@ -117,3 +140,63 @@ class MultiSectionArm:
             err = p - self.tip_position(q)
         raise ValueError(f"point {p.tolist()} [m] not reached: residual "
                          f"{np.linalg.norm(err):.3g} m after {max_iter} iterations")
+
+    # ------------------------------------------------------------------ dynamics
+    def _vec(self, x, name: str = "q", size: int | None = None) -> np.ndarray:
+        n = 3 * self.n_sections if size is None else size
+        arr = np.ascontiguousarray(x, dtype=np.float64)
+        if arr.shape != (n,):
+            what = f"{self.n_sections} sections" if size is None else "a force in the base frame"
+            raise ValueError(f"{name} must have shape ({n},) for {what} (got {arr.shape})")
+        return arr
+
+    def mass_matrix(self, q) -> np.ndarray:
+        """Generalised inertia M(q) (3N, 3N) [kg], symmetric positive definite."""
+        return _msd.mass_matrix(self.vector, self._vec(q))
+
+    def coriolis_matrix(self, q, qd) -> np.ndarray:
+        """Full Christoffel Coriolis/centrifugal matrix C(q, qd) (3N, 3N) [kg/s]."""
+        return _msd.coriolis_matrix(self.vector, self._vec(q), self._vec(qd, "qd"))
+
+    def velocity_product(self, q, qd) -> np.ndarray:
+        """C(q, qd) qd (3N,) [N]."""
+        return _msd.velocity_product(self.vector, self._vec(q), self._vec(qd, "qd"))
+
+    def gravity_vector(self, q) -> np.ndarray:
+        """Generalised gravity G(q) = dV/dq (3N,) [N]."""
+        return _msd.gravity_vector(self.vector, self._vec(q))
+
+    def hysteresis_rate(self, qd, h) -> np.ndarray:
+        """Bouc–Wen rate hdot (3N,) [N/s] for velocities qd (3N,) [m/s] and states h (3N,) [N]."""
+        return _msd.hysteresis_rate(self.vector, self._vec(qd, "qd"), self._vec(h, "h"))
+
+    def potential_energy(self, q) -> float:
+        """Gravitational + elastic potential energy V(q) [J]."""
+        return float(_msd.potential_energy(self.vector, self._vec(q)))
+
+    def kinetic_energy(self, q, qd) -> float:
+        """Kinetic energy 1/2 qd^T M(q) qd [J]."""
+        qd = self._vec(qd, "qd")
+        return 0.5 * float(qd @ self.mass_matrix(q) @ qd)
+
+    def forward_dynamics(self, q, qd, tau, h=None, f_tip=None) -> np.ndarray:
+        """Accelerations qdd (3N,) [m/s^2] of MODEL.md §7's equation of motion.
+
+        ``M qdd + C qd + D qd + K q + G + H = J^T f_tip + tau``.
+
+        Parameters
+        ----------
+        q, qd : (3N,) float
+            Elongations [m] and their rates [m/s].
+        tau : (3N,) float
+            Actuator forces [N] (A_eff times gauge pressure).
+        h : (3N,) float, optional
+            Bouc–Wen hysteresis forces [N] (zero if omitted).
+        f_tip : (3,) float, optional
+            External force at the tip of the last section, in the base frame [N].
+        """
+        n = 3 * self.n_sections
+        return _msd.forward_dynamics_alloc(
+            self.vector, self._vec(q), self._vec(qd, "qd"), self._vec(tau, "tau"),
+            np.zeros(n) if h is None else self._vec(h, "h"),
+            np.zeros(3) if f_tip is None else self._vec(f_tip, "f_tip", 3))
