@@ -18,6 +18,7 @@ import numba as nb
 import numpy as np
 
 from .dynamics import forward_dynamics
+from .multisection_dynamics import forward_dynamics as _ms_forward_dynamics
 from .parameters import Arm
 
 #: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
@@ -26,6 +27,12 @@ BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
 UNITS = {
     "forward_dynamics_us": "µs per evaluation, compiled loop",
     "forward_dynamics_call_us": "µs per Arm.forward_dynamics Python call",
+    "multisection_forward_dynamics_us": "µs per evaluation, 2 sections, compiled loop (wall)",
+    "multisection_forward_dynamics_cpu_us": "µs CPU time per evaluation, 2 sections",
+    "multisection_forward_dynamics_n1_us": "µs per evaluation, N = 1 through the N-section path",
+    "multisection_forward_dynamics_n2_us": "µs per evaluation, N = 2",
+    "multisection_forward_dynamics_n3_us": "µs per evaluation, N = 3",
+    "multisection_forward_dynamics_n4_us": "µs per evaluation, N = 4",
     "import_cold_s": "s, import + compile, empty numba cache",
     "import_warm_s": "s, import + compile, warm numba cache",
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
@@ -84,6 +91,53 @@ def bench_dynamics(quick: bool = False) -> dict:
     m = 2_000 if quick else 20_000
     tc = _median_time(lambda: [arm.forward_dynamics(q, qd, tau, h) for _ in range(m)], 5)
     return {"forward_dynamics_us": t / n * 1e6, "forward_dynamics_call_us": tc / m * 1e6}
+
+
+@nb.njit(cache=True)
+def _msfd_loop(pp, q, qd, tau, h, f, n, qdd, work, mz):
+    acc = 0.0
+    for i in range(n):
+        q[0] = 0.01 + 1e-9 * (i & 1023)
+        _ms_forward_dynamics(pp, q, qd, tau, h, f, qdd, work, mz)
+        acc += qdd[0]
+    return acc
+
+
+def _median_times(fn, repeats):
+    """Medians of (wall, CPU) seconds of fn() over repeats."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+@benchmark("multisection", "forward dynamics of N = 1..4 paper sections in series")
+def bench_multisection(quick: bool = False) -> dict:
+    from .multisection_dynamics import workspace
+    arm = Arm.paper()
+    out = {}
+    for ns in (1, 2, 3, 4):
+        pp = np.ascontiguousarray(np.stack([arm.vector] * ns))
+        rng = np.random.default_rng(0)
+        q = rng.uniform(0.0, 0.03, 3 * ns)
+        qd = 0.1 * rng.standard_normal(3 * ns)
+        tau = np.full(3 * ns, 10.0)
+        h = np.full(3 * ns, 0.1)
+        f = np.zeros(3)
+        qdd = np.empty(3 * ns)
+        work, mz = workspace(ns)
+        _msfd_loop(pp, q, qd, tau, h, f, 10, qdd, work, mz)
+        n = 20_000 if quick else 200_000
+        wall, cpu = _median_times(lambda: _msfd_loop(pp, q, qd, tau, h, f, n, qdd, work, mz),
+                                  5 if quick else 9)
+        out[f"multisection_forward_dynamics_n{ns}_us"] = wall / n * 1e6
+        if ns == 2:
+            out["multisection_forward_dynamics_us"] = wall / n * 1e6
+            out["multisection_forward_dynamics_cpu_us"] = cpu / n * 1e6
+    return out
 
 
 @benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s")

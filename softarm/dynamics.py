@@ -313,45 +313,49 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
 
 
 @jit
-def _state_terms(p, q, qd, gx, gy, gz):
-    """z = (u, v, s), the inertia coefficients a, b, e, c, dV/dz and C_z zd at (q, qd)."""
+def _state_terms(p, q, qd, o, gx, gy, gz):
+    """z = (u, v, s), the inertia coefficients a, b, e, c, dV/dz and C_z zd at (q, qd) (the
+    section's entries o..o+2)."""
     ir = 1.0 / p[P_R]
-    u = (q[1] + q[2] - 2.0 * q[0]) * (ir / 3.0)
-    v = (q[2] - q[1]) * (ir / _SQ3)
-    s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
-    ud = (qd[1] + qd[2] - 2.0 * qd[0]) * (ir / 3.0)
-    vd = (qd[2] - qd[1]) * (ir / _SQ3)
-    sd = (qd[0] + qd[1] + qd[2]) * (1.0 / 3.0)
+    u = (q[o + 1] + q[o + 2] - 2.0 * q[o + 0]) * (ir / 3.0)
+    v = (q[o + 2] - q[o + 1]) * (ir / _SQ3)
+    s = p[P_L0] + (q[o + 0] + q[o + 1] + q[o + 2]) * (1.0 / 3.0)
+    ud = (qd[o + 1] + qd[o + 2] - 2.0 * qd[o + 0]) * (ir / 3.0)
+    vd = (qd[o + 2] - qd[o + 1]) * (ir / _SQ3)
+    sd = (qd[o + 0] + qd[o + 1] + qd[o + 2]) * (1.0 / 3.0)
     a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = coefficients_g(p, u, v, s, gx, gy, gz)
     hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
     return u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs
 
 
 @jit
-def section_rhs(p, q, qd, tau, h, f_tip, gx, gy, gz, tip):
+def section_rhs(p, q, qd, tau, h, o, ft0, ft1, ft2, gx, gy, gz, tip):
     """One section's own terms of the equation of motion in z = (u, v, s); scalars only.
 
-    Returns u, v, s, the right-hand side (f_u, f_v, f_s) of ``M_z zdd = f`` and the entries
-    m00, m01, m02, m11, m12, m22 of the symmetric M_z. f = A^-T (tau - D qd - K q - H)
-    - dV/dz - C_z zd (+ J_z^T f_tip if `tip`), with gravity (gx, gy, gz) [m/s^2] in the
-    section's base frame. `forward_dynamics` and `multisection_dynamics` share it.
+    The section's q, qd, tau, h are entries o..o+2 of the given arrays (o = 0 for one
+    section; offsets rather than slices keep the hot path free of array views). Returns u, v,
+    s, the right-hand side (f_u, f_v, f_s) of ``M_z zdd = f`` and the entries m00, m01, m02,
+    m11, m12, m22 of the symmetric M_z. f = A^-T (tau - D qd - K q - H) - dV/dz - C_z zd
+    (+ J_z^T f_tip if `tip`, f_tip = (ft0, ft1, ft2) [N] in the section's base frame), with
+    gravity (gx, gy, gz) [m/s^2] in the section's base frame. `forward_dynamics` and
+    `multisection_dynamics` share it.
     """
     r = p[P_R]
-    u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd, gx, gy, gz)
+    u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd, o, gx, gy, gz)
     # generalised non-conservative forces in q, pulled back to z by A^-T
     fu, fv, fs = -gu - hu, -gv - hv, -gs - hs
     for i in range(3):
-        fq = tau[i] - p[P_D + i] * qd[i] - p[P_K + i] * q[i] - h[i]
+        fq = tau[o + i] - p[P_D + i] * qd[o + i] - p[P_K + i] * q[o + i] - h[o + i]
         fu -= r * _COSB[i] * fq
         fv -= r * _SINB[i] * fq
         fs += fq
-    if tip and (f_tip[0] != 0.0 or f_tip[1] != 0.0 or f_tip[2] != 0.0):
+    if tip and (ft0 != 0.0 or ft1 != 0.0 or ft2 != 0.0):
         f1, f2, _, f1p, f2p, _, _, _ = shape_scalars(u * u + v * v)
-        fu += s * ((f1 + 2.0 * u * u * f1p) * f_tip[0] + 2.0 * u * v * f1p * f_tip[1]
-                   + 2.0 * u * f2p * f_tip[2])
-        fv += s * (2.0 * u * v * f1p * f_tip[0] + (f1 + 2.0 * v * v * f1p) * f_tip[1]
-                   + 2.0 * v * f2p * f_tip[2])
-        fs += f1 * u * f_tip[0] + f1 * v * f_tip[1] + f2 * f_tip[2]
+        fu += s * ((f1 + 2.0 * u * u * f1p) * ft0 + 2.0 * u * v * f1p * ft1
+                   + 2.0 * u * f2p * ft2)
+        fv += s * (2.0 * u * v * f1p * ft0 + (f1 + 2.0 * v * v * f1p) * ft1
+                   + 2.0 * v * f2p * ft2)
+        fs += f1 * u * ft0 + f1 * v * ft1 + f2 * ft2
     return (u, v, s, fu, fv, fs, a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c)
 
 
@@ -376,7 +380,7 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     """
     r = p[P_R]
     _, _, _, fu, fv, fs, m00, m01, m02, m11, m12, m22 = section_rhs(
-        p, q, qd, tau, h, f_tip, p[P_G], p[P_G + 1], p[P_G + 2], True)
+        p, q, qd, tau, h, 0, f_tip[0], f_tip[1], f_tip[2], p[P_G], p[P_G + 1], p[P_G + 2], True)
     uu, vv, ss = solve3_scalars(m00, m01, m02, m01, m11, m12, m02, m12, m22, fu, fv, fs)
     for i in range(3):
         qdd[i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
@@ -427,7 +431,7 @@ def z_to_q_into(p, m00, m01, m02, m11, m12, m22, gu, gv, gs, mq, gq, o):
 def velocity_product_into(p, q, qd, out):
     """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
     ir = 1.0 / p[P_R]
-    _, _, _, _, _, _, _, _, _, _, hu, hv, hs = _state_terms(p, q, qd, p[P_G], p[P_G + 1],
+    _, _, _, _, _, _, _, _, _, _, hu, hv, hs = _state_terms(p, q, qd, 0, p[P_G], p[P_G + 1],
                                                            p[P_G + 2])
     # generalised forces pull back by A^T
     ku, kv = ir / 3.0, ir / _SQ3

@@ -87,13 +87,11 @@ _MOM = _moment_table()
 _DCUTS = _series.DYN_CUTS
 
 #: per-section scratch row length (layout: the _W* offsets below)
-NWORK = 128
+NWORK = 91
 _WR1, _WP1, _WJE, _WB = 0, 9, 12, 30          # R(1) 3x3, P(1), J_E 6x3, B 6x3 (row-major)
 _WLM, _WLH, _WLI = 48, 49, 52                  # section inertia: m, m cbar, Ic 3x3
 _WFV, _WFZ, _WZ, _WG, _WF = 61, 67, 70, 73, 76  # F_nu 6, F_z 3, z 3, gravity 3, tip force 3
 _WST = 79      # 12: V, Om, aV, aO of the section's base (zdd = 0)
-_WTMP = 91     # 12: scratch
-_WCOMP = 103   # 13 (row 0 only): composite inertia m, h, Ic
 
 
 def workspace(n):
@@ -137,14 +135,14 @@ def _cross(a0, a1, a2, b0, b1, b2):
 
 # --------------------------------------------------------------------------- one section
 @jit
-def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt):
-    """Coupling terms of one section, and the motion of the next section's base.
+def _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, end):
+    """Coupling terms of section j, and (if `end`) the motion of the next section's base.
 
-    Given the base twist V, Om (3,) and bias acceleration aV, aO (3,) (zdd = 0) of this
-    section, in its base frame, writes into the scratch row wk: R(1), P(1), J_E, B, the
-    section inertia (m, m cbar, Ic), the coupling forces F_nu (6) (including the gravity
-    wrench if `gravity`; g (3,) is gravity in this base) and F_z (3), in z coordinates.
-    nxt (12,) receives the next base's V, Om, aV, aO.
+    Reads the base twist V, Om and bias acceleration aV, aO (zdd = 0) of the section, in its
+    base frame, from work[j, _WST:_WST + 12] and gravity there from work[j, _WG:_WG + 3].
+    Writes into row j: B, the section inertia (m, m cbar, Ic), the coupling forces F_nu (6)
+    (with the gravity wrench if `gravity`) and F_z (3, z coordinates); if `end`, also R(1),
+    P(1), J_E and the next base's motion (row j + 1, see `_end_plate`).
     """
     m, ixx, izz = p[P_M], p[P_IXX], p[P_IZZ]
     di = izz - ixx
@@ -205,23 +203,25 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     bu0, bu1, bu2 = -u * v * (bS + bR), bw + u * u * bS - v * v * bR, -v * bE
     bv0, bv1, bv2 = -bw - v * v * bS + u * u * bR, u * v * (bS + bR), u * bE
     o = _WB
-    wk[o + 0], wk[o + 1], wk[o + 2] = m * dcu0, m * dcv0, m * dcs0
-    wk[o + 3], wk[o + 4], wk[o + 5] = m * dcu1, m * dcv1, m * dcs1
-    wk[o + 6], wk[o + 7], wk[o + 8] = m * dcu2, m * dcv2, m * dcs2
-    wk[o + 9], wk[o + 10], wk[o + 11] = bu0, bv0, 0.0
-    wk[o + 12], wk[o + 13], wk[o + 14] = bu1, bv1, 0.0
-    wk[o + 15], wk[o + 16], wk[o + 17] = bu2, bv2, 0.0
+    work[j, o + 0], work[j, o + 1], work[j, o + 2] = m * dcu0, m * dcv0, m * dcs0
+    work[j, o + 3], work[j, o + 4], work[j, o + 5] = m * dcu1, m * dcv1, m * dcs1
+    work[j, o + 6], work[j, o + 7], work[j, o + 8] = m * dcu2, m * dcv2, m * dcs2
+    work[j, o + 9], work[j, o + 10], work[j, o + 11] = bu0, bv0, 0.0
+    work[j, o + 12], work[j, o + 13], work[j, o + 14] = bu1, bv1, 0.0
+    work[j, o + 15], work[j, o + 16], work[j, o + 17] = bu2, bv2, 0.0
     # section inertia
-    wk[_WLM] = m
-    wk[_WLH], wk[_WLH + 1], wk[_WLH + 2] = m * cb0, m * cb1, m * cb2
+    work[j, _WLM] = m
+    work[j, _WLH], work[j, _WLH + 1], work[j, _WLH + 2] = m * cb0, m * cb1, m * cb2
     o = _WLI
-    wk[o + 0], wk[o + 1], wk[o + 2] = al + be * u * u, be * u * v, ga * u
-    wk[o + 3], wk[o + 4], wk[o + 5] = be * u * v, al + be * v * v, ga * v
-    wk[o + 6], wk[o + 7], wk[o + 8] = ga * u, ga * v, al + de
+    work[j, o + 0], work[j, o + 1], work[j, o + 2] = al + be * u * u, be * u * v, ga * u
+    work[j, o + 3], work[j, o + 4], work[j, o + 5] = be * u * v, al + be * v * v, ga * v
+    work[j, o + 6], work[j, o + 7], work[j, o + 8] = ga * u, ga * v, al + de
 
     # ---- coupling forces of the section: Hamel equations of nu^T Lam nu / 2 + nu^T B zd
-    V0, V1, V2 = V[0], V[1], V[2]
-    O0, O1, O2 = Om[0], Om[1], Om[2]
+    V0, V1, V2 = work[j, _WST], work[j, _WST + 1], work[j, _WST + 2]
+    O0, O1, O2 = work[j, _WST + 3], work[j, _WST + 4], work[j, _WST + 5]
+    aV0, aV1, aV2 = work[j, _WST + 6], work[j, _WST + 7], work[j, _WST + 8]
+    aO0, aO1, aO2 = work[j, _WST + 9], work[j, _WST + 10], work[j, _WST + 11]
     orho = u * O0 + v * O1
     ordot = ud * O0 + vd * O1
     dal = al_x * xd + al_s * sd
@@ -235,10 +235,10 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     dic0 = dal * O0 + dbe * u * orho + be * (ud * orho + u * ordot) + dga * u * O2 + ga * ud * O2
     dic1 = dal * O1 + dbe * v * orho + be * (vd * orho + v * ordot) + dga * v * O2 + ga * vd * O2
     dic2 = dal * O2 + dga * orho + ga * ordot + dde * O2
-    arho = u * aO[0] + v * aO[1]
-    ia0 = al * aO[0] + be * u * arho + ga * u * aO[2]
-    ia1 = al * aO[1] + be * v * arho + ga * v * aO[2]
-    ia2 = al * aO[2] + ga * arho + de * aO[2]
+    arho = u * aO0 + v * aO1
+    ia0 = al * aO0 + be * u * arho + ga * u * aO2
+    ia1 = al * aO1 + be * v * arho + ga * v * aO2
+    ia2 = al * aO2 + ga * arho + de * aO2
     # beta and its time derivative at zdd = 0 (kappa' = 0, sigma' = |rhodot|^2)
     wd0, wd1 = -vd, ud
     wu0, wu1 = -v, u
@@ -257,32 +257,32 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     p0, p1, p2 = m * (V0 + t0 + cd0), m * (V1 + t1 + cd1), m * (V2 + t2 + cd2)
     t0, t1, t2 = _cross(cb0, cb1, cb2, V0, V1, V2)
     L0, L1, L2 = m * t0 + ic0 + be0, m * t1 + ic1 + be1, m * t2 + ic2 + be2
-    t0, t1, t2 = _cross(aO[0], aO[1], aO[2], cb0, cb1, cb2)
+    t0, t1, t2 = _cross(aO0, aO1, aO2, cb0, cb1, cb2)
     r0, r1, r2 = _cross(O0, O1, O2, cd0, cd1, cd2)
-    pd0 = m * (aV[0] + t0 + r0 + cdd0)
-    pd1 = m * (aV[1] + t1 + r1 + cdd1)
-    pd2 = m * (aV[2] + t2 + r2 + cdd2)
+    pd0 = m * (aV0 + t0 + r0 + cdd0)
+    pd1 = m * (aV1 + t1 + r1 + cdd1)
+    pd2 = m * (aV2 + t2 + r2 + cdd2)
     t0, t1, t2 = _cross(cd0, cd1, cd2, V0, V1, V2)
-    r0, r1, r2 = _cross(cb0, cb1, cb2, aV[0], aV[1], aV[2])
+    r0, r1, r2 = _cross(cb0, cb1, cb2, aV0, aV1, aV2)
     Ld0 = m * (t0 + r0) + dic0 + ia0 + bd0
     Ld1 = m * (t1 + r1) + dic1 + ia1 + bd1
     Ld2 = m * (t2 + r2) + dic2 + ia2 + bd2
     # F_nu = d/dt (p, L) - ad*_nu (p, L) = (pdot + Om x p, Ldot + Om x L + V x p)
     t0, t1, t2 = _cross(O0, O1, O2, p0, p1, p2)
     o = _WFV
-    wk[o], wk[o + 1], wk[o + 2] = pd0 + t0, pd1 + t1, pd2 + t2
+    work[j, o], work[j, o + 1], work[j, o + 2] = pd0 + t0, pd1 + t1, pd2 + t2
     t0, t1, t2 = _cross(O0, O1, O2, L0, L1, L2)
     r0, r1, r2 = _cross(V0, V1, V2, p0, p1, p2)
-    wk[o + 3], wk[o + 4], wk[o + 5] = Ld0 + t0 + r0, Ld1 + t1 + r1, Ld2 + t2 + r2
+    work[j, o + 3], work[j, o + 4], work[j, o + 5] = Ld0 + t0 + r0, Ld1 + t1 + r1, Ld2 + t2 + r2
     if gravity:
         # gravity wrench (m g, m cbar x g) on the section, in its base frame
-        t0, t1, t2 = _cross(cb0, cb1, cb2, g[0], g[1], g[2])
-        wk[o] -= m * g[0]
-        wk[o + 1] -= m * g[1]
-        wk[o + 2] -= m * g[2]
-        wk[o + 3] -= m * t0
-        wk[o + 4] -= m * t1
-        wk[o + 5] -= m * t2
+        t0, t1, t2 = _cross(cb0, cb1, cb2, work[j, _WG + 0], work[j, _WG + 1], work[j, _WG + 2])
+        work[j, o] -= m * work[j, _WG + 0]
+        work[j, o + 1] -= m * work[j, _WG + 1]
+        work[j, o + 2] -= m * work[j, _WG + 2]
+        work[j, o + 3] -= m * t0
+        work[j, o + 4] -= m * t1
+        work[j, o + 5] -= m * t2
     # F_z,j = (B^T a)_j - m dcbar_j . (V x Om) - Om^T dIc/dz_j Om / 2 + Om . K_j,
     # K_j = sum_k zd_k (dB_j/dz_k - dB_k/dz_j) (angular part; the linear part is a gradient)
     vo0, vo1, vo2 = _cross(V0, V1, V2, O0, O1, O2)
@@ -297,8 +297,8 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     dub2 = kx * bE_x * kap + bE * vd
     qu = 0.5 * (kx * al_x * oo + kx * be_x * orho * orho) + be * orho * O0 \
         + kx * ga_x * orho * O2 + ga * O0 * O2 + 0.5 * kx * de_x * O2 * O2
-    fzu = (m * (dcu0 * (aV[0] - vo0) + dcu1 * (aV[1] - vo1) + dcu2 * (aV[2] - vo2))
-           + bu0 * aO[0] + bu1 * aO[1] + bu2 * aO[2] - qu
+    fzu = (m * (dcu0 * (aV0 - vo0) + dcu1 * (aV1 - vo1) + dcu2 * (aV2 - vo2))
+           + bu0 * aO0 + bu1 * aO1 + bu2 * aO2 - qu
            + O0 * (dBu0 - dub0) + O1 * (dBu1 - dub1) + O2 * (dBu2 - dub2))
     # column v
     dBv0 = -dbw + (vd * bS + v * dbS) * wu0 + v * bS * wd0 + (ud * bR + u * dbR) * u + u * bR * ud
@@ -310,48 +310,68 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     dvb2 = kx * bE_x * kap - bE * ud
     qv = 0.5 * (kx * al_x * oo + kx * be_x * orho * orho) + be * orho * O1 \
         + kx * ga_x * orho * O2 + ga * O1 * O2 + 0.5 * kx * de_x * O2 * O2
-    fzv = (m * (dcv0 * (aV[0] - vo0) + dcv1 * (aV[1] - vo1) + dcv2 * (aV[2] - vo2))
-           + bv0 * aO[0] + bv1 * aO[1] + bv2 * aO[2] - qv
+    fzv = (m * (dcv0 * (aV0 - vo0) + dcv1 * (aV1 - vo1) + dcv2 * (aV2 - vo2))
+           + bv0 * aO0 + bv1 * aO1 + bv2 * aO2 - qv
            + O0 * (dBv0 - dvb0) + O1 * (dBv1 - dvb1) + O2 * (dBv2 - dvb2))
     # column s (B_ang,s = 0; beta depends on s through s^2)
     qs = 0.5 * (al_s * oo + be_s * orho * orho + de_s * O2 * O2) + ga_s * orho * O2
     ks0 = -(bw_s * wd0 + bS_s * sig * wu0)
     ks1 = -(bw_s * wd1 + bS_s * sig * wu1)
     ks2 = -(bE_s * kap)
-    fzs = (m * (dcs0 * (aV[0] - vo0) + dcs1 * (aV[1] - vo1) + dcs2 * (aV[2] - vo2))
+    fzs = (m * (dcs0 * (aV0 - vo0) + dcs1 * (aV1 - vo1) + dcs2 * (aV2 - vo2))
            - qs + O0 * ks0 + O1 * ks1 + O2 * ks2)
-    wk[_WFZ], wk[_WFZ + 1], wk[_WFZ + 2] = fzu, fzv, fzs
+    work[j, _WFZ], work[j, _WFZ + 1], work[j, _WFZ + 2] = fzu, fzv, fzs
+    if not end:
+        return
+    _end_plate(u, v, s, ud, vd, sd, work, j)
 
-    # ---- end plate: pose, body Jacobian J_E, and the next base's motion
+
+@jit
+def _end_plate(u, v, s, ud, vd, sd, work, j):
+    """End plate of section j: R(1), P(1), body Jacobian J_E into row j; the next base's
+    twist and bias acceleration (V, Om, aV, aO) into work[j + 1, _WST:_WST + 12], and gravity
+    and tip force rotated into it (rows _WG, _WF)."""
+    x = u * u + v * v
+    sig = u * ud + v * vd
+    kap = u * vd - v * ud
+    w2 = ud * ud + vd * vd
+    xd = 2.0 * sig
+    xdd = 2.0 * w2
+    wd0, wd1 = -vd, ud
+    wu0, wu1 = -v, u
+    V0, V1, V2 = work[j, _WST], work[j, _WST + 1], work[j, _WST + 2]
+    O0, O1, O2 = work[j, _WST + 3], work[j, _WST + 4], work[j, _WST + 5]
+    aV0, aV1, aV2 = work[j, _WST + 6], work[j, _WST + 7], work[j, _WST + 8]
+    aO0, aO1, aO2 = work[j, _WST + 9], work[j, _WST + 10], work[j, _WST + 11]
     S1, S2, S3, S1p, S2p, S3p, S1pp, S2pp = shape_scalars(x)
     r00, r01, r02 = 1.0 - S1 * u * u, -S1 * u * v, S2 * u
     r10, r11, r12 = -S1 * u * v, 1.0 - S1 * v * v, S2 * v
     r20, r21, r22 = -S2 * u, -S2 * v, 1.0 - S1 * x
     o = _WR1
-    wk[o], wk[o + 1], wk[o + 2] = r00, r01, r02
-    wk[o + 3], wk[o + 4], wk[o + 5] = r10, r11, r12
-    wk[o + 6], wk[o + 7], wk[o + 8] = r20, r21, r22
+    work[j, o], work[j, o + 1], work[j, o + 2] = r00, r01, r02
+    work[j, o + 3], work[j, o + 4], work[j, o + 5] = r10, r11, r12
+    work[j, o + 6], work[j, o + 7], work[j, o + 8] = r20, r21, r22
     P0, P1, P2 = s * S1 * u, s * S1 * v, s * S2
-    wk[_WP1], wk[_WP1 + 1], wk[_WP1 + 2] = P0, P1, P2
+    work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2] = P0, P1, P2
     # tip Jacobian in z (base frame of the section), columns u, v, s
     ju0, ju1, ju2 = s * (S1 + 2.0 * u * u * S1p), s * 2.0 * u * v * S1p, s * 2.0 * u * S2p
     jv0, jv1, jv2 = s * 2.0 * u * v * S1p, s * (S1 + 2.0 * v * v * S1p), s * 2.0 * v * S2p
     js0, js1, js2 = S1 * u, S1 * v, S2
     o = _WJE
     # linear rows R^T Jp
-    wk[o + 0] = r00 * ju0 + r10 * ju1 + r20 * ju2
-    wk[o + 1] = r00 * jv0 + r10 * jv1 + r20 * jv2
-    wk[o + 2] = r00 * js0 + r10 * js1 + r20 * js2
-    wk[o + 3] = r01 * ju0 + r11 * ju1 + r21 * ju2
-    wk[o + 4] = r01 * jv0 + r11 * jv1 + r21 * jv2
-    wk[o + 5] = r01 * js0 + r11 * js1 + r21 * js2
-    wk[o + 6] = r02 * ju0 + r12 * ju1 + r22 * ju2
-    wk[o + 7] = r02 * jv0 + r12 * jv1 + r22 * jv2
-    wk[o + 8] = r02 * js0 + r12 * js1 + r22 * js2
+    work[j, o + 0] = r00 * ju0 + r10 * ju1 + r20 * ju2
+    work[j, o + 1] = r00 * jv0 + r10 * jv1 + r20 * jv2
+    work[j, o + 2] = r00 * js0 + r10 * js1 + r20 * js2
+    work[j, o + 3] = r01 * ju0 + r11 * ju1 + r21 * ju2
+    work[j, o + 4] = r01 * jv0 + r11 * jv1 + r21 * jv2
+    work[j, o + 5] = r01 * js0 + r11 * js1 + r21 * js2
+    work[j, o + 6] = r02 * ju0 + r12 * ju1 + r22 * ju2
+    work[j, o + 7] = r02 * jv0 + r12 * jv1 + r22 * jv2
+    work[j, o + 8] = r02 * js0 + r12 * js1 + r22 * js2
     # angular rows: Wb(1) = S2 wdot + S3 sigma w - S1 kappa e3 per unit zd
-    wk[o + 9], wk[o + 10], wk[o + 11] = -S3 * u * v, -S2 - S3 * v * v, 0.0
-    wk[o + 12], wk[o + 13], wk[o + 14] = S2 + S3 * u * u, S3 * u * v, 0.0
-    wk[o + 15], wk[o + 16], wk[o + 17] = S1 * v, -S1 * u, 0.0
+    work[j, o + 9], work[j, o + 10], work[j, o + 11] = -S3 * u * v, -S2 - S3 * v * v, 0.0
+    work[j, o + 12], work[j, o + 13], work[j, o + 14] = S2 + S3 * u * u, S3 * u * v, 0.0
+    work[j, o + 15], work[j, o + 16], work[j, o + 17] = S1 * v, -S1 * u, 0.0
     # relative twist of the end plate (v_r = R^T Pdot, w_r) and its bias rate
     pd0 = ju0 * ud + jv0 * vd + js0 * sd
     pd1 = ju1 * ud + jv1 * vd + js1 * sd
@@ -380,27 +400,33 @@ def _section_coupling(p, u, v, s, ud, vd, sd, V, Om, aV, aO, g, gravity, wk, nxt
     ot0 = r00 * O0 + r10 * O1 + r20 * O2
     ot1 = r01 * O0 + r11 * O1 + r21 * O2
     ot2 = r02 * O0 + r12 * O1 + r22 * O2
-    nxt[0], nxt[1], nxt[2] = vt0 + vr0, vt1 + vr1, vt2 + vr2
-    nxt[3], nxt[4], nxt[5] = ot0 + om0, ot1 + om1, ot2 + om2
-    t0, t1, t2 = _cross(aO[0], aO[1], aO[2], P0, P1, P2)
-    e0, e1, e2 = aV[0] + t0 + pb0, aV[1] + t1 + pb1, aV[2] + t2 + pb2
+    work[j + 1, _WST + 0], work[j + 1, _WST + 1], work[j + 1, _WST + 2] = vt0 + vr0, vt1 + vr1, vt2 + vr2
+    work[j + 1, _WST + 3], work[j + 1, _WST + 4], work[j + 1, _WST + 5] = ot0 + om0, ot1 + om1, ot2 + om2
+    t0, t1, t2 = _cross(aO0, aO1, aO2, P0, P1, P2)
+    e0, e1, e2 = aV0 + t0 + pb0, aV1 + t1 + pb1, aV2 + t2 + pb2
     a0 = r00 * e0 + r10 * e1 + r20 * e2
     a1 = r01 * e0 + r11 * e1 + r21 * e2
     a2 = r02 * e0 + r12 * e1 + r22 * e2
     # - w_r x v_r - w_r x Vt + Omt x v_r
     t0, t1, t2 = _cross(om0, om1, om2, vr0 + vt0, vr1 + vt1, vr2 + vt2)
     r0, r1, r2 = _cross(ot0, ot1, ot2, vr0, vr1, vr2)
-    nxt[6], nxt[7], nxt[8] = a0 - t0 + r0, a1 - t1 + r1, a2 - t2 + r2
-    a0 = r00 * aO[0] + r10 * aO[1] + r20 * aO[2]
-    a1 = r01 * aO[0] + r11 * aO[1] + r21 * aO[2]
-    a2 = r02 * aO[0] + r12 * aO[1] + r22 * aO[2]
+    work[j + 1, _WST + 6], work[j + 1, _WST + 7], work[j + 1, _WST + 8] = a0 - t0 + r0, a1 - t1 + r1, a2 - t2 + r2
+    a0 = r00 * aO0 + r10 * aO1 + r20 * aO2
+    a1 = r01 * aO0 + r11 * aO1 + r21 * aO2
+    a2 = r02 * aO0 + r12 * aO1 + r22 * aO2
     t0, t1, t2 = _cross(om0, om1, om2, ot0, ot1, ot2)
-    nxt[9], nxt[10], nxt[11] = a0 + omd0 - t0, a1 + omd1 - t1, a2 + omd2 - t2
+    work[j + 1, _WST + 9], work[j + 1, _WST + 10], work[j + 1, _WST + 11] = a0 + omd0 - t0, a1 + omd1 - t1, a2 + omd2 - t2
+    # gravity and the tip force, rotated into the next base: R(1)^T x
+    for b in (_WG, _WF):
+        a0, a1, a2 = work[j, b], work[j, b + 1], work[j, b + 2]
+        work[j + 1, b] = r00 * a0 + r10 * a1 + r20 * a2
+        work[j + 1, b + 1] = r01 * a0 + r11 * a1 + r21 * a2
+        work[j + 1, b + 2] = r02 * a0 + r12 * a1 + r22 * a2
 
 
 @jit
-def _zstate(p, q, qd, j, wk):
-    """z_j and zd_j of section j from the stacked q, qd; z stored in wk."""
+def _zstate(p, q, qd, j, work):
+    """z_j and zd_j of section j from the stacked q, qd; z stored in row j."""
     ir = 1.0 / p[P_R]
     o = 3 * j
     u = (q[o + 1] + q[o + 2] - 2.0 * q[o]) * (ir / 3.0)
@@ -409,18 +435,8 @@ def _zstate(p, q, qd, j, wk):
     ud = (qd[o + 1] + qd[o + 2] - 2.0 * qd[o]) * (ir / 3.0)
     vd = (qd[o + 2] - qd[o + 1]) * (ir / _SQ3)
     sd = (qd[o] + qd[o + 1] + qd[o + 2]) * (1.0 / 3.0)
-    wk[_WZ], wk[_WZ + 1], wk[_WZ + 2] = u, v, s
+    work[j, _WZ], work[j, _WZ + 1], work[j, _WZ + 2] = u, v, s
     return u, v, s, ud, vd, sd
-
-
-@jit
-def _rotate_t(wk, a, out):
-    """out = R(1)^T a, R(1) the end-plate rotation stored in wk."""
-    r = wk[_WR1:_WR1 + 9]
-    a0, a1, a2 = a[0], a[1], a[2]
-    out[0] = r[0] * a0 + r[3] * a1 + r[6] * a2
-    out[1] = r[1] * a0 + r[4] * a1 + r[7] * a2
-    out[2] = r[2] * a0 + r[5] * a1 + r[8] * a2
 
 
 @jit
@@ -428,22 +444,26 @@ def _forward_pass(P, q, qd, work, gravity, moving):
     """Coupling terms of every section, base to tip, into `work` (see `_section_coupling`),
     with each section's base motion (rows _WST), gravity and tip force in its own base frame
     (rows _WG, _WF; row 0 of _WG, _WF must hold the base-frame values). qd is ignored (taken
-    as zero) unless `moving`."""
+    as zero) unless `moving`.
+
+    The tip section's end plate carries nothing further, so only its P(1) is formed, and only
+    if a tip force acts; a single section (base fixed) has no coupling terms at all.
+    """
     n = P.shape[0]
     for i in range(12):
         work[0, _WST + i] = 0.0
     for j in range(n):
-        wk = work[j]
-        u, v, s, ud, vd, sd = _zstate(P[j], q, qd, j, wk)
+        p = P[j]
+        u, v, s, ud, vd, sd = _zstate(p, q, qd, j, work)
         if not moving:
             ud = vd = sd = 0.0
-        st = wk[_WST:_WST + 12]
-        nxt = work[j + 1, _WST:_WST + 12] if j + 1 < n else wk[_WTMP:_WTMP + 12]
-        _section_coupling(P[j], u, v, s, ud, vd, sd, st[0:3], st[3:6], st[6:9], st[9:12],
-                          wk[_WG:_WG + 3], gravity, wk, nxt)
         if j + 1 < n:
-            _rotate_t(wk, wk[_WG:_WG + 3], work[j + 1, _WG:_WG + 3])
-            _rotate_t(wk, wk[_WF:_WF + 3], work[j + 1, _WF:_WF + 3])
+            _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, True)
+        elif n > 1:
+            _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, False)
+            if work[j, _WF] != 0.0 or work[j, _WF + 1] != 0.0 or work[j, _WF + 2] != 0.0:
+                S1, S2 = shape_scalars(u * u + v * v)[0:2]
+                work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2] = s * S1 * u, s * S1 * v, s * S2
 
 
 @jit
@@ -459,125 +479,145 @@ def _backward_forces(work, n, tip, out):
 
     W_{j+1} is the wrench that section j's end plate must carry (in that plate's frame). If
     `tip`, the tip force (rows _WF) enters the wrenches (its direct term on the tip section is
-    part of `dynamics.section_rhs`).
+    part of `dynamics.section_rhs`). For n = 1 the coupling is zero.
     """
-    w0 = w1 = w2 = w3 = w4 = w5 = 0.0
-    for j in range(n - 1, -1, -1):
-        wk = work[j]
-        je = wk[_WJE:_WJE + 18]
+    if n == 1:
+        out[0] = out[1] = out[2] = 0.0
+        return
+    # the tip section: nothing outboard, W_n = F_nu - (f, P(1) x f) if a tip force acts
+    j = n - 1
+    for k in range(3):
+        out[3 * j + k] = work[j, _WFZ + k]
+    w0, w1, w2 = work[j, _WFV], work[j, _WFV + 1], work[j, _WFV + 2]
+    w3, w4, w5 = work[j, _WFV + 3], work[j, _WFV + 4], work[j, _WFV + 5]
+    f0, f1, f2 = work[j, _WF], work[j, _WF + 1], work[j, _WF + 2]
+    if tip and (f0 != 0.0 or f1 != 0.0 or f2 != 0.0):
+        t0, t1, t2 = _cross(work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2], f0, f1, f2)
+        w0, w1, w2, w3, w4, w5 = w0 - f0, w1 - f1, w2 - f2, w3 - t0, w4 - t1, w5 - t2
+    for j in range(n - 2, -1, -1):
+        e = _WJE
         for k in range(3):
-            out[3 * j + k] = wk[_WFZ + k] + (je[k] * w0 + je[3 + k] * w1 + je[6 + k] * w2
-                                             + je[9 + k] * w3 + je[12 + k] * w4 + je[15 + k] * w5)
+            out[3 * j + k] = work[j, _WFZ + k] + (
+                work[j, e + k] * w0 + work[j, e + 3 + k] * w1 + work[j, e + 6 + k] * w2
+                + work[j, e + 9 + k] * w3 + work[j, e + 12 + k] * w4 + work[j, e + 15 + k] * w5)
         # W_j = F_nu,j + Ad^T W_{j+1}, Ad^T (f, n) = (R f, P x R f + R n)
-        r = wk[_WR1:_WR1 + 9]
-        f0 = r[0] * w0 + r[1] * w1 + r[2] * w2
-        f1 = r[3] * w0 + r[4] * w1 + r[5] * w2
-        f2 = r[6] * w0 + r[7] * w1 + r[8] * w2
-        n0 = r[0] * w3 + r[1] * w4 + r[2] * w5
-        n1 = r[3] * w3 + r[4] * w4 + r[5] * w5
-        n2 = r[6] * w3 + r[7] * w4 + r[8] * w5
-        if tip and j == n - 1:
-            f0, f1, f2 = -wk[_WF], -wk[_WF + 1], -wk[_WF + 2]
-        pp = wk[_WP1:_WP1 + 3]
-        t0, t1, t2 = _cross(pp[0], pp[1], pp[2], f0, f1, f2)
-        fv = wk[_WFV:_WFV + 6]
-        w0, w1, w2 = fv[0] + f0, fv[1] + f1, fv[2] + f2
-        w3, w4, w5 = fv[3] + t0 + n0, fv[4] + t1 + n1, fv[5] + t2 + n2
+        w0, w1, w2, w3, w4, w5 = _ad_t(work, j, w0, w1, w2, w3, w4, w5)
+        w0 += work[j, _WFV]
+        w1 += work[j, _WFV + 1]
+        w2 += work[j, _WFV + 2]
+        w3 += work[j, _WFV + 3]
+        w4 += work[j, _WFV + 4]
+        w5 += work[j, _WFV + 5]
 
 
 @jit
-def _inertia_apply(m, h, ic, v0, v1, v2, o0, o1, o2):
-    """Spatial inertia (m, h = m c, Ic) times the twist (v, o): (m v + o x h, h x v + Ic o)."""
-    t0, t1, t2 = _cross(o0, o1, o2, h[0], h[1], h[2])
-    r0, r1, r2 = _cross(h[0], h[1], h[2], v0, v1, v2)
-    return (m * v0 + t0, m * v1 + t1, m * v2 + t2,
-            r0 + ic[0] * o0 + ic[1] * o1 + ic[2] * o2,
-            r1 + ic[3] * o0 + ic[4] * o1 + ic[5] * o2,
-            r2 + ic[6] * o0 + ic[7] * o1 + ic[8] * o2)
+def _ad_t(work, j, w0, w1, w2, w3, w4, w5):
+    """Ad^T (f, n) = (R f, P x R f + R n): a wrench at section j's end plate (in its frame)
+    as a wrench at the section's base, R = R(1), P = P(1) of section j."""
+    r = _WR1
+    f0 = work[j, r] * w0 + work[j, r + 1] * w1 + work[j, r + 2] * w2
+    f1 = work[j, r + 3] * w0 + work[j, r + 4] * w1 + work[j, r + 5] * w2
+    f2 = work[j, r + 6] * w0 + work[j, r + 7] * w1 + work[j, r + 8] * w2
+    n0 = work[j, r] * w3 + work[j, r + 1] * w4 + work[j, r + 2] * w5
+    n1 = work[j, r + 3] * w3 + work[j, r + 4] * w4 + work[j, r + 5] * w5
+    n2 = work[j, r + 6] * w3 + work[j, r + 7] * w4 + work[j, r + 8] * w5
+    t0, t1, t2 = _cross(work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2], f0, f1, f2)
+    return f0, f1, f2, n0 + t0, n1 + t1, n2 + t2
 
 
 @jit
-def _coupling_inertia(work, n, mz, comp):
+def _carry_inwards(work, j, c, u0, u1, u2, u3, u4, u5, mz):
+    """M[k-block, 3j + c] = J_E,k^T F for k < j, carrying the wrench F = (u0..u5) from the
+    base of section j inwards (F <- Ad_k^T F); the symmetric entries too."""
+    e = _WJE
+    for k in range(j - 1, -1, -1):
+        for i in range(3):
+            val = (work[k, e + i] * u0 + work[k, e + 3 + i] * u1 + work[k, e + 6 + i] * u2
+                   + work[k, e + 9 + i] * u3 + work[k, e + 12 + i] * u4
+                   + work[k, e + 15 + i] * u5)
+            mz[3 * k + i, 3 * j + c] = val
+            mz[3 * j + c, 3 * k + i] = val
+        if k > 0:
+            u0, u1, u2, u3, u4, u5 = _ad_t(work, k, u0, u1, u2, u3, u4, u5)
+
+
+@jit
+def _coupling_inertia(work, n, mz):
     """Add the coupling blocks to the z-space inertia mz (3n, 3n) (composite-inertia
-    algorithm). comp (13,) is scratch for the composite inertia (m, h, Ic) outboard."""
-    for i in range(13):
-        comp[i] = 0.0
-    cm = comp[0:1]
-    ch = comp[1:4]
-    ci = comp[4:13]
-    for j in range(n - 1, -1, -1):
-        wk = work[j]
-        je = wk[_WJE:_WJE + 18]
-        r = wk[_WR1:_WR1 + 9]
-        pp = wk[_WP1:_WP1 + 3]
-        # X = Ic_{j+1} J_E, one column at a time
+    algorithm, O(n^2))."""
+    if n == 1:
+        return
+    # the tip section: nothing outboard, U = B; the composite inertia is its own
+    j = n - 1
+    b = _WB
+    for c in range(3):
+        _carry_inwards(work, j, c, work[j, b + c], work[j, b + 3 + c], work[j, b + 6 + c],
+                       work[j, b + 9 + c], work[j, b + 12 + c], work[j, b + 15 + c], mz)
+    cm = work[j, _WLM]
+    h0, h1, h2 = work[j, _WLH], work[j, _WLH + 1], work[j, _WLH + 2]
+    li = _WLI
+    i00, i01, i02 = work[j, li], work[j, li + 1], work[j, li + 2]
+    i11, i12, i22 = work[j, li + 4], work[j, li + 5], work[j, li + 8]
+    e = _WJE
+    for j in range(n - 2, -1, -1):
         for c in range(3):
-            x0, x1, x2, x3, x4, x5 = _inertia_apply(cm[0], ch, ci, je[c], je[3 + c], je[6 + c],
-                                                    je[9 + c], je[12 + c], je[15 + c])
+            # X = Ic_{j+1} J_E[:, c]: (m v + o x h, h x v + I o)
+            v0, v1, v2 = work[j, e + c], work[j, e + 3 + c], work[j, e + 6 + c]
+            o0, o1, o2 = work[j, e + 9 + c], work[j, e + 12 + c], work[j, e + 15 + c]
+            t0, t1, t2 = _cross(o0, o1, o2, h0, h1, h2)
+            x0, x1, x2 = cm * v0 + t0, cm * v1 + t1, cm * v2 + t2
+            t0, t1, t2 = _cross(h0, h1, h2, v0, v1, v2)
+            x3 = t0 + i00 * o0 + i01 * o1 + i02 * o2
+            x4 = t1 + i01 * o0 + i11 * o1 + i12 * o2
+            x5 = t2 + i02 * o0 + i12 * o1 + i22 * o2
             for k in range(c, 3):
-                val = (je[k] * x0 + je[3 + k] * x1 + je[6 + k] * x2 + je[9 + k] * x3
-                       + je[12 + k] * x4 + je[15 + k] * x5)
+                val = (work[j, e + k] * x0 + work[j, e + 3 + k] * x1 + work[j, e + 6 + k] * x2
+                       + work[j, e + 9 + k] * x3 + work[j, e + 12 + k] * x4
+                       + work[j, e + 15 + k] * x5)
                 mz[3 * j + k, 3 * j + c] += val
                 if k != c:
                     mz[3 * j + c, 3 * j + k] += val
-            # U_j column c = B_j[:, c] + Ad^T X[:, c]
-            f0 = r[0] * x0 + r[1] * x1 + r[2] * x2
-            f1 = r[3] * x0 + r[4] * x1 + r[5] * x2
-            f2 = r[6] * x0 + r[7] * x1 + r[8] * x2
-            t0, t1, t2 = _cross(pp[0], pp[1], pp[2], f0, f1, f2)
-            b = wk[_WB:_WB + 18]
-            u0, u1, u2 = b[c] + f0, b[3 + c] + f1, b[6 + c] + f2
-            u3 = b[9 + c] + t0 + r[0] * x3 + r[1] * x4 + r[2] * x5
-            u4 = b[12 + c] + t1 + r[3] * x3 + r[4] * x4 + r[5] * x5
-            u5 = b[15 + c] + t2 + r[6] * x3 + r[7] * x4 + r[8] * x5
-            # carry the wrench column inwards: M[k, j] = J_E,k^T F, F <- Ad_k^T F
-            for k in range(j - 1, -1, -1):
-                wq = work[k]
-                jq = wq[_WJE:_WJE + 18]
-                for i in range(3):
-                    val = (jq[i] * u0 + jq[3 + i] * u1 + jq[6 + i] * u2 + jq[9 + i] * u3
-                           + jq[12 + i] * u4 + jq[15 + i] * u5)
-                    mz[3 * k + i, 3 * j + c] = val
-                    mz[3 * j + c, 3 * k + i] = val
-                rq = wq[_WR1:_WR1 + 9]
-                pq = wq[_WP1:_WP1 + 3]
-                f0 = rq[0] * u0 + rq[1] * u1 + rq[2] * u2
-                f1 = rq[3] * u0 + rq[4] * u1 + rq[5] * u2
-                f2 = rq[6] * u0 + rq[7] * u1 + rq[8] * u2
-                t0, t1, t2 = _cross(pq[0], pq[1], pq[2], f0, f1, f2)
-                u3, u4, u5 = (t0 + rq[0] * u3 + rq[1] * u4 + rq[2] * u5,
-                              t1 + rq[3] * u3 + rq[4] * u4 + rq[5] * u5,
-                              t2 + rq[6] * u3 + rq[7] * u4 + rq[8] * u5)
-                u0, u1, u2 = f0, f1, f2
-        # composite inertia of sections j..n-1 about section j's base
-        m = cm[0]
-        hr0 = r[0] * ch[0] + r[1] * ch[1] + r[2] * ch[2]
-        hr1 = r[3] * ch[0] + r[4] * ch[1] + r[5] * ch[2]
-        hr2 = r[6] * ch[0] + r[7] * ch[1] + r[8] * ch[2]
-        # R Ic R^T + m (|P|^2 I - P P^T) + 2 (P . hr) I - P hr^T - hr P^T, plus the section's
-        pl = (pp[0], pp[1], pp[2])
-        hl = (hr0, hr1, hr2)
-        pp2 = pl[0] * pl[0] + pl[1] * pl[1] + pl[2] * pl[2]
-        ph = pl[0] * hr0 + pl[1] * hr1 + pl[2] * hr2
-        li = wk[_WLI:_WLI + 9]
-        for a in range(3):
-            for bb in range(a, 3):
-                acc = 0.0
-                for k in range(3):
-                    for l in range(3):
-                        acc += r[3 * a + k] * ci[3 * k + l] * r[3 * bb + l]
-                acc += -m * pl[a] * pl[bb] - pl[a] * hl[bb] - hl[a] * pl[bb]
-                if a == bb:
-                    acc += m * pp2 + 2.0 * ph
-                wk[_WTMP + 3 * a + bb] = acc + li[3 * a + bb]
-        for a in range(3):
-            for bb in range(a, 3):
-                ci[3 * a + bb] = wk[_WTMP + 3 * a + bb]
-                ci[3 * bb + a] = ci[3 * a + bb]
-        ch[0] = wk[_WLH] + m * pl[0] + hr0
-        ch[1] = wk[_WLH + 1] + m * pl[1] + hr1
-        ch[2] = wk[_WLH + 2] + m * pl[2] + hr2
-        cm[0] = m + wk[_WLM]
+            if j > 0:
+                # U_j[:, c] = B_j[:, c] + Ad^T X[:, c], carried inwards
+                y0, y1, y2, y3, y4, y5 = _ad_t(work, j, x0, x1, x2, x3, x4, x5)
+                _carry_inwards(work, j, c, work[j, b + c] + y0, work[j, b + 3 + c] + y1,
+                               work[j, b + 6 + c] + y2, work[j, b + 9 + c] + y3,
+                               work[j, b + 12 + c] + y4, work[j, b + 15 + c] + y5, mz)
+        if j == 0:
+            break
+        # composite inertia of sections j..n-1 about section j's base: its own plus
+        # R Ic R^T + m (|P|^2 I - P P^T) + 2 (P . hr) I - P hr^T - hr P^T, hr = R h
+        r = _WR1
+        r00, r01, r02 = work[j, r], work[j, r + 1], work[j, r + 2]
+        r10, r11, r12 = work[j, r + 3], work[j, r + 4], work[j, r + 5]
+        r20, r21, r22 = work[j, r + 6], work[j, r + 7], work[j, r + 8]
+        p0, p1, p2 = work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2]
+        hr0 = r00 * h0 + r01 * h1 + r02 * h2
+        hr1 = r10 * h0 + r11 * h1 + r12 * h2
+        hr2 = r20 * h0 + r21 * h1 + r22 * h2
+        d = cm * (p0 * p0 + p1 * p1 + p2 * p2) + 2.0 * (p0 * hr0 + p1 * hr1 + p2 * hr2)
+        # A = R Ic (rows), then A R^T
+        a00 = r00 * i00 + r01 * i01 + r02 * i02
+        a01 = r00 * i01 + r01 * i11 + r02 * i12
+        a02 = r00 * i02 + r01 * i12 + r02 * i22
+        a10 = r10 * i00 + r11 * i01 + r12 * i02
+        a11 = r10 * i01 + r11 * i11 + r12 * i12
+        a12 = r10 * i02 + r11 * i12 + r12 * i22
+        a20 = r20 * i00 + r21 * i01 + r22 * i02
+        a21 = r20 * i01 + r21 * i11 + r22 * i12
+        a22 = r20 * i02 + r21 * i12 + r22 * i22
+        n00 = a00 * r00 + a01 * r01 + a02 * r02 - cm * p0 * p0 - 2.0 * p0 * hr0 + d
+        n01 = a00 * r10 + a01 * r11 + a02 * r12 - cm * p0 * p1 - p0 * hr1 - hr0 * p1
+        n02 = a00 * r20 + a01 * r21 + a02 * r22 - cm * p0 * p2 - p0 * hr2 - hr0 * p2
+        n11 = a10 * r10 + a11 * r11 + a12 * r12 - cm * p1 * p1 - 2.0 * p1 * hr1 + d
+        n12 = a10 * r20 + a11 * r21 + a12 * r22 - cm * p1 * p2 - p1 * hr2 - hr1 * p2
+        n22 = a20 * r20 + a21 * r21 + a22 * r22 - cm * p2 * p2 - 2.0 * p2 * hr2 + d
+        i00, i01, i02 = n00 + work[j, li], n01 + work[j, li + 1], n02 + work[j, li + 2]
+        i11, i12, i22 = n11 + work[j, li + 4], n12 + work[j, li + 5], n22 + work[j, li + 8]
+        h0 = work[j, _WLH] + cm * p0 + hr0
+        h1 = work[j, _WLH + 1] + cm * p1 + hr1
+        h2 = work[j, _WLH + 2] + cm * p2 + hr2
+        cm = cm + work[j, _WLM]
 
 
 @jit
@@ -614,7 +654,7 @@ def _solve_blocks(n, mz, rhs, out):
 
 # --------------------------------------------------------------------------- public kernels
 @jit
-def _self_blocks(P, q, qd, tau, h, work, mz, rhs, moving, forces):
+def _self_blocks(P, q, qd, tau, h, work, mz, rhs, forces):
     """Each section's own (one-section) terms: the diagonal blocks of mz (the rest zeroed)
     and, if `forces`, rhs[3j:3j+3] = (one-section right-hand side) - rhs[3j:3j+3]."""
     n = P.shape[0]
@@ -622,11 +662,10 @@ def _self_blocks(P, q, qd, tau, h, work, mz, rhs, moving, forces):
         for k in range(3 * n):
             mz[i, k] = 0.0
     for j in range(n):
-        wk = work[j]
         o = 3 * j
         _, _, _, fu, fv, fs, m00, m01, m02, m11, m12, m22 = section_rhs(
-            P[j], q[o:o + 3], qd[o:o + 3], tau[o:o + 3], h[o:o + 3], wk[_WF:_WF + 3],
-            wk[_WG], wk[_WG + 1], wk[_WG + 2], forces and j == n - 1)
+            P[j], q, qd, tau, h, o, work[j, _WF], work[j, _WF + 1], work[j, _WF + 2],
+            work[j, _WG], work[j, _WG + 1], work[j, _WG + 2], forces and j == n - 1)
         if forces:
             rhs[o] = fu - rhs[o]
             rhs[o + 1] = fv - rhs[o + 1]
@@ -658,8 +697,8 @@ def forward_dynamics(P, q, qd, tau, h, f_tip, qdd, work, mz):
     _forward_pass(P, q, qd, work, True, True)
     # coupling forces (with the tip force's wrench) into qdd, then rhs = own terms - them
     _backward_forces(work, n, True, qdd)
-    _self_blocks(P, q, qd, tau, h, work, mz, qdd, True, True)
-    _coupling_inertia(work, n, mz, work[0, _WCOMP:_WCOMP + 13])
+    _self_blocks(P, q, qd, tau, h, work, mz, qdd, True)
+    _coupling_inertia(work, n, mz)
     _solve_blocks(n, mz, qdd, qdd)
     for j in range(n):
         r = P[j, P_R]
@@ -702,8 +741,8 @@ def mass_gravity_into(P, q, work, mz, mq, gq):
         work[0, _WF + i] = 0.0
     _forward_pass(P, q, q, work, True, False)
     _backward_forces(work, n, False, gq)      # coupling gravity, z coordinates
-    _self_blocks(P, q, q, q, q, work, mz, gq, False, False)
-    _coupling_inertia(work, n, mz, work[0, _WCOMP:_WCOMP + 13])
+    _self_blocks(P, q, q, q, q, work, mz, gq, False)
+    _coupling_inertia(work, n, mz)
     for j in range(n):
         p = P[j]
         o = 3 * j
