@@ -55,14 +55,15 @@ import numba as nb
 import numpy as np
 
 from . import _series
-from .dynamics import (coefficients_g, coriolis_matrix as _coriolis_one, hysteresis_rate_into,
-                       section_rhs, velocity_product_into as _velocity_product_one, z_to_q_into)
+from .dynamics import (coefficients_g, coriolis_matrix as _coriolis_one,
+                       hysteresis_rate_into as _hysteresis_one, section_rhs, velocity_product_into as _velocity_product_one, z_to_q_into)
 from .kinematics import _COSB, _SINB, _SQ3, n_terms, shape_scalars, solve3_scalars, z_of_q
 from .parameters import P_G, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["forward_dynamics", "forward_dynamics_alloc", "mass_matrix", "gravity_vector",
            "coriolis_matrix", "velocity_product", "hysteresis_rate", "potential_energy",
-           "mass_gravity_into", "coupling_forces_into", "workspace", "NWORK"]
+           "mass_gravity_into", "coupling_forces_into", "hysteresis_rate_into", "workspace",
+           "NWORK"]
 
 jit = nb.njit(cache=True, error_model="numpy")
 
@@ -708,12 +709,10 @@ def forward_dynamics(P, q, qd, tau, h, f_tip, qdd, work, mz):
             qdd[o + i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
 
 
-@jit
 def forward_dynamics_alloc(P, q, qd, tau, h, f_tip):
-    """Allocating form of `forward_dynamics`; returns qdd (3N,)."""
-    n = P.shape[0]
-    work, mz = np.zeros((n, NWORK)), np.zeros((3 * n, 3 * n))
-    qdd = np.empty(3 * n)
+    """Allocating form of `forward_dynamics` (plain Python around the kernel); qdd (3N,)."""
+    work, mz = workspace(P.shape[0])
+    qdd = np.empty(3 * P.shape[0])
     forward_dynamics(P, q, qd, tau, h, f_tip, qdd, work, mz)
     return qdd
 
@@ -781,21 +780,22 @@ def _self_gravity(p, u, v, s, gx, gy, gz):
     return from_coeffs[11], from_coeffs[12], from_coeffs[13]
 
 
-@jit
+# The allocating conveniences below are plain Python around the allocation-free kernels: each
+# extra compiled entry point would re-optimise the whole inlined recursion (tens of seconds of
+# cold compilation apiece) for functions that are not on any hot path.
 def mass_matrix(P, q):
     """M(q) (3N, 3N) [kg]."""
     n = P.shape[0]
-    work, mz = np.zeros((n, NWORK)), np.zeros((3 * n, 3 * n))
+    work, mz = workspace(n)
     mq, gq = np.empty((3 * n, 3 * n)), np.empty(3 * n)
     mass_gravity_into(P, q, work, mz, mq, gq)
     return mq
 
 
-@jit
 def gravity_vector(P, q):
     """G(q) = dV/dq (3N,) [N]."""
     n = P.shape[0]
-    work, mz = np.zeros((n, NWORK)), np.zeros((3 * n, 3 * n))
+    work, mz = workspace(n)
     mq, gq = np.empty((3 * n, 3 * n)), np.empty(3 * n)
     mass_gravity_into(P, q, work, mz, mq, gq)
     return gq
@@ -816,31 +816,30 @@ def coupling_forces_into(P, q, qd, work, out):
         _z_to_q_force(P[j], out[o], out[o + 1], out[o + 2], out, o)
 
 
-@jit
 def velocity_product(P, q, qd):
-    """C(q, qd) qd (3N,) [N] (Coriolis and centrifugal forces)."""
+    """C(q, qd) qd (3N,) [N] (Coriolis and centrifugal forces): each section's one-section
+    closed form (`dynamics.velocity_product_into`) plus the coupling (`coupling_forces_into`)."""
     n = P.shape[0]
-    work = np.zeros((n, NWORK))
+    work, _ = workspace(n)
     out = np.empty(3 * n)
     own = np.empty(3)
     coupling_forces_into(P, q, qd, work, out)
     for j in range(n):
         o = 3 * j
-        _velocity_product_one(P[j], q[o:o + 3], qd[o:o + 3], own)
-        for i in range(3):
-            out[o + i] = own[i] + out[o + i]
+        _velocity_product_one(P[j], np.ascontiguousarray(q[o:o + 3]),
+                              np.ascontiguousarray(qd[o:o + 3]), own)
+        out[o:o + 3] = own + out[o:o + 3]
     return out
 
 
-@jit
 def coriolis_matrix(P, q, qd):
     """Full Christoffel matrix C(q, qd) (3N, 3N) [kg/s] (paper Eq. 8 with 3N coordinates).
 
     Diagonal blocks: each section's one-section Christoffel matrix (`dynamics.coriolis_matrix`,
     so N = 1 is bit for bit `Arm.coriolis_matrix`). Coupling: the Christoffel symbols are
     symmetric in their velocity indices and c(qd) = C_c(q, qd) qd is quadratic, so by
-    polarisation C_c[:, k] = (c(qd + t e_k) - c(qd - t e_k)) / (4 t) exactly (t > 0 any scale;
-    rounding only).
+    polarisation C_c[:, k] = (c(qd + t e_k) - c(qd - t e_k)) / (4 t) exactly for any t > 0
+    (t = |qd|; rounding only, no truncation).
     """
     n = P.shape[0]
     m = 3 * n
@@ -849,36 +848,35 @@ def coriolis_matrix(P, q, qd):
         o = 3 * j
         out[o:o + 3, o:o + 3] = _coriolis_one(P[j], np.ascontiguousarray(q[o:o + 3]),
                                               np.ascontiguousarray(qd[o:o + 3]))
-    if n == 1:
+    t = float(np.sqrt(qd @ qd))
+    if n == 1 or t == 0.0:
         return out
-    work = np.zeros((n, NWORK))
+    work, _ = workspace(n)
     cp, cm = np.empty(m), np.empty(m)
-    t = 0.0
-    for i in range(m):
-        t += qd[i] * qd[i]
-    t = np.sqrt(t)
-    if t == 0.0:
-        return out
-    x = qd.copy()
+    x = np.array(qd, dtype=np.float64)
     for k in range(m):
         x[k] = qd[k] + t
         coupling_forces_into(P, q, x, work, cp)
         x[k] = qd[k] - t
         coupling_forces_into(P, q, x, work, cm)
         x[k] = qd[k]
-        for i in range(m):
-            out[i, k] += (cp[i] - cm[i]) / (4.0 * t)
+        out[:, k] += (cp - cm) / (4.0 * t)
     return out
 
 
 @jit
-def hysteresis_rate(P, qd, h):
-    """Bouc–Wen hdot (3N,) [N/s], each section with its own alpha_h, beta_h, gamma_h."""
-    n = P.shape[0]
-    out = np.empty(3 * n)
-    for j in range(n):
+def hysteresis_rate_into(P, qd, h, out):
+    """Bouc–Wen hdot (3N,) [N/s] into out, each section with its own alpha_h, beta_h, gamma_h
+    (`dynamics.hysteresis_rate_into` per section)."""
+    for j in range(P.shape[0]):
         o = 3 * j
-        hysteresis_rate_into(P[j], qd[o:o + 3], h[o:o + 3], out[o:o + 3])
+        _hysteresis_one(P[j], qd[o:o + 3], h[o:o + 3], out[o:o + 3])
+
+
+def hysteresis_rate(P, qd, h):
+    """Bouc–Wen hdot (3N,) [N/s]."""
+    out = np.empty(3 * P.shape[0])
+    hysteresis_rate_into(P, qd, h, out)
     return out
 
 
