@@ -66,6 +66,9 @@ __all__ = ["forward_dynamics", "forward_dynamics_alloc", "mass_matrix", "gravity
            "NWORK"]
 
 jit = nb.njit(cache=True, error_model="numpy")
+#: helpers inlined at numba-IR level: a njit-to-njit call with array arguments costs tens of
+#: nanoseconds here, as much as the helper's arithmetic
+jit_inline = nb.njit(cache=True, error_model="numpy", inline="always")
 
 
 # --------------------------------------------------------------------------- moment series
@@ -425,7 +428,7 @@ def _end_plate(u, v, s, ud, vd, sd, work, j):
         work[j + 1, b + 2] = r02 * a0 + r12 * a1 + r22 * a2
 
 
-@jit
+@jit_inline
 def _zstate(p, q, qd, j, work):
     """z_j and zd_j of section j from the stacked q, qd; z stored in row j."""
     ir = 1.0 / p[P_R]
@@ -440,7 +443,7 @@ def _zstate(p, q, qd, j, work):
     return u, v, s, ud, vd, sd
 
 
-@jit
+@jit_inline
 def _forward_pass(P, q, qd, work, gravity, moving):
     """Coupling terms of every section, base to tip, into `work` (see `_section_coupling`),
     with each section's base motion (rows _WST), gravity and tip force in its own base frame
@@ -467,14 +470,14 @@ def _forward_pass(P, q, qd, work, gravity, moving):
                 work[j, _WP1], work[j, _WP1 + 1], work[j, _WP1 + 2] = s * S1 * u, s * S1 * v, s * S2
 
 
-@jit
+@jit_inline
 def _set_base(P, f_tip, work):
     for i in range(3):
         work[0, _WG + i] = P[0, P_G + i]
         work[0, _WF + i] = f_tip[i]
 
 
-@jit
+@jit_inline
 def _backward_forces(work, n, tip, out):
     """Backward pass over the wrenches: out[3j:3j+3] = F_z,j + J_E,j^T W_{j+1} (z coordinates).
 
@@ -511,7 +514,7 @@ def _backward_forces(work, n, tip, out):
         w5 += work[j, _WFV + 5]
 
 
-@jit
+@jit_inline
 def _ad_t(work, j, w0, w1, w2, w3, w4, w5):
     """Ad^T (f, n) = (R f, P x R f + R n): a wrench at section j's end plate (in its frame)
     as a wrench at the section's base, R = R(1), P = P(1) of section j."""
@@ -526,7 +529,7 @@ def _ad_t(work, j, w0, w1, w2, w3, w4, w5):
     return f0, f1, f2, n0 + t0, n1 + t1, n2 + t2
 
 
-@jit
+@jit_inline
 def _carry_inwards(work, j, c, u0, u1, u2, u3, u4, u5, mz):
     """M[k-block, 3j + c] = J_E,k^T F for k < j, carrying the wrench F = (u0..u5) from the
     base of section j inwards (F <- Ad_k^T F); the symmetric entries too."""
@@ -621,7 +624,7 @@ def _coupling_inertia(work, n, mz):
         cm = cm + work[j, _WLM]
 
 
-@jit
+@jit_inline
 def _solve_blocks(n, mz, rhs, out):
     """Solve mz out = rhs (3n) by block Gaussian elimination from the tip inwards, with 3x3
     adjugate solves; mz and rhs are overwritten. For n = 1 this is one `solve3_scalars`."""
@@ -654,7 +657,7 @@ def _solve_blocks(n, mz, rhs, out):
 
 
 # --------------------------------------------------------------------------- public kernels
-@jit
+@jit_inline
 def _self_blocks(P, q, qd, tau, h, work, mz, rhs, forces):
     """Each section's own (one-section) terms: the diagonal blocks of mz (the rest zeroed)
     and, if `forces`, rhs[3j:3j+3] = (one-section right-hand side) - rhs[3j:3j+3]."""
