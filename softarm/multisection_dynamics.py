@@ -56,7 +56,8 @@ import numpy as np
 
 from . import _series
 from .dynamics import (coefficients_g, coriolis_matrix as _coriolis_one,
-                       hysteresis_rate_into as _hysteresis_one, section_rhs, velocity_product_into as _velocity_product_one, z_to_q_into)
+                       hysteresis_rate_into as _hysteresis_one, section_rhs,
+                       velocity_product_into as _velocity_product_one, z_to_q_into)
 from .kinematics import _COSB, _SINB, _SQ3, n_terms, shape_scalars, solve3_scalars, z_of_q
 from .parameters import P_G, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
@@ -109,7 +110,8 @@ def _moments(x):
     n = n_terms(x, _DCUTS)
     k = n - 1
     t = _MOM
-    c0, c1, c2, c3, c4, c5, c6, c7 = t[k, 0], t[k, 1], t[k, 2], t[k, 3], t[k, 4], t[k, 5], t[k, 6], t[k, 7]
+    c0, c1, c2, c3 = t[k, 0], t[k, 1], t[k, 2], t[k, 3]
+    c4, c5, c6, c7 = t[k, 4], t[k, 5], t[k, 6], t[k, 7]
     c8, c9, c10, c11, c12, c13, c14, c15 = (t[k, 8], t[k, 9], t[k, 10], t[k, 11], t[k, 12],
                                             t[k, 13], t[k, 14], t[k, 15])
     for k in range(n - 2, -1, -1):
@@ -296,8 +298,9 @@ def _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, end):
     dBu1 = dbw + (ud * bS + u * dbS) * wu1 + u * bS * wd1 - (vd * bR + v * dbR) * v - v * bR * vd
     dBu2 = -(vd * bE + v * dbE)
     kx = 2.0 * u
-    dub0 = kx * bw_x * wd0 + (kx * bS_x * sig + bS * ud) * wu0 + (kx * bR_x * kap + bR * vd) * u + bR * kap
-    dub1 = kx * bw_x * wd1 + (kx * bS_x * sig + bS * ud) * wu1 + bS * sig + (kx * bR_x * kap + bR * vd) * v
+    cs, cr = kx * bS_x * sig + bS * ud, kx * bR_x * kap + bR * vd
+    dub0 = kx * bw_x * wd0 + cs * wu0 + cr * u + bR * kap
+    dub1 = kx * bw_x * wd1 + cs * wu1 + bS * sig + cr * v
     dub2 = kx * bE_x * kap + bE * vd
     qu = 0.5 * (kx * al_x * oo + kx * be_x * orho * orho) + be * orho * O0 \
         + kx * ga_x * orho * O2 + ga * O0 * O2 + 0.5 * kx * de_x * O2 * O2
@@ -309,8 +312,9 @@ def _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, end):
     dBv1 = (vd * bS + v * dbS) * wu1 + v * bS * wd1 + (ud * bR + u * dbR) * v + u * bR * vd
     dBv2 = ud * bE + u * dbE
     kx = 2.0 * v
-    dvb0 = kx * bw_x * wd0 + (kx * bS_x * sig + bS * vd) * wu0 - bS * sig + (kx * bR_x * kap - bR * ud) * u
-    dvb1 = kx * bw_x * wd1 + (kx * bS_x * sig + bS * vd) * wu1 + (kx * bR_x * kap - bR * ud) * v + bR * kap
+    cs, cr = kx * bS_x * sig + bS * vd, kx * bR_x * kap - bR * ud
+    dvb0 = kx * bw_x * wd0 + cs * wu0 - bS * sig + cr * u
+    dvb1 = kx * bw_x * wd1 + cs * wu1 + cr * v + bR * kap
     dvb2 = kx * bE_x * kap - bE * ud
     qv = 0.5 * (kx * al_x * oo + kx * be_x * orho * orho) + be * orho * O1 \
         + kx * ga_x * orho * O2 + ga * O1 * O2 + 0.5 * kx * de_x * O2 * O2
@@ -404,8 +408,9 @@ def _end_plate(u, v, s, ud, vd, sd, work, j):
     ot0 = r00 * O0 + r10 * O1 + r20 * O2
     ot1 = r01 * O0 + r11 * O1 + r21 * O2
     ot2 = r02 * O0 + r12 * O1 + r22 * O2
-    work[j + 1, _WST + 0], work[j + 1, _WST + 1], work[j + 1, _WST + 2] = vt0 + vr0, vt1 + vr1, vt2 + vr2
-    work[j + 1, _WST + 3], work[j + 1, _WST + 4], work[j + 1, _WST + 5] = ot0 + om0, ot1 + om1, ot2 + om2
+    nx = j + 1
+    work[nx, _WST], work[nx, _WST + 1], work[nx, _WST + 2] = vt0 + vr0, vt1 + vr1, vt2 + vr2
+    work[nx, _WST + 3], work[nx, _WST + 4], work[nx, _WST + 5] = ot0 + om0, ot1 + om1, ot2 + om2
     t0, t1, t2 = _cross(aO0, aO1, aO2, P0, P1, P2)
     e0, e1, e2 = aV0 + t0 + pb0, aV1 + t1 + pb1, aV2 + t2 + pb2
     a0 = r00 * e0 + r10 * e1 + r20 * e2
@@ -414,12 +419,16 @@ def _end_plate(u, v, s, ud, vd, sd, work, j):
     # - w_r x v_r - w_r x Vt + Omt x v_r
     t0, t1, t2 = _cross(om0, om1, om2, vr0 + vt0, vr1 + vt1, vr2 + vt2)
     r0, r1, r2 = _cross(ot0, ot1, ot2, vr0, vr1, vr2)
-    work[j + 1, _WST + 6], work[j + 1, _WST + 7], work[j + 1, _WST + 8] = a0 - t0 + r0, a1 - t1 + r1, a2 - t2 + r2
+    work[nx, _WST + 6] = a0 - t0 + r0
+    work[nx, _WST + 7] = a1 - t1 + r1
+    work[nx, _WST + 8] = a2 - t2 + r2
     a0 = r00 * aO0 + r10 * aO1 + r20 * aO2
     a1 = r01 * aO0 + r11 * aO1 + r21 * aO2
     a2 = r02 * aO0 + r12 * aO1 + r22 * aO2
     t0, t1, t2 = _cross(om0, om1, om2, ot0, ot1, ot2)
-    work[j + 1, _WST + 9], work[j + 1, _WST + 10], work[j + 1, _WST + 11] = a0 + omd0 - t0, a1 + omd1 - t1, a2 + omd2 - t2
+    work[nx, _WST + 9] = a0 + omd0 - t0
+    work[nx, _WST + 10] = a1 + omd1 - t1
+    work[nx, _WST + 11] = a2 + omd2 - t2
     # gravity and the tip force, rotated into the next base: R(1)^T x
     for b in (_WG, _WF):
         a0, a1, a2 = work[j, b], work[j, b + 1], work[j, b + 2]
