@@ -55,15 +55,15 @@ import numba as nb
 import numpy as np
 
 from . import _series
-from .dynamics import (coefficients_g, coriolis_matrix as _coriolis_one,
-                       hysteresis_rate_into as _hysteresis_one, section_rhs,
-                       velocity_product_into as _velocity_product_one, z_to_q_into)
+from .dynamics import (_state_terms, coefficients_g, coriolis_matrix as _coriolis_one,
+                       hysteresis_rate_into as _hysteresis_one, section_rhs, z_to_q_into)
 from .kinematics import _COSB, _SINB, _SQ3, n_terms, shape_scalars, solve3_scalars, z_of_q
 from .parameters import P_G, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["forward_dynamics", "forward_dynamics_alloc", "mass_matrix", "gravity_vector",
            "coriolis_matrix", "velocity_product", "hysteresis_rate", "potential_energy",
-           "mass_gravity_into", "coupling_forces_into", "hysteresis_rate_into", "workspace",
+           "mass_gravity_into", "coupling_forces_into", "velocity_product_into",
+           "hysteresis_rate_into", "workspace",
            "NWORK"]
 
 jit = nb.njit(cache=True, error_model="numpy")
@@ -828,19 +828,31 @@ def coupling_forces_into(P, q, qd, work, out):
         _z_to_q_force(P[j], out[o], out[o + 1], out[o + 2], out, o)
 
 
-def velocity_product(P, q, qd):
-    """C(q, qd) qd (3N,) [N] (Coriolis and centrifugal forces): each section's one-section
-    closed form (`dynamics.velocity_product_into`) plus the coupling (`coupling_forces_into`)."""
-    n = P.shape[0]
-    work, _ = workspace(n)
-    out = np.empty(3 * n)
-    own = np.empty(3)
+@jit
+def velocity_product_into(P, q, qd, work, out):
+    """C(q, qd) qd (3N,) [N] into out; allocation-free (scratch work from `workspace`).
+
+    Each section's one-section closed form (as `dynamics.velocity_product_into`) plus the
+    coupling (`coupling_forces_into`); N = 1 is bit for bit the one-section result. C(q, qd) v
+    for another vector v (the AP law's C v) is (c(qd + v) - c(qd - v)) / 4, c = this.
+    """
     coupling_forces_into(P, q, qd, work, out)
-    for j in range(n):
+    for j in range(P.shape[0]):
+        p = P[j]
         o = 3 * j
-        _velocity_product_one(P[j], np.ascontiguousarray(q[o:o + 3]),
-                              np.ascontiguousarray(qd[o:o + 3]), own)
-        out[o:o + 3] = own + out[o:o + 3]
+        hu, hv, hs = _state_terms(p, q, qd, o, 0.0, 0.0, 0.0)[10:13]
+        ir = 1.0 / p[P_R]
+        ku, kv = ir / 3.0, ir / _SQ3
+        out[o] = (-2.0 * ku * hu + hs / 3.0) + out[o]
+        out[o + 1] = (ku * hu - kv * hv + hs / 3.0) + out[o + 1]
+        out[o + 2] = (ku * hu + kv * hv + hs / 3.0) + out[o + 2]
+
+
+def velocity_product(P, q, qd):
+    """C(q, qd) qd (3N,) [N] (Coriolis and centrifugal forces)."""
+    work, _ = workspace(P.shape[0])
+    out = np.empty(3 * P.shape[0])
+    velocity_product_into(P, q, qd, work, out)
     return out
 
 

@@ -11,6 +11,7 @@ from scipy import integrate
 
 import reference_multisection as rms
 from softarm import Arm, MultiSectionArm
+from softarm import dynamics as dyn
 from softarm import multisection_dynamics as msd
 from tolerances import ENERGY_DRIFT, EXACT, FINITE_DIFF, QUADRATURE
 
@@ -59,6 +60,9 @@ def test_one_section_is_bit_for_bit_the_arm(arm):
         assert np.array_equal(ms.gravity_vector(q), arm.gravity_vector(q))
         assert np.array_equal(ms.coriolis_matrix(q, qd), arm.coriolis_matrix(q, qd))
         assert np.array_equal(ms.hysteresis_rate(qd, h), arm.hysteresis_rate(qd, h))
+        own = np.empty(3)
+        dyn.velocity_product_into(arm.vector, q, qd, own)
+        assert np.array_equal(ms.velocity_product(q, qd), own)
 
 
 # ------------------------------------------------------------------ against the reference
