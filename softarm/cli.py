@@ -82,7 +82,7 @@ def _load_rig_option(value):
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
               help="Worker processes.")
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
-              help="Truth plant: a preset (paper-rig, nominal) or a TOML file.")
+              help="Truth plant: a preset (paper-rig = the calibrated twin, paper-rig-idealised, nominal) or a TOML file.")
 def paper(out_dir, duration, seed, jobs, rig):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
@@ -146,13 +146,13 @@ def _print_summary(results):
 def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir):
     """Run one tracking scenario of the study with the same outputs as `softarm paper`."""
     from .parameters import Arm
-    from .plant import RigModel
+    from .plant import PRESETS, RigModel
     from .reports import write_study
     from .study import Scenario, run_study
 
     _check_duration(duration)
     rig_model = _load_rig_option(rig)
-    if model in ("nominal", "paper-rig"):
+    if model in PRESETS:
         arm = RigModel.preset(model).arm
     else:
         try:

@@ -36,7 +36,7 @@ __all__ = ["Limits", "RigModel", "NX", "plant_rhs", "rk4_step", "PRESETS", "load
            "static_equilibrium"]
 
 NX = 18
-PRESETS = ("nominal", "paper-rig")
+PRESETS = ("nominal", "paper-rig", "paper-rig-idealised")
 
 jit = nb.njit(cache=True, error_model="numpy")
 
@@ -100,7 +100,8 @@ class RigModel:
     # --------------------------------------------------------------- presets and TOML
     @classmethod
     def preset(cls, name: str) -> "RigModel":
-        """A preset shipped with softarm: ``nominal`` or ``paper-rig``."""
+        """A preset shipped with softarm: ``nominal``, ``paper-rig`` (the digital twin, a fit to
+        the paper's Table II) or ``paper-rig-idealised`` (the rig before the twin)."""
         if name not in PRESETS:
             raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}")
         text = resources.files("softarm.presets").joinpath(f"{name}.toml").read_text()
