@@ -498,6 +498,80 @@ def _parameter_tables(results, settings: dict) -> str:
     return "<div class=params>" + "".join(out) + "</div>"
 
 
+def twin_provenance() -> dict | None:
+    """What the shipped ``paper-rig`` twin is: its calibration and the held-out experiment.
+
+    Reads ``softarm/data/paper-rig-{fit,holdout}.{json,csv}`` (the ``calibration.json`` and
+    ``calibration.csv`` of the two runs of ``softarm calibrate`` that docs/calibration.md
+    lists); None if they are not shipped.
+    """
+    import csv
+    from importlib import resources
+
+    out = {}
+    data = resources.files("softarm").joinpath("data")
+    for key in ("fit", "holdout"):
+        try:
+            meta = json.loads(data.joinpath(f"paper-rig-{key}.json").read_text())
+            rows = list(csv.DictReader(data.joinpath(f"paper-rig-{key}.csv").read_text()
+                                       .splitlines()))
+        except (FileNotFoundError, OSError, ValueError):
+            return None
+        out[key] = {"meta": meta, "cells": rows}
+    return out
+
+
+def _twin_cells(rows, esc) -> str:
+    def cell(r):
+        sim = "unstable" if r["stable_simulated"] != "yes" else f"{float(r['simulated_mm']):.2f}"
+        obs = "unstable" if r["stable_observed"] != "yes" else f"{float(r['observed_mm']):.2f}"
+        if r["stable_simulated"] == "yes" and r["stable_observed"] == "yes":
+            ratio = f"{float(r['simulated_mm']) / float(r['observed_mm']):.2f}"
+        else:
+            ratio = "both unstable" if r["stable_simulated"] == r["stable_observed"] else "stability differs"
+        return (f"<tr><td>{esc(r['label'])}</td><td>{obs}</td><td>{sim}</td><td>{ratio}</td>"
+                f"<td class=text>{'predicted (held out)' if r['held_out'] == 'yes' else 'fitted'}</td></tr>")
+    return ("<table><tr><th>data ID</th><th>paper [mm]</th><th>twin [mm]</th><th>twin / paper</th>"
+            "<th class=text>cell</th></tr>" + "".join(cell(r) for r in rows) + "</table>")
+
+
+def _twin_section(results) -> str:
+    """The report's account of the digital twin, when the runs used the shipped one."""
+    names = {r.meta.get("rig", {}).get("name") for r in results}
+    if names != {"paper-rig"}:
+        return ""
+    prov = twin_provenance()
+    if prov is None:
+        return ""
+    esc = html.escape
+    fit, hold = prov["fit"], prov["holdout"]
+    pars = "".join(
+        f"<tr><td>{esc(p['name'])}</td><td>{_fmt_value(p['start'])}</td>"
+        f"<td>{_fmt_value(fit['meta']['best'][p['name']])}</td>"
+        f"<td>[{_fmt_value(p['lower'])}, {_fmt_value(p['upper'])}]</td>"
+        f"<td class=text>{'yes' if i.get('pinned') else 'no'}</td>"
+        f"<td class=text>{esc(p['source'])}</td></tr>"
+        for p, i in zip(fit["meta"]["spec"]["free"], fit["meta"]["identifiability"]))
+    hpars = ", ".join(f"{esc(k)} = {_fmt_value(v)}" for k, v in hold["meta"]["best"].items())
+    return f"""<h2>The rig: a digital twin, fitted to Table II</h2>
+<p>The default rig <code>paper-rig</code> is a <b>fit</b>, not a measurement: the values below
+were calibrated by <code>softarm calibrate</code> (differential evolution over the same 12 closed
+loops this report runs) so that the simulated study reproduces the paper's Table II; everything
+else is the idealised rig <code>paper-rig-idealised</code> plus datasheet-class regulator
+effects. A fitted value absorbs whatever else the model lacks. Base rig
+<code>{esc(str(fit['meta']['spec'].get('base_rig')))}</code>, seed
+{esc(str(fit['meta']['settings'].get('seed')))}, {fit['meta']['settings'].get('duration_s')} s runs,
+budget {fit['meta']['settings'].get('budget')} evaluations, loss {fit['meta']['loss']:.3g}.</p>
+<table><tr><th>free parameter</th><th>start</th><th>fitted</th><th>bounds</th>
+<th class=text>pinned down</th><th class=text>source of the bounds</th></tr>{pars}</table>
+<p>Fitted cells (all 12 were used in the fit):</p>
+{_twin_cells(fit['cells'], esc)}
+<h3>Held out: fitted on the 1 rad/s cells alone, predicting the 3 rad/s cells</h3>
+<p>The same calibration with <code>--hold-out '*-3'</code> (fitted values: {hpars}). Its
+3 rad/s rows are predictions of cells it never saw:</p>
+{_twin_cells(hold['cells'], esc)}"""
+
+
 def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     from .viewer import asset
 
@@ -563,6 +637,7 @@ orange/green/purple, disks grey, payload brown on its string, tip trail in the c
 colour, desired path dashed, the desired tip ×), the runs side by side on one time slider,
 then the paper's tracking figure.</p>
 {"".join(sections)}
+{_twin_section(results)}
 <h2>Parameters used</h2>
 {_parameter_tables(results, settings)}
 <script type="application/json" id="softarm-viewer-data">{payload_json}</script>
