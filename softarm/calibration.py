@@ -192,10 +192,7 @@ def read_observed(path: str | Path) -> ObservedTable:
         if len(row) < len(header):
             raise ObservedTableError(f"{where}: {len(row)} fields, the header has {len(header)}")
         label = row[cols["label"]].strip()
-        try:
-            _check_label(label, f"{where} column 'label'")
-        except ObservedTableError:
-            raise
+        _check_label(label, f"{where} column 'label'")
         if label in seen:
             raise ObservedTableError(f"{where} column 'label': {label} is listed twice "
                                      f"(first on line {seen[label]})")
@@ -490,8 +487,9 @@ def resolve_free(names: str | Sequence[str] | None, rig: RigModel | str = DEFAUL
                  and (p.index is None or index is None)]
         if clash:
             raise ValueError(f"free parameters {clash[0]!r} and {name!r} both set {key}")
-        if reg.kind == "scale" and value == 0 or (isinstance(value, tuple) and reg.kind == "scale"
-                                                   and index is not None and value[index] == 0):
+        entries = (value if index is None else (value[index],)) if isinstance(value, tuple) \
+            else (value,)
+        if reg.kind == "scale" and all(v == 0 for v in entries):
             raise ValueError(f"free parameter {name!r}: a factor on a base value of 0 does "
                              "nothing; give value bounds instead")
         out.append(FreeParameter(name, table, fname, index, reg, value, src))

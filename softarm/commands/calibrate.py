@@ -15,7 +15,7 @@ __all__ = ["calibrate"]
 
 
 @click.command("calibrate")
-@click.argument("observed", metavar="OBSERVED.csv", required=False,
+@click.argument("observed", metavar="[OBSERVED.csv]", required=False,
                 type=click.Path(dir_okay=False))
 @click.option("--paper", is_flag=True,
               help="Fit the paper's Table II (shipped with softarm) instead of a file.")
