@@ -313,6 +313,35 @@ REGISTRY: dict[str, Bound] = {
         0.0, 0.05, "value", "s",
         "assumed: regulator pilot valve plus a few metres of 4 mm tubing (~10 ms per 3 m at the "
         "speed of sound)"),
+    # the rig effects of docs/simulated-rig.md (off in every preset but the twin)
+    "regulator.linearity": Bound(
+        -1.0, 1.0, "value", "% FS", "SMC ITV1000-series datasheet class: linearity within +-1 % FS"),
+    "regulator.hysteresis": Bound(
+        0.0, 1.0, "value", "% FS",
+        "SMC ITV1000-series datasheet class: hysteresis 0.5 % FS (up to 2x allowed, assumed)"),
+    "regulator.repeatability": Bound(
+        0.0, 1.0, "value", "% FS",
+        "SMC ITV1000-series datasheet class: repeatability +-0.5 % FS (up to 2x allowed, assumed)"),
+    "regulator.gain_error": Bound(
+        -2.0, 2.0, "value", "% FS", "assumed: per-valve gain within the datasheet's linearity "
+        "class, 2x; use gain_error[i] for one valve"),
+    "regulator.offset": Bound(
+        -1.0, 1.0, "value", "% FS", "assumed: per-valve zero offset, use offset[i] for one valve"),
+    "regulator.flow_max": Bound(
+        1e-4, 3.3e-3, "value", "m^3/s ANR",
+        "SMC ITV1000-series datasheet class: 200 L/min ANR = 3.3e-3 m^3/s at most; long or "
+        "narrow tubing restricts it (lower part assumed)"),
+    "actuator.area_ratio": Bound(
+        0.8, 1.35, "scale", "-",
+        "assumed: force per pressure of a fibre-reinforced pair relative to the model's "
+        "piston_area (which is itself assumed); use area_ratio[i] for one actuator"),
+    "actuator.friction_coulomb": Bound(
+        0.0, 4.0, "value", "N", "assumed: sleeve and string-guide friction, up to ~2 % of the "
+        "largest actuator force (130 N)"),
+    "actuator.friction_viscous": Bound(
+        0.0, 40.0, "value", "N s/m", "assumed: up to ~30 % of the identified damping"),
+    "actuator.dead_volume": Bound(
+        2e-6, 5e-5, "value", "m^3", "assumed: 0.2-4 m of 4 mm tubing and fittings"),
     "camera.latency": Bound(0.0, 0.1, "value", "s", "assumed"),
     "velocity_filter.cutoff_hz": Bound(5.0, 200.0, "value", "Hz", "assumed"),
 }
