@@ -101,10 +101,11 @@ def test_scene_from_log_reads_the_rig_reference_and_errors(run, log_path):
     err = scene.errors()
     np.testing.assert_allclose(err["actuator"], ref["actuator"], atol=1e-15)
     np.testing.assert_allclose(err["task"], ref["task"], atol=1e-12)
-    # the result itself gives the same scene, plus the logged payload position
+    # the result itself gives the same scene; the log carries the loose payload's position
     direct = Scene.from_result(run)
     np.testing.assert_array_equal(direct.q, scene.q)
-    assert direct.payload_pos is not None and scene.payload_pos is None
+    assert direct.payload_pos is not None and scene.payload_pos is not None
+    np.testing.assert_allclose(scene.payload_pos, direct.payload_pos, rtol=0, atol=1e-12)
 
 
 def test_scene_uses_logged_payload_columns(run, tmp_path):
