@@ -1,0 +1,53 @@
+"""The shipped digital twin (preset paper-rig): provenance files, the report's account of it."""
+
+import json
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from softarm.calibration import apply_free, resolve_free
+from softarm.plant import RigModel
+from softarm.reports import _twin_section, twin_provenance
+
+DATA = resources.files("softarm").joinpath("data")
+
+
+def test_twin_preset_is_the_fit_its_provenance_file_records():
+    meta = json.loads(DATA.joinpath("paper-rig-fit.json").read_text())
+    base = RigModel.from_toml("examples/twin-base.toml", base=None)
+    free = resolve_free([f"{p['name']}={p['lower']}:{p['upper']}" for p in meta["spec"]["free"]],
+                        base)
+    rebuilt = apply_free(base, free, [meta["best"][p.name] for p in free])
+    twin = RigModel.preset("paper-rig")
+    assert twin.arm == rebuilt.arm
+    assert twin.regulator == rebuilt.regulator and twin.actuator == rebuilt.actuator
+    # the preset file says what it is, next to every fitted value
+    text = resources.files("softarm.presets").joinpath("paper-rig.toml").read_text()
+    assert "FIT to the paper's" in text and text.count("# FITTED") == len(free)
+
+
+def test_idealised_preset_keeps_the_old_rig_with_every_effect_off():
+    ideal = RigModel.preset("paper-rig-idealised")
+    assert not ideal.regulator.has_static_errors and ideal.regulator.flow_max == 0
+    assert ideal.actuator.is_nominal
+    assert ideal.arm.piston_area == 2.5e-4 and ideal.arm.stiffness == (559.7, 522.0, 543.6)
+
+
+def test_report_section_lists_fitted_and_held_out_cells():
+    prov = twin_provenance()
+    assert prov is not None
+    held = [r for r in prov["holdout"]["cells"] if r["held_out"] == "yes"]
+    assert {r["label"] for r in held} == {f"{c}-{p}-3" for c in ("AP", "PDFL")
+                                         for p in ("F", "L2", "L5")}
+
+    class Run:
+        meta = {"rig": {"name": "paper-rig"}}
+    html = _twin_section([Run()])
+    assert "a digital twin, fitted to Table II" in html and "predicted (held out)" in html
+    for p in prov["fit"]["meta"]["spec"]["free"]:
+        assert p["name"] in html
+
+    class Other:
+        meta = {"rig": {"name": "my-rig"}}
+    assert _twin_section([Other()]) == ""
