@@ -48,15 +48,18 @@ class PyPD(PythonController):
         return 538.0 * q_ref + 3e3 * (q_ref - q) + 80.0 * (qd_ref - qd) + 1.5
 
 
-@pytest.mark.parametrize("controller, payload, omega", [
-    ("ap", Payload.loose(0.2), 3.0), ("pdfl", Payload.none(), 1.0), ("python", Payload.rigid(0.5), 1.0)])
-def test_lockstep_plant_and_policy_reproduce_simulate_bit_for_bit(controller, payload, omega):
-    """Read -> policy -> advance one period, in process: the same numbers as simulate()."""
+@pytest.mark.parametrize("controller, payload, omega, rig", [
+    ("ap", Payload.loose(0.2), 3.0, "paper-rig-idealised"), ("ap", Payload.loose(0.5), 3.0, "paper-rig"),
+    ("pdfl", Payload.none(), 1.0, "paper-rig"), ("python", Payload.rigid(0.5), 1.0, "paper-rig")])
+def test_lockstep_plant_and_policy_reproduce_simulate_bit_for_bit(controller, payload, omega, rig):
+    """Read -> policy -> advance one period, in process: the same numbers as simulate(), on
+    the idealised rig (where AP saturates at start) and on the twin (valve errors,
+    repeatability stream, friction)."""
     make = (lambda: PyPD(Arm.paper())) if controller == "python" else (lambda: make_controller(controller))
     duration, seed = 1.5, 3
-    plant = SimPlant("paper-rig", payload, seed=seed)
-    policy = TrackingPolicy(make(), Circle(omega=omega), "paper-rig", duration=duration).prepare()
-    sim = simulate(make(), "paper-rig", Circle(omega=omega), payload=payload, duration=duration,
+    plant = SimPlant(rig, payload, seed=seed)
+    policy = TrackingPolicy(make(), Circle(omega=omega), rig, duration=duration).prepare()
+    sim = simulate(make(), rig, Circle(omega=omega), payload=payload, duration=duration,
                    seed=seed)
     plant.reset()
     policy.reset()
@@ -76,7 +79,7 @@ def test_lockstep_plant_and_policy_reproduce_simulate_bit_for_bit(controller, pa
         ref = getattr(sim, name)
         assert np.array_equal(v, ref), f"{name}: max difference {np.max(np.abs(v - ref))}"
     assert np.array_equal(sat, sim.saturated)
-    if controller == "ap":
+    if rig == "paper-rig-idealised":
         assert sat.sum() > 0  # the comparison covered saturation too
 
 

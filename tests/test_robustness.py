@@ -19,7 +19,8 @@ def test_sampled_rigs_stay_within_spread_and_are_seeded():
 
 
 def test_zero_spread_reproduces_the_base_rig_result():
-    res = run_robustness(samples=2, spread=0.0, duration=5.0, omega=1.0, payload_kg=0.0)
+    res = run_robustness(samples=2, spread=0.0, duration=5.0, omega=1.0, payload_kg=0.0,
+                         rig="paper-rig-idealised")
     df = res.table
     ap = df[df.controller == "AP"]["mean_task_mm"].to_numpy()
     # same rig, different seeds only change sensor noise: nearly identical errors

@@ -80,10 +80,22 @@ def test_ap_adaptation_drives_stiffness_estimate_to_truth(sign):
 
 def test_integrator_refinement_tip_error_below_10um():
     kw = dict(payload=Payload.loose(0.5), duration=6.0)
-    a = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=1, **kw)
-    b = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=8, **kw)
+    a = simulate(AdaptivePassivity(), "paper-rig-idealised", Circle(omega=3.0), substeps=1, **kw)
+    b = simulate(AdaptivePassivity(), "paper-rig-idealised", Circle(omega=3.0), substeps=8, **kw)
     diff = np.abs(a.tip_true - b.tip_true).max()
     assert diff < 10e-6, f"tip differs by {diff * 1e6:.3f} um between dt and dt/8"
+
+
+def test_integrator_refinement_on_the_twin():
+    """The twin's Coulomb friction (tanh at 1 mm/s) is stiff near rest: the 1 ms step is off by
+    tens of um at the tip against 8 substeps (converged: 8 vs 32 agree to 0.01 um), and the
+    study's statistic by far less than its reporting precision."""
+    kw = dict(payload=Payload.loose(0.5), duration=6.0)
+    a = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=1, **kw)
+    b = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=8, **kw)
+    assert np.abs(a.tip_true - b.tip_true).max() < 60e-6
+    ma, mb = a.metrics()["mean_task_mm"], b.metrics()["mean_task_mm"]
+    assert abs(ma - mb) < 1e-3 * mb
 
 
 class PythonPDFL(PythonController):
@@ -174,7 +186,8 @@ def test_loose_payload_swings_relative_to_the_plate():
 
 def test_open_loop_rest_matches_static_equilibrium_with_payload():
     from softarm.plant import static_equilibrium
-    rig = RigModel.preset("paper-rig")
+    # the idealised rig: the twin's friction and valve errors move the rest point by design
+    rig = RigModel.preset("paper-rig-idealised")
     rig = rig.replace(arm=rig.arm.replace(hysteresis_alpha=0.0))
     t = np.arange(4000) * 1e-3
     p = np.tile([80e3, 60e3, 70e3], (t.size, 1))

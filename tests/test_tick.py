@@ -157,7 +157,8 @@ def test_policy_differentiates_a_fresh_sample_over_the_gap():
 
 def test_fractional_dead_time_is_the_same_in_simulator_and_identification():
     from softarm.identification import load_experiment, simulate_response
-    base = RigModel.preset("paper-rig")
+    # identification's model has no friction, area mismatch or repeatability noise
+    base = RigModel.preset("paper-rig-idealised")
     rig = base.replace(regulator=dataclasses.replace(base.regulator, dead_time=2.5e-3))
     t = np.arange(1500) * 1e-3
     pc = 1e5 + 4e4 * np.sin(np.outer(t, [4.0, 6.0, 9.0]))
