@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import click
 
 from ._version import __version__
+from .commands._options import (DURATION, DURATION_HELP, MAX_DURATION_S, OMEGA, PAYLOAD, SEED,
+                                SPREAD, TRANSIENT_S, out_dir_option_check)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -33,18 +36,19 @@ def bench(as_json: bool, quick: bool, only: tuple[str, ...]) -> None:
         click.echo(json.dumps(figures))
         return
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = Console()
     figures = b.run(only or None, quick=quick,
-                    progress=lambda name: console.print(f"[dim]running {name} …[/dim]"))
+                    progress=lambda name: console.print(f"[dim]running {escape(name)} …[/dim]"))
     table = Table(title=f"softarm {__version__} benchmarks")
     table.add_column("figure")
     table.add_column("value", justify="right")
     table.add_column("unit / meaning")
     for key, value in figures.items():
         text = f"{value:.4g}" if isinstance(value, float) else str(value)
-        table.add_row(key, text, b.UNITS.get(key, ""))
+        table.add_row(escape(key), escape(text), escape(b.UNITS.get(key, "")))
     console.print(table)
 
 
@@ -55,30 +59,38 @@ def _progress():
 
 
 #: start-up ramp + settling excluded from the statistics [s]
-_TRANSIENT = 3.0
+_TRANSIENT = TRANSIENT_S
 
 
 def _check_duration(duration: float) -> None:
-    if duration <= _TRANSIENT:
+    """For commands that take ``--duration`` as a plain float: the `DURATION` range."""
+    import math
+
+    if not (math.isfinite(duration) and _TRANSIENT < duration <= MAX_DURATION_S):
         raise click.BadParameter(
             f"must exceed the {_TRANSIENT:g} s transient (2 s start-up ramp + 1 s settling) that "
-            f"the error statistics leave out (got {duration:g})", param_hint="--duration")
+            f"the error statistics leave out, and be at most {MAX_DURATION_S:g} s "
+            f"(got {duration:g})", param_hint="--duration")
 
 
-def _load_rig_option(value):
+def _load_rig_option(value, hint: str = "--rig"):
     from .plant import load_rig
     try:
         return load_rig(value)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--rig") from None
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint=hint) from None
+
+
+def _simulation_error(exc: Exception, rig: str) -> click.ClickException:
+    """A simulation refused to start (no static equilibrium, ...): say so, naming the rig."""
+    return click.ClickException(f"cannot simulate on rig {rig!r}: {exc}")
 
 
 @main.command()
 @click.option("--out", "out_dir", default="paper-out", show_default=True,
               type=click.Path(file_okay=False), help="Output directory.")
-@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.5),
-              help="Simulated seconds per run.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Base random seed.")
+@click.option("--duration", default=20.0, show_default=True, type=DURATION, help=DURATION_HELP)
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Base random seed.")
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
               help="Worker processes.")
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
@@ -90,52 +102,61 @@ def paper(out_dir, duration, seed, jobs, rig):
     from .reports import orderings, write_study
     from .study import paper_scenarios, run_study
 
-    _check_duration(duration)
+    from .outputs import staged_dir
+
+    out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
     t0 = time.perf_counter()
     scenarios = paper_scenarios()
     with _progress() as bar:
         task = bar.add_task("simulating", total=len(scenarios))
-        results = run_study(scenarios, rig=rig_model, duration=duration, seed=seed, jobs=jobs,
-                            progress=lambda r: bar.advance(task))
+        try:
+            results = run_study(scenarios, rig=rig_model, duration=duration, seed=seed,
+                                jobs=jobs, progress=lambda r: bar.advance(task))
+        except ValueError as exc:
+            raise _simulation_error(exc, rig) from None
         task2 = bar.add_task("figures and report", total=1)
         settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "jobs": jobs}
-        written = write_study(results, out_dir, settings=settings, jobs=jobs)
+        with staged_dir(out_dir, "softarm paper") as stage:
+            written = write_study(results, stage, settings=settings, jobs=jobs)
         bar.advance(task2)
     _print_summary(results)
     for claim, holds, evidence in orderings(results):
         click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")
-    click.echo(f"wrote {len(written)} files to {out_dir}/ (report: {written['report.html']}) "
+    click.echo(f"wrote {len(written)} files to {out_dir}/ (report: "
+               f"{Path(out_dir) / written['report.html'].name}) "
                f"in {time.perf_counter() - t0:.1f} s")
 
 
 def _print_summary(results):
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from .reports import _paper_text
 
-    table = Table(title="mean task-space L2 error after the transient [mm]")
+    table = Table(title=escape("mean task-space L2 error after the transient [mm]"))
     for col in ("data ID", "simulated", "paper", "actuator", "saturated ticks", "status"):
         table.add_column(col, justify="right" if col not in ("data ID", "status") else "left")
     for r in results:
         m = r.metrics()
-        table.add_row(r.label, f"{m['mean_task_mm']:.2f}", _paper_text(r.label),
+        table.add_row(escape(r.label), f"{m['mean_task_mm']:.2f}", escape(_paper_text(r.label)),
                       f"{m['mean_actuator_mm']:.2f}", str(m["saturated_ticks"]),
-                      "ok" if r.stable else r.message)
+                      "ok" if r.stable else escape(str(r.message)))
     Console().print(table)
 
 
 @main.command()
 @click.option("--controller", type=click.Choice(["ap", "pdfl"], case_sensitive=False),
               default="ap", show_default=True)
-@click.option("--omega", default=1.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--omega", default=1.0, show_default=True, type=OMEGA,
+              help="Circle speed [rad/s] (> 0, at most 50).")
 @click.option("--payload", "payload_kg", default=0.0, show_default=True,
-              type=click.FloatRange(min=0.0), help="Payload mass [kg].")
+              type=PAYLOAD, help="Payload mass [kg] (0 .. 2).")
 @click.option("--loose/--rigid", default=True, show_default=True,
               help="Loosely attached (swinging) or rigid payload.")
-@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.5))
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--duration", default=20.0, show_default=True, type=DURATION, help=DURATION_HELP)
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Random seed.")
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
               help="Truth plant: preset or TOML file (values over paper-rig).")
 @click.option("--model", "model", default="nominal", show_default=True,
@@ -144,13 +165,17 @@ def _print_summary(results):
 @click.option("--out", "out_dir", default="track-out", show_default=True,
               type=click.Path(file_okay=False))
 def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir):
-    """Run one tracking scenario of the study with the same outputs as `softarm paper`."""
+    """Run one tracking scenario of the study with the same outputs as `softarm paper`.
+
+    The exit status is 1 when the run diverged (after its outputs are written).
+    """
+    from .outputs import staged_dir
     from .parameters import Arm
     from .plant import RigModel
     from .reports import write_study
     from .study import Scenario, run_study
 
-    _check_duration(duration)
+    out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
     if model in ("nominal", "paper-rig"):
         arm = RigModel.preset(model).arm
@@ -163,44 +188,54 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
     try:
         results = run_study([sc], rig=rig_model, model=arm, duration=duration, seed=seed)
     except ValueError as exc:
-        raise click.ClickException(str(exc)) from None
-    written = write_study(results, out_dir, settings={"duration_s": duration, "seed": seed,
-                                                      "rig": rig_model.name, "model": model})
+        raise _simulation_error(exc, rig) from None
+    with staged_dir(out_dir, "softarm track") as stage:
+        written = write_study(results, stage, settings={"duration_s": duration, "seed": seed,
+                                                        "rig": rig_model.name, "model": model})
     _print_summary(results)
     click.echo(f"wrote {len(written)} files to {out_dir}/")
     if not results[0].stable:
-        click.echo(results[0].message, err=True)
+        raise click.ClickException(f"{results[0].label} diverged: {results[0].message} (the "
+                                   f"outputs in {out_dir}/ show the run up to there)")
 
 
 @main.command()
-@click.option("--omega", default=3.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--omega", default=3.0, show_default=True, type=OMEGA,
+              help="Circle speed [rad/s] (> 0, at most 50).")
 @click.option("--payload", "payload_kg", default=0.5, show_default=True,
-              type=click.FloatRange(min=0.0), help="Payload mass [kg].")
+              type=PAYLOAD, help="Payload mass [kg] (0 .. 2).")
 @click.option("--loose/--rigid", default=True, show_default=True)
 @click.option("--samples", default=20, show_default=True, type=click.IntRange(min=1),
               help="Rigs drawn around the base rig.")
-@click.option("--spread", default=0.1, show_default=True, type=click.FloatRange(0.0, 0.9),
-              help="Relative half-width of the uniform parameter factors.")
-@click.option("--duration", default=10.0, show_default=True, type=click.FloatRange(min=0.5))
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--spread", default=0.1, show_default=True, type=SPREAD,
+              help="Relative half-width of the uniform parameter factors (0 .. 0.9).")
+@click.option("--duration", default=10.0, show_default=True, type=DURATION, help=DURATION_HELP)
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Random seed.")
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--rig", "rig", default="paper-rig", show_default=True)
 @click.option("--out", "out_dir", default="robustness-out", show_default=True,
               type=click.Path(file_okay=False))
 def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
+    from .outputs import staged_dir
     from .robustness import run_robustness
 
-    _check_duration(duration)
+    out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
     with _progress() as bar:
         task = bar.add_task("simulating", total=2 * samples)
-        res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose, samples=samples,
-                             spread=spread, rig=rig_model, duration=duration, seed=seed,
-                             jobs=jobs, progress=lambda: bar.advance(task))
-    res.save(out_dir)
+        try:
+            res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose,
+                                 samples=samples, spread=spread, rig=rig_model,
+                                 duration=duration, seed=seed, jobs=jobs,
+                                 progress=lambda: bar.advance(task))
+        except ValueError as exc:
+            raise _simulation_error(exc, rig) from None
+    with staged_dir(out_dir, "softarm robustness") as stage:
+        res.save(stage)
     click.echo(res.summary().to_string(float_format=lambda x: f"{x:.3g}"))
-    click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.png")
+    click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.json, "
+               "robustness.png")
 
 
 def _register_commands() -> None:

@@ -117,4 +117,4 @@ def test_bad_input_gives_clean_errors(tmp_path):
                                     str(tmp_path / "x.csv")])
     assert r.exit_code == 1 and "regulator minimum" in r.output
     r = CliRunner().invoke(excite, ["--rig", "no-such-rig", "--out", str(tmp_path / "x.csv")])
-    assert r.exit_code == 1 and "no-such-rig" in r.output
+    assert r.exit_code == 2 and "no-such-rig" in r.output and "--rig" in r.output

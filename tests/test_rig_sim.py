@@ -292,6 +292,12 @@ def test_cli_run_reports_an_unreachable_rig_clearly():
 def test_bench_rig_quick_reports_its_figures():
     from softarm.rig.experiment import BENCH_UNITS, bench_rig
 
-    f = bench_rig(quick=True, realtime=False)
+    import warnings
+
+    with warnings.catch_warnings():
+        # `softarm bench --quick` printed NaN errors and "no samples after the transient"
+        warnings.simplefilter("error", RuntimeWarning)
+        f = bench_rig(quick=True, realtime=False)
     assert set(BENCH_UNITS) <= set(f) and f["rig_stop_reason"] == "completed"
     assert f["rig_step_rtt_p50_us"] > 0 and math.isfinite(f["rig_jitter_p99_us"])
+    assert all(math.isfinite(v) for v in f.values() if isinstance(v, float)), f

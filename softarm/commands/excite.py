@@ -14,6 +14,9 @@ import math
 import click
 import numpy as np
 
+from ._options import (EXCITE_DURATION, MAX_DURATION_S, MAX_EXCITE_SAMPLES, RATE, SEED,
+                       FiniteFloat)
+
 __all__ = ["excite", "camera_track", "TRACKER_POSE"]
 
 _SIGNALS = {"chirp": "chirp", "multisine": "multisine", "steps": "step_train"}
@@ -76,21 +79,23 @@ def camera_track(t: np.ndarray, tip: np.ndarray, *, rate_hz: float, latency: flo
               show_default=True, help="Excitation signal.")
 @click.option("--actuator", type=click.Choice(["1", "2", "3", "all"]), default="1",
               show_default=True, help="Excited actuator (the others hold the offset).")
-@click.option("--offset", type=float, default=60.0, show_default=True,
+@click.option("--offset", type=FiniteFloat(0.0, 1e6, unit="kPa"), default=60.0, show_default=True,
               help="Mean pressure [kPa].")
-@click.option("--amplitude", type=float, default=50.0, show_default=True,
+@click.option("--amplitude", type=FiniteFloat(0.0, 1e6, unit="kPa"), default=50.0, show_default=True,
               help="Peak deviation from the offset [kPa].")
-@click.option("--f0", type=float, default=0.05, show_default=True,
+@click.option("--f0", type=FiniteFloat(0.0, 1e4, lo_open=True, unit="Hz"), default=0.05, show_default=True,
               help="Lowest frequency [Hz] (chirp start, multisine band).")
-@click.option("--f1", type=float, default=3.0, show_default=True,
+@click.option("--f1", type=FiniteFloat(0.0, 1e4, lo_open=True, unit="Hz"), default=3.0, show_default=True,
               help="Highest frequency [Hz] (chirp end, multisine band).")
-@click.option("--duration", type=float, default=60.0, show_default=True, help="Length [s].")
-@click.option("--rate", type=float, default=1000.0, show_default=True,
-              help="Loop and log rate [Hz].")
+@click.option("--duration", type=EXCITE_DURATION, default=60.0, show_default=True,
+              help=f"Length [s] (at most {MAX_DURATION_S:g}).")
+@click.option("--rate", type=RATE, default=1000.0, show_default=True,
+              help=f"Loop and log rate [Hz] (1 .. 10000; duration x rate at most "
+                   f"{MAX_EXCITE_SAMPLES:.0e} samples).")
 @click.option("--rig", "rig_spec", default="paper-rig", show_default=True,
               help="Rig preset name, or a TOML file giving the values that differ from "
                    "paper-rig.")
-@click.option("--seed", type=int, default=0, show_default=True,
+@click.option("--seed", type=SEED, default=0, show_default=True,
               help="Seed of every random draw (sensor noise, camera noise, multisine phases, "
                    "step order).")
 @click.option("--camera", is_flag=True,
@@ -105,10 +110,15 @@ def excite(signal, actuator, offset, amplitude, f0, f1, duration, rate, rig_spec
     from ..plant import load_rig
     from ..simulation import simulate_open_loop
 
+    if duration * rate > MAX_EXCITE_SAMPLES:
+        raise click.BadParameter(
+            f"--duration {duration:g} s at --rate {rate:g} Hz gives {duration * rate:.3g} "
+            f"samples; at most {MAX_EXCITE_SAMPLES:.0e} (shorten --duration or lower --rate)",
+            param_hint="--duration/--rate")
     try:
         rig = load_rig(rig_spec)
     except (ValueError, OSError) as exc:
-        raise click.ClickException(f"--rig {rig_spec}: {exc}") from None
+        raise click.BadParameter(str(exc), param_hint="--rig") from None
     kind = _SIGNALS[signal]
     params = {}
     if kind == "multisine":
@@ -130,7 +140,10 @@ def excite(signal, actuator, offset, amplitude, f0, f1, duration, rate, rig_spec
     if t.size < 2:
         raise click.ClickException(f"--duration {duration:g} s at --rate {rate:g} Hz gives "
                                    f"{t.size} sample(s); need at least 2")
-    res = simulate_open_loop(rig, t, p, seed=seed)
+    try:
+        res = simulate_open_loop(rig, t, p, seed=seed)
+    except ValueError as exc:
+        raise click.ClickException(f"cannot simulate on rig {rig_spec!r}: {exc}") from None
     cam = None
     extra_cam = None
     if camera:

@@ -57,6 +57,7 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
     """
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.markup import escape
     from rich.table import Table
 
     from ..identification import identify as run_identification
@@ -80,6 +81,7 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
         task = bar.add_task("reading logs and compiling …", total=None)
 
         def progress(info):
+            # (the description is markup too, but holds only numbers and fixed words)
             stage = "standard errors" if info["stage"] == "covariance" else "fitting"
             bar.update(task, description=f"{stage}: {info['nfev']} evaluations, "
                                          f"{info['njev']} Jacobians, cost {info['cost']:.6g}")
@@ -94,34 +96,37 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
     directory = Path(out) if out is not None else _default_out(logs[0])
     files = res.save(directory, figures=not no_figures)
 
-    table = Table(title=f"identified parameters ({len(res.experiments)} log(s), input "
-                        f"{input_}; {res.diagnostics['message']})")
+    table = Table(title=escape(f"identified parameters ({len(res.experiments)} log(s), input "
+                               f"{input_}; {res.diagnostics['message']})"))
     for col, just in (("parameter", "left"), ("estimate", "right"), ("± std. error", "right"),
                       ("(iid)", "right"), ("unit", "left"), ("initial", "right")):
         table.add_column(col, justify=just)
     for _, row in res.estimates.iterrows():
-        table.add_row(row["parameter"] + (" [at bound]" if row["at_bound"] else ""),
+        table.add_row(escape(str(row["parameter"]) + (" [at bound]" if row["at_bound"] else "")),
                       f"{row['estimate']:.6g}", f"{row['std_error']:.3g}",
-                      f"{row['std_error_iid']:.3g}", row["unit"], f"{row['initial']:.6g}")
+                      f"{row['std_error_iid']:.3g}", escape(str(row["unit"])),
+                      f"{row['initial']:.6g}")
     console.print(table)
     fit = Table(title="fit quality (measured vs simulated elongation)")
     for col in ("log", "channel", "NRMSE", "VAF %", "RMSE [mm]", "residual lag-1 autocorr."):
-        fit.add_column(col, justify="left" if col in ("log", "channel") else "right")
+        fit.add_column(escape(col), justify="left" if col in ("log", "channel") else "right")
     for _, row in res.fit.iterrows():
-        fit.add_row(row["experiment"], row["channel"], f"{row['nrmse']:.4f}",
+        fit.add_row(escape(str(row["experiment"])), escape(str(row["channel"])),
+                    f"{row['nrmse']:.4f}",
                     f"{row['vaf_percent']:.2f}", f"{1e3 * row['rmse_m']:.4f}",
                     f"{row['lag1_autocorrelation']:.2f}")
     console.print(fit)
     ratio = res.diagnostics["se_ratio_median"]
-    console.print("standard errors: autocorrelation-consistent (HAC, prewhitened Bartlett); "
-                  f"they are {ratio:.2f}x the white-residual ones (median)"
-                  + (" — the residuals are strongly autocorrelated: treat the iid column as "
-                     "optimistic" if ratio > 2 else ""))
+    console.print(escape("standard errors: autocorrelation-consistent (HAC, prewhitened "
+                         f"Bartlett); they are {ratio:.2f}x the white-residual ones (median)"
+                         + (" — the residuals are strongly autocorrelated: treat the iid "
+                            "column as optimistic" if ratio > 2 else "")))
     worst = float(res.fit["lag1_autocorrelation"].max())
     if worst > 0.9:
-        console.print(f"[yellow]the residuals are far from white (lag-1 autocorrelation up to "
-                      f"{worst:.2f}): the model misses something (try --per-actuator, "
-                      "--regulator-lag, --dead-time; see residuals.png) or the sensor noise is "
-                      "coloured; the standard errors allow for it only approximately[/yellow]")
-    console.print(f"wrote {len(files)} files to {directory}: "
-                  + ", ".join(sorted(p.name for p in files.values())))
+        console.print("[yellow]" + escape(
+            f"the residuals are far from white (lag-1 autocorrelation up to {worst:.2f}): the "
+            "model misses something (try --per-actuator, --regulator-lag, --dead-time; see "
+            "residuals.png) or the sensor noise is coloured; the standard errors allow for it "
+            "only approximately") + "[/yellow]")
+    console.print(escape(f"wrote {len(files)} files to {directory}: "
+                         + ", ".join(sorted(p.name for p in files.values()))))

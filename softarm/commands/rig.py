@@ -12,6 +12,8 @@ import sys
 
 import click
 
+from ._options import OMEGA, PAYLOAD, PLANT_DT, RATE, SEED, FiniteFloat, out_dir_option_check
+
 __all__ = ["rig", "serve", "run", "cli"]
 
 
@@ -70,7 +72,7 @@ def rig() -> None:
 @click.option("--rig", "rig_file", default=None, type=click.Path(dir_okay=False),
               help="Rig TOML file (values over paper-rig); instead of --preset.")
 @click.option("--payload", "payload_kg", default=0.0, show_default=True,
-              type=click.FloatRange(min=0.0), help="Payload hanging from the end plate [kg].")
+              type=PAYLOAD, help="Payload hanging from the end plate [kg] (0 .. 2).")
 @click.option("--loose/--rigid", default=True, show_default=True,
               help="Loosely attached (swinging) or rigid payload.")
 @click.option("--port", default=47000, show_default=True, type=click.IntRange(0, 65535),
@@ -82,14 +84,14 @@ def rig() -> None:
 @click.option("--secret-file", "secret_file", default=None, type=click.Path(dir_okay=False),
               help=_SECRET_HELP)
 @click.option("--rate", "rate_hz", default=1000.0, show_default=True,
-              type=click.FloatRange(1, 10000), help="Default tick rate [Hz] (a host may ask for another).")
+              type=RATE, help="Default tick rate [Hz] (1 .. 10000; a host may ask for another).")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
               help="Default watchdog [s]: longest gap between commands before venting "
                    "(1 ms .. 10 s, and at least two tick periods).")
-@click.option("--seed", default=0, show_default=True, type=int,
+@click.option("--seed", default=0, show_default=True, type=SEED,
               help="Seeds the sensor noise and the loose payload's initial swing.")
-@click.option("--dt", "dt", default=1e-3, show_default=True, type=click.FloatRange(min=1e-6),
-              help="RK4 step of the simulated plant [s].")
+@click.option("--dt", "dt", default=1e-3, show_default=True, type=PLANT_DT,
+              help="RK4 step of the simulated plant [s] (1 µs .. 2 ms, at most one tick period).")
 @click.option("--realtime/--no-realtime", default=False, show_default=True,
               help=_REALTIME_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
@@ -112,6 +114,9 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, se
     if preset is not None and rig_file is not None:
         raise click.UsageError("give either --preset or --rig, not both")
     watchdog_s = _check_watchdog(watchdog_s, rate_hz)
+    if dt > 1.0 / rate_hz * (1 + 1e-9):
+        raise click.BadParameter(f"{dt:g} s is longer than the tick period 1/{rate_hz:g} Hz: the "
+                                 "plant must step at least once per tick", param_hint="--dt")
     secret = _secret(secret_file)
     from ..rig.server import _is_loopback
 
@@ -123,9 +128,13 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, se
     spec = rig_file if rig_file is not None else (preset or "paper-rig")
     try:
         model = load_rig(spec)
-        plant = SimPlant(model, _payload(payload_kg, loose), seed=seed, dt=dt)
     except (OSError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--rig" if rig_file else "--preset") from None
+    try:
+        plant = SimPlant(model, _payload(payload_kg, loose), seed=seed, dt=dt)
+    except (ValueError, RuntimeError) as exc:  # no equilibrium, or diverged in the warm-up
+        raise click.ClickException(
+            f"cannot serve rig {spec!r} with --payload {payload_kg:g} --dt {dt:g}: {exc}") from None
     described = []
 
     def say(line: str) -> None:
@@ -156,14 +165,16 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, se
               help="URL of the rig server (as printed by `softarm rig serve`).")
 @click.option("--controller", type=click.Choice(["ap", "pdfl"], case_sensitive=False),
               default="ap", show_default=True)
-@click.option("--omega", default=1.0, show_default=True, type=float, help="Circle speed [rad/s].")
+@click.option("--omega", default=1.0, show_default=True, type=OMEGA,
+              help="Circle speed [rad/s] (> 0, at most 50).")
 @click.option("--payload", "payload_kg", default=0.0, show_default=True,
-              type=click.FloatRange(min=0.0),
+              type=PAYLOAD,
               help="Payload on the rig [kg]: labels the run only; must match the rig's.")
 @click.option("--loose/--rigid", default=True, show_default=True,
               help="How the rig's payload is attached (label only).")
-@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=0.1),
-              help="Run length [s].")
+@click.option("--duration", default=20.0, show_default=True,
+              type=FiniteFloat(0.1, 3600.0, unit="s", why="a rig run is at most an hour"),
+              help="Run length [s] (0.1 .. 3600).")
 @click.option("--out", "out_dir", default="rig-out", show_default=True,
               type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--realtime/--no-realtime", default=False, show_default=True,
@@ -173,8 +184,9 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, se
 @click.option("--rig-model", "rig_model", default="paper-rig", show_default=True,
               help="The rig's sensing (encoder geometry, velocity filter): preset or TOML file.")
 @click.option("--rate", "rate_hz", default=1000.0, show_default=True,
-              type=click.FloatRange(1, 10000), help="Loop and rig rate [Hz].")
-@click.option("--ramp", default=2.0, show_default=True, type=click.FloatRange(min=0.0),
+              type=RATE, help="Loop and rig rate [Hz] (1 .. 10000).")
+@click.option("--ramp", default=2.0, show_default=True,
+              type=FiniteFloat(0.0, 600.0, unit="s"),
               help="Smooth start onto the path [s].")
 @click.option("--watchdog", "watchdog_s", default=0.05, show_default=True, type=float,
               help="Rig watchdog to request [s] (1 ms .. 10 s, and at least two tick periods).")
@@ -200,6 +212,7 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
 
     watchdog_s = _check_watchdog(watchdog_s, rate_hz)
     secret = _secret(secret_file)
+    out_dir_option_check(out_dir, replace=False)
     try:
         if model in ("nominal", "paper-rig"):
             arm = RigModel.preset(model).arm

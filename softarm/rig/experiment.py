@@ -524,10 +524,11 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
        one policy update (sense, AP step, pressures), send the COMMAND, then PING the rig and
        wait for the PONG -- the host-measured time of a controller step plus a packet round
        trip, without the wait for the rig's tick (``rig_step_rtt_p50_us``/``_p99_us``);
-    2. **run**: a 20 s (2 s when quick) AP run of the paper's circle at 1 rad/s through
+    2. **run**: a 20 s (3.5 s when quick: just past the 3 s start-up transient, so that the
+       error statistics have samples) AP run of the paper's circle at 1 rad/s through
        :func:`run_experiment`: ``rig_deadlines_met_pct``, ``rig_jitter_*_us``, missed/late/stale
        ticks, lost/late packets, and its mean task-space error next to the offline simulator's
-       for the same scenario (NaN when quick: the run ends inside the start-up transient).
+       for the same scenario.
 
     Returns
     -------
@@ -541,7 +542,7 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
     from .sim_plant import SimPlant
     from .udp import UdpRig
 
-    duration = 2.0 if quick else 20.0
+    duration = 3.5 if quick else 20.0
     n_rtt = 300 if quick else 2000
     rate = 1000.0
     dt = 1.0 / rate
