@@ -133,11 +133,17 @@ def boxplot_figure(results: Sequence, transient: float | None = None) -> Figure:
 _TABLE_COLUMNS = ["label", "controller", "omega", "payload_kg", "loose", "mean_task_mm",
                   "std_task_mm", "rms_task_mm", "max_task_mm", "mean_actuator_mm",
                   "mean_task_true_mm", "stable", "saturated_ticks", "paper_mean_task_mm",
-                  "status"]
+                  "paper_stable", "status"]
 
 
 def study_table(results: Sequence):
-    """One row per run: the simulated statistics next to the paper's Table II (pandas)."""
+    """One row per run: the simulated statistics next to the paper's Table II (pandas).
+
+    ``paper_mean_task_mm`` is the paper's error [mm] (empty where it is not a number) and
+    ``paper_stable`` says ``yes`` / ``no`` (``no``: the paper reports the run "unstable"; empty:
+    the run is not one of the paper's). The study's own ``mean_task_mm`` / ``stable`` follow
+    the observed-table format `softarm.calibration` reads.
+    """
     import pandas as pd
 
     from .study import PAPER_TABLE_II
@@ -154,7 +160,11 @@ def study_table(results: Sequence):
             **{k: m[k] for k in ("mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
                                  "mean_actuator_mm", "mean_task_true_mm", "stable",
                                  "saturated_ticks")},
+            # the paper's cell: its error (empty where the paper's run went unstable, as in
+            # softarm/data/table2.csv) and its own stable flag (yes / no; empty: not a paper run)
             "paper_mean_task_mm": PAPER_TABLE_II.get(r.label),
+            "paper_stable": ("" if r.label not in PAPER_TABLE_II
+                             else "no" if PAPER_TABLE_II[r.label] is None else "yes"),
             "status": r.message,
         })
     return pd.DataFrame(rows, columns=_TABLE_COLUMNS)

@@ -182,3 +182,32 @@ def test_staged_dir_leaves_the_old_folder_on_failure(tmp_path):
             raise RuntimeError("crash mid-write")
     assert (out / "a.txt").is_file() and not (out / "b.txt").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+# --- table.csv (item 15) ------------------------------------------------------------------------
+
+def test_table_csv_writes_the_papers_unstable_cell(tmp_path):
+    import io
+
+    import pandas as pd
+
+    from softarm.reports import study_table
+    from softarm.study import PAPER_TABLE_II
+
+    class Fake:
+        def __init__(self, label):
+            self.label, self.message, self.meta = label, "ok", {}
+
+        def metrics(self):
+            return {k: 1.0 for k in ("mean_task_mm", "std_task_mm", "rms_task_mm",
+                                     "max_task_mm", "mean_actuator_mm", "mean_task_true_mm")} | \
+                {"stable": True, "saturated_ticks": 0}
+
+    assert PAPER_TABLE_II["PDFL-L5-3"] is None  # the paper's one unstable run
+    df = study_table([Fake("PDFL-L5-3"), Fake("AP-F-1"), Fake("AP-R2-1")])
+    back = pd.read_csv(io.StringIO(df.to_csv(index=False)), keep_default_na=False)
+    rows = {r.label: r for r in back.itertuples()}
+    assert rows["PDFL-L5-3"].paper_stable == "no" and rows["PDFL-L5-3"].paper_mean_task_mm == ""
+    assert rows["AP-F-1"].paper_stable == "yes"
+    assert float(rows["AP-F-1"].paper_mean_task_mm) == PAPER_TABLE_II["AP-F-1"]
+    assert rows["AP-R2-1"].paper_stable == "" and rows["AP-R2-1"].paper_mean_task_mm == ""
