@@ -1,7 +1,7 @@
 """Power-series coefficients of the PCC shape functions and of the xi-integrals of the dynamics.
 
 Every quantity of the one-section model is an entire function of the squared bending angle
-``x = phi^2 = u^2 + v^2`` (MODEL.md §1), so we never divide by phi. The shape functions
+``x = phi^2 = u^2 + v^2`` (docs/model.md §1–2), so we never divide by phi. The shape functions
 
     f1(xi) = (1 - cos(xi phi)) / phi^2 = sum_k (-1)^k xi^(2k+2) x^k / (2k+2)!
     f2(xi) =  sin(xi phi) / phi        = sum_k (-1)^k xi^(2k+1) x^k / (2k+1)!

@@ -3,7 +3,7 @@
     p_cmd [Pa] --(0-5 V, 16-bit DAC)--> V --(12-bit setpoint, 0.005-0.5 MPa clamp)--> p_set
     p_set --(dead time T_d)--> --(first-order lag tau_p)--> p --(A_eff)--> tau = A_eff p
 
-MODEL.md §4: SMC ITV1031 regulators (0.005-0.5 MPa, 12-bit setpoint), driven 0-5 V by a
+The project's model notes (rig section): SMC ITV1031 regulators (0.005-0.5 MPa, 12-bit setpoint), driven 0-5 V by a
 16-bit analog output board (NI PCI-6703 class). Their dynamics are not in the paper: dead time
 plus first-order lag is the documented assumption (5 ms + 30 ms by default).
 

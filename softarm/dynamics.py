@@ -1,4 +1,4 @@
-"""Euler–Lagrange dynamics of one three-actuator PCC section (MODEL.md §2).
+"""Euler–Lagrange dynamics of one three-actuator PCC section (docs/model.md §4–7).
 
     M(q) qdd + C(q, qd) qd + D qd + K q + G(q) + H = J(q)^T F_ext + tau
 
@@ -213,7 +213,7 @@ def potential_energy(p, q):
 
 @jit
 def hysteresis_rate_into(p, qd, h, out):
-    """Bouc–Wen rate form (MODEL.md §2), written into out (3,) [N/s].
+    """Bouc–Wen rate form (docs/model.md §7), written into out (3,) [N/s].
 
     hdot_i = qd_i (alpha_h - (beta_h sgn(qd_i h_i) + gamma_h) |h_i|).
     """

@@ -4,7 +4,7 @@ The signal functions (:func:`chirp`, :func:`multisine`, :func:`step_train`) are 
 times in, gauge pressures [Pa] out. :class:`Programme` bundles one of them with the actuators it
 drives, checks it against the regulators' range and samples it for all three actuators.
 
-Defaults suit the paper's arm (MODEL.md §4-5): with piston area A_eff = 2.6e-4 m^2 and stiffness
+Defaults suit the paper's arm (the project's model notes: rig and default parameters): with piston area A_eff = 2.6e-4 m^2 and stiffness
 K ~ 538 N/m, 100 kPa gives A_eff * p / K ~ 4.8 cm of static elongation, so an offset of 60 kPa
 and an amplitude of 50 kPa keep the elongation within ~0.5-5.3 cm (the working stroke is
 ~0-7 cm), and 0.05-3 Hz over 60 s covers the arm's dominant pole (K / D ~ 4 rad/s) on both

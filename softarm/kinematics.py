@@ -1,4 +1,4 @@
-"""Piecewise-constant-curvature kinematics of one three-actuator section (MODEL.md §1).
+"""Piecewise-constant-curvature kinematics of one three-actuator section (docs/model.md §1–3).
 
 Actuator space q = (l1, l2, l3) [m] maps *linearly* onto the smooth coordinates
 
@@ -312,7 +312,7 @@ def point_jacobian(p, q, c, pos, jq):
 def _ik_z(pt, z):
     """z = (u, v, s) of the PCC arc whose tip is at pt (3,). Returns False if unreachable.
 
-    With rho = |(px, py)|, the bending angle is phi = 2 atan2(rho, pz) (equal to MODEL.md's
+    With rho = |(px, py)|, the bending angle is phi = 2 atan2(rho, pz) (equal to the project's model notes'
     atan2(pz, lam - rho) for phi <= pi, and right up to 2 pi), lam = |p|^2 / (2 rho), so
     u = phi px / rho, v = phi py / rho and s = lam phi are all |p|^2- or p-multiples of
     g = atan2(rho, pz) / rho, which is smooth through the axis (g -> 1 / pz).
@@ -354,7 +354,7 @@ def reference_from_task(p, pt, ptd, ptdd, q, qd, qdd):
     """Actuator-space reference (q, qd, qdd) of a task-space one (pt, ptd, ptdd), analytic.
 
     z = IK(pt); zd = Jz^-1 ptd; zdd = Jz^-1 (ptdd - D^2 tip[zd, zd]); q = A^-1 (z - b).
-    Differentiating l_i (not theta, which wraps at +-pi), as MODEL.md asks.
+    Differentiating l_i (not theta, which wraps at +-pi), as the project's model notes ask.
     Returns the IK status (see `inverse_kinematics`).
     """
     z = np.empty(3)

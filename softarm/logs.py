@@ -56,7 +56,7 @@ FORMAT_VERSION = 1
 
 #: Encoder resolution [m/count] of the default :class:`softarm.sensing.Encoder`: LPD3806-600
 #: (600 pulses/rev, quadrature x4) with a 5 mm rotor, dl = 2*pi*r_e / (4 n) (paper Eq. 1,
-#: MODEL.md §4-5). It converts counts to *string* elongation; converting to actuator elongation
+#: the project's model notes). It converts counts to *string* elongation; converting to actuator elongation
 #: also needs the linear-ratio compensation (:func:`softarm.sensing.encoder_elongations`).
 DEFAULT_COUNTS_TO_M = Encoder().resolution
 

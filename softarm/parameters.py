@@ -83,7 +83,7 @@ class Section:
 class Arm:
     """Parameters of one three-actuator PCC soft arm section (SI units throughout).
 
-    Defaults are those of ``MODEL.md`` §4–5: identified values from the paper where it gives
+    Defaults are those of the project's model notes (rig and default parameters): identified values from the paper where it gives
     them (mass, stiffness, damping, Bouc–Wen), documented assumptions otherwise.
 
     Parameters
@@ -175,7 +175,7 @@ class Arm:
 
     @classmethod
     def paper(cls) -> "Arm":
-        """The defaults of MODEL.md §4–5 (identified values of the paper + assumptions)."""
+        """The defaults of the project's model notes (identified values of the paper + assumptions)."""
         return cls()
 
     def replace(self, **changes: Any) -> "Arm":
@@ -291,7 +291,7 @@ class Arm:
         return kinematics.jacobian(self.vector, _q(q))
 
     def inverse_kinematics(self, p):
-        """Elongations q (3,) [m] that put the tip at p (3,) [m] (closed form, MODEL.md §1).
+        """Elongations q (3,) [m] that put the tip at p (3,) [m] (closed form, docs/model.md §3).
 
         Raises
         ------
@@ -333,7 +333,7 @@ class Arm:
         return 0.5 * float(qd @ m @ qd)
 
     def forward_dynamics(self, q, qd, tau, h=None, f_tip=None):
-        """Accelerations qdd (3,) [m/s^2] of MODEL.md §2's equation of motion.
+        """Accelerations qdd (3,) [m/s^2] of docs/model.md §7's equation of motion.
 
         ``M qdd + C qd + D qd + K q + G + H = J^T f_tip + tau``.
 

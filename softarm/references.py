@@ -1,7 +1,7 @@
 """Reference trajectories: task-space closed paths turned into actuator-space references.
 
 The paper's task (§V-D): X = 0.05 sin(w t), Y = 0.05 cos(w t), Z = 0.19 m, converted to
-actuator space by the closed-form IK (Eqs. 19–20 with MODEL.md's repairs). qd_d and qdd_d are
+actuator space by the closed-form IK (Eqs. 19–20 with the repairs of docs/model.md §3). qd_d and qdd_d are
 analytic (`kinematics.reference_from_task`), not finite differences. A run starts from rest:
 the reference is blended from the starting elongations onto the path by a quintic smoothstep
 over `ramp` seconds, in actuator space, so q_d, qd_d and qdd_d are continuous and start at

@@ -1,4 +1,4 @@
-"""Sensors of the rig and the host-side estimates made from them (MODEL.md §4).
+"""Sensors of the rig and the host-side estimates made from them (the project's model notes, rig section).
 
 String encoders (LPD3806-600BM): a string parallel to actuator i, at the larger radius r_s on
 the same azimuth, turns a rotor of radius r_e; the counter reads integer quadrature counts,

@@ -247,7 +247,7 @@ class KinematicValidationResult:
         ax3.set(title="(d) Position in XYZ", xlabel="X [mm]", ylabel="Y [mm]", zlabel="Z [mm]")
         span = np.ptp(np.vstack([meas, model]), axis=0)
         ax3.set_box_aspect(np.maximum(span, 1e-3 * max(span.max(), 1e-9)))
-        # z points down along the hanging arm (MODEL.md §5): show it hanging.
+        # z points down along the hanging arm (the project's model notes, default parameters): show it hanging.
         ax3.invert_zaxis()
         ax3.legend(loc="upper left", fontsize="small")
         ax = fig.add_subplot(grid[1, 3:6])

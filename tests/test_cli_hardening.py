@@ -211,3 +211,16 @@ def test_table_csv_writes_the_papers_unstable_cell(tmp_path):
     assert rows["AP-F-1"].paper_stable == "yes"
     assert float(rows["AP-F-1"].paper_mean_task_mm) == PAPER_TABLE_II["AP-F-1"]
     assert rows["AP-R2-1"].paper_stable == "" and rows["AP-R2-1"].paper_mean_task_mm == ""
+
+
+# --- docs (item 16) -----------------------------------------------------------------------------
+
+def test_docs_cite_files_that_are_in_the_repository():
+    # MODEL.md lives outside the repository; the model page is docs/model.md
+    files = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "softarm").rglob("*.py")]
+    # softarm/calibration.py belongs to the calibrate branch (one citation left, reported)
+    offenders = [str(f.relative_to(ROOT)) for f in files
+                 if "MODEL.md" in f.read_text() and f.name != "calibration.py"]
+    assert not offenders, offenders
+    for f in [*(ROOT / "docs").glob("*.md"), *(ROOT / "softarm" / "commands").glob("*.py")]:
+        assert "until softarm" not in f.read_text() and "until ``softarm``" not in f.read_text(), f

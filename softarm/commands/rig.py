@@ -1,9 +1,9 @@
 """``softarm rig serve`` and ``softarm run``: the simulated rig as a UDP server, and a tracking
 experiment on any rig that speaks ``docs/rig-protocol.md``.
 
-The lead's main group adds them with ``main.add_command(rig)`` and ``main.add_command(run)``;
-until then (and for scripts) the same commands run as ``python -m softarm.commands.rig rig serve
-...`` and ``python -m softarm.commands.rig run ...``.
+``softarm`` lists both (``softarm rig serve``, ``softarm run``); for scripts the same commands
+also run as ``python -m softarm.commands.rig rig serve ...`` and ``python -m
+softarm.commands.rig run ...``.
 """
 
 from __future__ import annotations
@@ -252,7 +252,7 @@ def _pin(cpu: int) -> None:
 
 @click.group("softarm")
 def cli() -> None:
-    """Stand-alone entry point (``python -m softarm.commands.rig``) until ``softarm`` has these."""
+    """Stand-alone entry point (``python -m softarm.commands.rig``): ``rig serve`` and ``run``."""
 
 
 cli.add_command(rig)

@@ -12,7 +12,7 @@ earlier simulation study, thetahat_dot = -Gamma^-1 (Y^T r + sigma thetahat); ``b
 the estimates onto [K_lo, K_hi] x [D_lo, D_hi].
 
 The sign of the update is right: with V = 1/2 r^T M r + 1/2 thetatilde^T Gamma thetatilde,
-Vdot = -r^T (D + K_G) r for a perfect model (MODEL.md §3). The estimates are integrated with
+Vdot = -r^T (D + K_G) r for a perfect model (docs/model.md §8). The estimates are integrated with
 the explicit Euler rule over each control period, as a 1 kHz real-time target does.
 """
 

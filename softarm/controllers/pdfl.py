@@ -3,7 +3,7 @@
     tau = alpha tau' + beta,   tau' = qdd_d - K_d edot - K_p e,
     alpha = M(q),              beta = C(q, qd) qd + D qd + K q + G(q),
 
-with e = q - q_d (MODEL.md §3: the sign matters), K_p = k_p I, K_d = k_d I and M, C, D, K, G
+with e = q - q_d (docs/model.md §8: the sign matters), K_p = k_p I, K_d = k_d I and M, C, D, K, G
 those of the *nominal* model. With a perfect model the closed loop is the linear error
 dynamics  edd + k_d edot + k_p e = 0  (Table I: k_p = 30^2, k_d = 60, critically damped at
 30 rad/s).
