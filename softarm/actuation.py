@@ -93,6 +93,13 @@ class Regulator(Section):
     """
 
     section = "regulator"
+    #: ranges checked on reading a rig file (upper bounds generous, chosen: they refuse typos)
+    bounds = {"v_max": (None, 1e3, "V"), "p_full_scale": (None, 1e8, "Pa"),
+              "p_min": (0.0, 1e8, "Pa"), "p_max": (None, 1e8, "Pa"),
+              "dac_bits": (0, 32, "bits"), "setpoint_bits": (0, 32, "bits"),
+              "dead_time": (0.0, 10.0, "s"), "time_constant": (0.0, 10.0, "s"),
+              "gain_error": (-50.0, 50.0, "% FS"), "offset": (-50.0, 50.0, "% FS"),
+              "repeatability_time": (None, 1e4, "s"), "flow_max": (0.0, 1.0, "m^3/s ANR")}
 
     v_max: float = 5.0
     p_full_scale: float = 0.5e6
@@ -123,17 +130,20 @@ class Regulator(Section):
                              f"(got {self.repeatability_time!r})")
         if not (_isnum(self.flow_max) and self.flow_max >= 0):
             raise ValueError(f"regulator.flow_max must be >= 0 [m^3/s ANR] (got {self.flow_max!r})")
+        for f in ("v_max", "p_full_scale", "p_max", "p_min"):
+            if not _isnum(getattr(self, f)):
+                raise ValueError(f"regulator.{f} must be a finite number (got {getattr(self, f)!r})")
         for f in ("v_max", "p_full_scale", "p_max"):
             if not getattr(self, f) > 0:
                 raise ValueError(f"regulator.{f} must be > 0 (got {getattr(self, f)!r})")
         if not 0 <= self.p_min < self.p_max:
             raise ValueError(f"regulator.p_min must be in [0, p_max) [Pa] (got {self.p_min!r})")
         for f in ("dead_time", "time_constant"):
-            if not (getattr(self, f) >= 0 and math.isfinite(getattr(self, f))):
-                raise ValueError(f"regulator.{f} must be >= 0 [s] (got {getattr(self, f)!r})")
+            if not (_isnum(getattr(self, f)) and 0 <= getattr(self, f) <= 10.0):
+                raise ValueError(f"regulator.{f} must be in [0, 10] [s] (got {getattr(self, f)!r})")
         for f in ("dac_bits", "setpoint_bits"):
             v = getattr(self, f)
-            if int(v) != v or not 0 <= v <= 32:
+            if not _isnum(v) or int(v) != v or not 0 <= v <= 32:
                 raise ValueError(f"regulator.{f} must be an integer in [0, 32] (got {v!r})")
             object.__setattr__(self, f, int(v))
 
@@ -203,6 +213,10 @@ class Actuator(Section):
     """
 
     section = "actuator"
+    #: ranges checked on reading a rig file (chosen, generous)
+    bounds = {"area_ratio": (None, 10.0, "-"), "dead_volume": (0.0, 1.0, "m^3"),
+              "friction_coulomb": (0.0, 1e4, "N"), "friction_viscous": (0.0, 1e6, "N s/m"),
+              "friction_velocity": (None, 10.0, "m/s")}
 
     area_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     dead_volume: float = 1e-5

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import reprlib
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -32,30 +34,133 @@ N_PARAMS = 18
 _VECTOR_FIELDS = ("stiffness", "damping", "gravity")
 
 
+_REPR = reprlib.Repr()
+_REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxtuple = 40, 40, 4, 4
+
+
+def show(value: Any) -> str:
+    """A short repr for error messages (a huge array must not become a huge message)."""
+    return _REPR.repr(value)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def _as_vec3(name: str, value: Any) -> tuple[float, float, float]:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be 3 numbers (got {value!r})") from None
-    if arr.ndim == 0:
-        arr = np.full(3, float(arr))
-    if arr.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,) (got shape {arr.shape}: {value!r})")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite (got {value!r})")
-    return tuple(float(x) for x in arr)
+    if _is_real(value):
+        items = [value] * 3
+    elif isinstance(value, np.ndarray) and value.shape == (3,):
+        items = list(value)
+    elif isinstance(value, (list, tuple)) and len(value) == 3:
+        items = list(value)
+    else:
+        shape = (f"{len(value)} entries" if isinstance(value, (list, tuple)) else
+                 f"shape {value.shape}" if isinstance(value, np.ndarray) else "not a list")
+        raise ValueError(f"{name} must have shape (3,): 3 numbers or one (got {shape}: "
+                         f"{show(value)})")
+    if not all(_is_real(x) for x in items):
+        raise ValueError(f"{name} must be 3 numbers (got {show(value)})")
+    out = tuple(float(x) for x in items)
+    if not all(math.isfinite(x) for x in out):
+        raise ValueError(f"{name} must be finite (got {show(value)})")
+    return out
 
 
 def _as_scalar(name: str, value: Any) -> float:
-    if isinstance(value, bool) or np.ndim(value) != 0:
-        raise ValueError(f"{name} must be a single number (got {value!r})")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number (got {value!r})") from None
+    if isinstance(value, (list, tuple, dict, np.ndarray)):
+        raise ValueError(f"{name} must be a single number (got {show(value)})")
+    if not _is_real(value):
+        raise ValueError(f"{name} must be a number (got {show(value)})")
+    x = float(value)
     if not math.isfinite(x):
-        raise ValueError(f"{name} must be finite (got {value!r})")
+        raise ValueError(f"{name} must be finite (got {show(value)})")
     return x
+
+
+def check_number(name: str, value: Any, lo: float | None = None, hi: float | None = None, *,
+                 lo_open: bool = False, integer: bool = False, unit: str = "") -> float | int:
+    """`value` as a finite number (an int if `integer`) within [lo, hi], or a ValueError.
+
+    The error names `name` (e.g. ``regulator.dac_bits``), the range and the unit.
+    """
+    x = _as_scalar(name, value)
+    if integer:
+        if x != math.floor(x):
+            raise ValueError(f"{name} must be a whole number (got {show(value)})")
+        x = int(x)
+    u = f" [{unit}]" if unit else ""
+    if (lo is not None and (x <= lo if lo_open else x < lo)) or (hi is not None and x > hi):
+        lo_t = "-inf" if lo is None else f"{lo:g}"
+        hi_t = "inf" if hi is None else f"{hi:g}"
+        raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo_t}, {hi_t}]{u} "
+                         f"(got {show(value)})")
+    return x
+
+
+#: largest TOML file a rig/arm description may be [bytes] (the presets are ~2 kB)
+MAX_TOML_BYTES = 256 * 1024
+#: deepest nesting of tables and arrays a rig/arm description needs (table > array)
+MAX_TOML_DEPTH = 4
+
+
+def read_toml(path: str | Path) -> dict:
+    """Parse a rig or arm TOML file with short, located errors.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: a missing or unreadable file, one larger than `MAX_TOML_BYTES`, a
+        byte sequence that is not UTF-8 (with its line), invalid TOML, or nesting deeper
+        than `MAX_TOML_DEPTH`.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_TOML_BYTES:
+            raise ValueError(f"{path}: {size} bytes is too large for a rig/arm file "
+                             f"(at most {MAX_TOML_BYTES})")
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return parse_toml(raw, str(path))
+
+
+def parse_toml(raw: bytes | str, source: str) -> dict:
+    """`read_toml` on bytes or text already in memory (`source` names it in errors)."""
+    if isinstance(raw, bytes):
+        if len(raw) > MAX_TOML_BYTES:
+            raise ValueError(f"{source}: {len(raw)} bytes is too large for a rig/arm file "
+                             f"(at most {MAX_TOML_BYTES})")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            line = raw[:exc.start].count(b"\n") + 1
+            raise ValueError(f"{source}: line {line}: not UTF-8 text (byte "
+                             f"0x{raw[exc.start]:02x} at offset {exc.start})") from None
+    else:
+        text = raw
+        if len(text) > MAX_TOML_BYTES:
+            raise ValueError(f"{source}: too large for a rig/arm file (at most "
+                             f"{MAX_TOML_BYTES} bytes)")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{source}: arrays or tables nested too deeply (a rig/arm file needs "
+                         f"at most {MAX_TOML_DEPTH} levels)") from None
+    stack = [(data, 1, "")]
+    while stack:  # iterative: the depth is what is being checked
+        node, depth, where = stack.pop()
+        if depth > MAX_TOML_DEPTH:
+            raise ValueError(f"{source}: {where or 'the file'} is nested {depth} levels deep "
+                             f"(a rig/arm file needs at most {MAX_TOML_DEPTH})")
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            if isinstance(v, (dict, list)):
+                stack.append((v, depth + 1, f"{where}.{k}" if where else str(k)))
+    return data
 
 
 class Section:
@@ -65,18 +170,56 @@ class Section:
     """
 
     section = "section"
+    #: ``{field: (lo, hi, unit)}``: the range `from_dict` checks (on top of __post_init__'s)
+    bounds: dict = {}
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
+    def check_types(cls, d: dict) -> None:
+        """Refuse values of the wrong kind before construction (a string for a number, a
+        table for a list, ...); a ValueError names ``<section>.<field>``."""
+        types = {f.name: str(f.type) for f in fields(cls)}
+        for k, v in d.items():
+            name, kind = f"{cls.section}.{k}", types[k]
+            if kind.startswith("tuple"):
+                if not (_is_real(v) or (isinstance(v, (list, tuple)) and len(v) <= 3
+                                        and all(_is_real(x) for x in v))):
+                    raise ValueError(f"{name} must be 3 finite numbers (got {show(v)})")
+            elif kind in ("int", "float"):
+                _as_scalar(name, v) if not _is_real(v) else None
+            elif kind == "str" and not isinstance(v, str):
+                raise ValueError(f"{name} must be a string (got {show(v)})")
+
+    def check_values(self) -> None:
+        """Every number field finite, whole where an int, and within `bounds`."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            name, kind = f"{self.section}.{f.name}", str(f.type)
+            lo, hi, unit = self.bounds.get(f.name, (None, None, ""))
+            if kind.startswith("tuple"):
+                for x in _as_vec3(name, v):
+                    if (lo is not None and x < lo) or (hi is not None and x > hi):
+                        raise ValueError(f"{name} entries must be in [{lo:g}, {hi:g}] [{unit}] "
+                                         f"(got {show(v)})")
+            elif kind in ("int", "float"):
+                check_number(name, v, lo, hi, integer=kind == "int", unit=unit)
+
+    @classmethod
     def from_dict(cls, d: dict, source: str | None = None):
+        if not isinstance(d, dict):
+            raise ValueError(f"{source or cls.section}: [{cls.section}] must be a table "
+                             f"(got {show(d)})")
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"{source or cls.section}: unknown {cls.section} key(s) "
-                             f"{sorted(unknown)}; known: {sorted(names)}")
-        return cls(**d)
+                             f"{sorted(show(k) for k in unknown)}; known: {sorted(names)}")
+        cls.check_types(d)
+        obj = cls(**d)
+        obj.check_values()
+        return obj
 
 
 @dataclass(frozen=True)
@@ -135,6 +278,12 @@ class Arm:
     vector: np.ndarray = field(init=False, repr=False, compare=False)
 
     _POSITIVE = ("length0", "actuator_radius", "mass", "inertia_xx", "inertia_zz", "piston_area")
+    #: upper bounds (generous: far beyond any pneumatic soft arm; they refuse typos like 1e300
+    #: that no simulation survives); |value| for the signed fields
+    _UPPER = {"length0": 10.0, "actuator_radius": 1.0, "mass": 1e3, "inertia_xx": 1e3,
+              "inertia_zz": 1e3, "stiffness": 1e7, "damping": 1e6, "gravity": 100.0,
+              "hysteresis_alpha": 1e6, "hysteresis_beta": 1e6, "hysteresis_gamma": 1e6,
+              "piston_area": 1.0}
     _UNITS = {
         "length0": "m", "actuator_radius": "m", "mass": "kg", "inertia_xx": "kg m^2",
         "inertia_zz": "kg m^2", "stiffness": "N/m", "damping": "N s/m", "gravity": "m/s^2",
@@ -147,10 +296,15 @@ class Arm:
             value = getattr(self, f)
             if f in _VECTOR_FIELDS:
                 value = _as_vec3(f, value)
+                big = max(abs(x) for x in value)
             else:
                 value = _as_scalar(f, value)
                 if f in self._POSITIVE and value <= 0.0:
                     raise ValueError(f"{f} must be > 0 [{self._UNITS[f]}] (got {value!r})")
+                big = abs(value)
+            if big > self._UPPER[f]:
+                raise ValueError(f"{f} must be at most {self._UPPER[f]:g} [{self._UNITS[f]}] in "
+                                 f"magnitude (got {show(getattr(self, f))})")
             object.__setattr__(self, f, value)
         for f in ("stiffness", "damping"):
             if min(getattr(self, f)) < 0.0:
@@ -205,13 +359,15 @@ class Arm:
             names the field and `source`.
         """
         names = cls.field_names()
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: an arm must be a table of keys (got {show(data)})")
         unknown = [k for k in data if k not in names]
         if unknown:
             import difflib
             hints = []
             for k in unknown:
                 close = difflib.get_close_matches(k, names, n=1)
-                hints.append(f"'{k}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+                hints.append(show(k) + (f" (did you mean '{close[0]}'?)" if close else ""))
             raise ValueError(f"{source}: unknown Arm key(s) {', '.join(hints)}; "
                              f"known keys: {', '.join(names)}")
         if base is None:
@@ -238,11 +394,9 @@ class Arm:
             If given, keys absent from the file are taken from it ("this arm, but stiffer").
         """
         path = Path(path)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        if not path.is_file():
+            raise ValueError(f"arm file {path} does not exist")
+        data = read_toml(path)
         data.pop("softarm_version", None)
         return cls.from_dict(data, base=base, source=str(path))
 

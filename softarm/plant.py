@@ -28,7 +28,8 @@ from collections import namedtuple
 from .actuation import A_AREA, A_FC, A_FV, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
 from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
-from .parameters import P_AEFF, P_G, P_K, P_L0, Arm, Section
+from .parameters import (MAX_TOML_BYTES, P_AEFF, P_G, P_K, P_L0, Arm, Section, parse_toml,
+                         show)
 from .payloads import MODE_LOOSE, MODE_NONE, MODE_RIGID, Payload, loose_payload_force
 from .sensing import Camera, Encoder, PressureSensor, Sensing, VelocityFilter
 
@@ -114,16 +115,25 @@ class RigModel:
             raise ValueError(f"rig file {path} does not exist")
         if isinstance(base, str):
             base = cls.preset(base)
-        return cls._from_text(path.read_text(), source=str(path), base=base, name=path.stem)
+        try:
+            size = path.stat().st_size
+            raw = path.read_bytes() if size <= MAX_TOML_BYTES else b""
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        if size > MAX_TOML_BYTES:
+            raise ValueError(f"{path}: {size} bytes is too large for a rig file "
+                             f"(at most {MAX_TOML_BYTES})")
+        return cls._from_text(raw, source=str(path), base=base, name=path.stem)
 
     @classmethod
-    def _from_text(cls, text: str, source: str, base: "RigModel | None", name: str):
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{source}: not valid TOML: {exc}") from None
+    def _from_text(cls, text: "str | bytes", source: str, base: "RigModel | None", name: str):
+        # size, UTF-8 (with the line), TOML syntax and nesting depth: short errors
+        data = parse_toml(text, source)
         data.pop("softarm_version", None)
         name = data.pop("name", name)
+        if not (isinstance(name, str) and 0 < len(name) <= 100 and name.isprintable()):
+            raise ValueError(f"{source}: name must be a short string (1-100 printable "
+                             f"characters; got {show(name)})")
         parts: dict[str, Any] = {}
         for key, kind in _SECTIONS.items():
             section = data.pop(key, None)
@@ -136,14 +146,26 @@ class RigModel:
                 parts[key] = getattr(base, key)
                 continue
             if not isinstance(section, dict):
-                raise ValueError(f"{source}: {key} must be a table")
+                raise ValueError(f"{source}: {key} must be a table (got {show(section)})")
             start = getattr(base, key).to_dict() if base is not None else {}
             try:
                 parts[key] = kind.from_dict({**start, **section}, source=f"{source} [{key}]")
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"{source} [{key}]: {exc}") from None
         arm = Arm.from_dict(data, base=base.arm if base is not None else None, source=source)
-        return cls(arm=arm, name=name, **parts)
+        try:
+            rig = cls(arm=arm, name=name, **parts)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: {exc}") from None
+        # a rig without a rest position (no stiffness against gravity, forces beyond any
+        # elongation) cannot start a run: say why here rather than deep inside a command
+        p_rest = np.full(3, rig.regulator.p_min)
+        try:
+            static_equilibrium(rig.arm, p_rest, area_ratio=rig.actuator.area_ratio)
+        except ValueError as exc:
+            raise ValueError(f"{source}: impossible rig: {exc} under the regulators' minimum "
+                             "pressure (check stiffness, mass, gravity and piston_area)") from None
+        return rig
 
     def to_toml(self, path: str | Path | None = None) -> str:
         """Write the whole rig (flat arm keys + one table per component); return the text."""

@@ -35,7 +35,8 @@ jit = nb.njit(cache=True, error_model="numpy")
 def _check_nonneg(obj, prefix, *names):
     for n in names:
         v = getattr(obj, n)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and v >= 0):
             raise ValueError(f"{prefix}.{n} must be a finite number >= 0 (got {v!r})")
 
 
@@ -54,6 +55,9 @@ class Encoder(Section):
     """
 
     section = "encoder"
+    #: ranges checked on reading a rig file (chosen, generous)
+    bounds = {"pulses_per_rev": (0, 1_000_000, "pulses"), "rotor_radius": (None, 1.0, "m"),
+              "string_radius": (None, 1.0, "m")}
 
     pulses_per_rev: int = 600
     rotor_radius: float = 5e-3
@@ -61,6 +65,10 @@ class Encoder(Section):
 
     def __post_init__(self):
         _check_nonneg(self, "encoder", "pulses_per_rev", "rotor_radius", "string_radius")
+        if int(self.pulses_per_rev) != self.pulses_per_rev:
+            raise ValueError(f"encoder.pulses_per_rev must be a whole number (got "
+                             f"{self.pulses_per_rev!r})")
+        object.__setattr__(self, "pulses_per_rev", int(self.pulses_per_rev))
         if self.string_radius <= 0 or self.rotor_radius <= 0:
             raise ValueError("encoder.string_radius and encoder.rotor_radius must be > 0 [m]")
 
@@ -89,6 +97,7 @@ class PressureSensor(Section):
     """
 
     section = "pressure_sensor"
+    bounds = {"noise_std": (0.0, 1e6, "Pa"), "resolution": (0.0, 1e6, "Pa")}
 
     noise_std: float = 500.0
     resolution: float = 0.5e6 / 4096
@@ -109,6 +118,7 @@ class VelocityFilter(Section):
     """
 
     section = "velocity_filter"
+    bounds = {"cutoff_hz": (0.0, 1e5, "Hz")}
 
     cutoff_hz: float = 40.0
 
@@ -131,6 +141,7 @@ class Camera(Section):
     """
 
     section = "camera"
+    bounds = {"rate_hz": (None, 1e4, "Hz"), "noise_std": (0.0, 1.0, "m"), "latency": (0.0, 10.0, "s")}
 
     rate_hz: float = 16.0
     noise_std: float = 0.25e-3
