@@ -131,9 +131,10 @@ class RigModel:
         data = parse_toml(text, source)
         data.pop("softarm_version", None)
         name = data.pop("name", name)
-        if not (isinstance(name, str) and 0 < len(name) <= 100 and name.isprintable()):
+        if not (isinstance(name, str) and 0 < len(name) <= 100 and name.isprintable()
+                and not set(name) & set('"\\')):
             raise ValueError(f"{source}: name must be a short string (1-100 printable "
-                             f"characters; got {show(name)})")
+                             f"characters, no quotes or backslashes; got {show(name)})")
         parts: dict[str, Any] = {}
         for key, kind in _SECTIONS.items():
             section = data.pop(key, None)

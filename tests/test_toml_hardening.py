@@ -32,6 +32,7 @@ from softarm.plant import load_rig
     ("[actuator]\narea_ratio = [1, 1]\n", "actuator.area_ratio"),
     ("name = 5\n", "name"),
     ('name = ""\n', "name"),
+    ('name = "a\\"b"\n', "name"),  # to_toml could not write it back
     ('mass = "1.2"\n', "mass"),
     ("mass = 1e300\n", "mass"),
     ("piston_area = 1e10\n", "piston_area"),
