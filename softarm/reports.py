@@ -205,10 +205,12 @@ def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
         return m["mean_task_mm"] if m and m["stable"] else float("inf")
 
     out = []
+    # only the findings these runs can check (a single `track` run compares nothing)
     pairs = [(a, a.replace("AP-", "PDFL-")) for a in by if a.startswith("AP-")]
     ok = [mean(a) < mean(p) for a, p in pairs if p in by]
     ev = ", ".join(f"{a}: {mean(a):.2f} vs {mean(p):.2f}" for a, p in pairs if p in by)
-    out.append(("AP better than PDFL in every scenario", all(ok) and bool(ok), ev))
+    if ok:
+        out.append(("AP better than PDFL in every scenario", all(ok), ev))
     for ctrl in ("AP", "PDFL"):
         grows = []
         ev = []
@@ -220,9 +222,10 @@ def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
         if grows:
             out.append((f"{ctrl} error grows with speed (1 -> 3 rad/s)", all(grows), ", ".join(ev)))
     stable_ap = [r.stable for r in results if r.label.startswith("AP-")]
-    out.append(("AP stable in every scenario", all(stable_ap) and bool(stable_ap),
-                ", ".join(r.label for r in results if r.label.startswith("AP-") and not r.stable)
-                or "all stable"))
+    if len(stable_ap) > 1:
+        out.append(("AP stable in every scenario", all(stable_ap),
+                    ", ".join(r.label for r in results
+                              if r.label.startswith("AP-") and not r.stable) or "all stable"))
     if "AP-F-1" in by and "AP-L5-1" in by:
         f, l5 = mean("AP-F-1"), mean("AP-L5-1")
         out.append(("AP robust to payload (L5 within 2x of free, as the paper's 8.51 vs 6.81)",
@@ -524,6 +527,10 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     check_rows = "".join(
         f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>{'reproduced' if h else 'not reproduced'}"
         f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)
+    names = sorted({_name(r) for r in results})
+    # name only the controllers these runs hold
+    colours = ", ".join(f"{n} {COLORS[n].removeprefix('tab:')}" for n in names if n in COLORS)
+    fig_caption = _FIG_CAPTION.replace("(AP red, PDFL blue)", f"({colours})" if colours else "")
     data = viewer_data(results)
     index = {g["key"]: i for i, g in enumerate(data["groups"])}
     sections = []
@@ -533,7 +540,7 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
         sections.append(
             f"<h3 id='scenario-{esc(key)}'>{esc(title)}</h3>{viewer}"
             f"<figure><img alt='tracking figure {esc(key)}' src='data:image/png;base64,{b64}'>"
-            f"<figcaption>{_FIG_CAPTION}</figcaption></figure>")
+            f"<figcaption>{fig_caption}</figcaption></figure>")
     unstable = [r for r in results if not r.stable]
     unstable_html = "".join(f"<li><b>{esc(r.label)}</b>: {esc(r.message)}</li>" for r in unstable) \
         or "<li>none</li>"
@@ -544,7 +551,19 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     load_txt = ", ".join("no load" if m == "none" or kg == 0 else
                          f"{kg * 1e3:.0f} g {'loosely attached' if m == 'loose' else 'rigid'}"
                          for kg, m in loads)
-    ctrl_txt = " and ".join(sorted({_name(r) for r in results}))
+    ctrl_txt = " and ".join(names)
+    if len(results) > 1:
+        box_html = (f"<h2>Boxplot (Fig. 11)</h2>\n<figure><img alt=\"boxplot of the L2 errors\" "
+                    f"src='data:image/png;base64,{box}'>\n"
+                    f"<figcaption>{_BOX_CAPTION}</figcaption></figure>")
+    else:  # one box is no comparison: the run's statistics are in the table above
+        box_html = ""
+    if not checks:
+        checks_html = ("<p>These runs hold no pair the paper's findings compare (AP against "
+                       "PDFL in one scenario, or one controller at both speeds).</p>")
+    else:
+        checks_html = ("<table><tr><th>claim</th><th class=text>simulation</th><th class=text>"
+                       f"evidence (mean task error, mm)</th></tr>{check_rows}</table>")
     payload_json = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>softarm: the paper's tracking study</title>
@@ -553,7 +572,7 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
 <h1>Dynamic control of a soft robotic arm: the experimental study, simulated</h1>
 <p>softarm {esc(__version__)} — circle tracking (X = 0.05 sin ωt, Y = 0.05 cos ωt, Z = 0.19 m) at
 ω = {esc(", ".join(f"{w:g}" for w in omegas))} rad/s ({esc(load_txt)}); {esc(ctrl_txt)}
-(AP red, PDFL blue). The controllers use their own (nominal or identified) model; the plant is
+({esc(colours)}). The controllers use their own (nominal or identified) model; the plant is
 the simulated rig. All parameters are listed at the end.
 Errors are per-sample L2 norms after the transient of {first.metrics()['transient_s']:.1f} s;
 task-space errors use the forward kinematics of the encoder-measured elongations, as the paper
@@ -562,11 +581,9 @@ does. The base frame has +z pointing down along gravity: the arm hangs from its 
 <table><tr><th>data ID</th><th>mean task [mm]</th><th>paper [mm]</th><th>std</th><th>RMS</th>
 <th>max</th><th>mean actuator [mm]</th><th>saturated ticks</th><th>stable</th></tr>{rows}</table>
 <h2>The paper's findings, checked</h2>
-<table><tr><th>claim</th><th class=text>simulation</th><th class=text>evidence (mean task error, mm)</th></tr>{check_rows}</table>
+{checks_html}
 <h2>Unstable runs</h2><ul>{unstable_html}</ul>
-<h2>Boxplot (Fig. 11)</h2>
-<figure><img alt="boxplot of the L2 errors" src='data:image/png;base64,{box}'>
-<figcaption>{_BOX_CAPTION}</figcaption></figure>
+{box_html}
 <h2>The runs: 3-D replay and tracking figures</h2>
 <p>For each scenario, a replay of the arm as the log recorded it (backbone black, actuators
 orange/green/purple, disks grey, payload brown on its string, tip trail in the controller's

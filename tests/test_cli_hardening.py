@@ -224,3 +224,17 @@ def test_docs_cite_files_that_are_in_the_repository():
     assert not offenders, offenders
     for f in [*(ROOT / "docs").glob("*.md"), *(ROOT / "softarm" / "commands").glob("*.py")]:
         assert "until softarm" not in f.read_text() and "until ``softarm``" not in f.read_text(), f
+
+
+# --- single-run report (item 12) ----------------------------------------------------------------
+
+def test_single_track_report_shows_only_what_the_run_holds(tmp_path):
+    out = tmp_path / "t"
+    r = CliRunner().invoke(main, ["track", "--rig", "nominal", "--duration", "3.2", "--out",
+                                  str(out)])
+    assert r.exit_code == 0, r.output
+    html = (out / "report.html").read_text()
+    assert "not reproduced" not in html          # nothing to compare: no verdict
+    assert "Fig. 11" not in html                 # a one-box boxplot compares nothing
+    assert "PDFL blue" not in html and "AP red" in html
+    assert "hold no pair" in html
