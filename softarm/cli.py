@@ -233,9 +233,34 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
             raise _simulation_error(exc, rig) from None
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
-    click.echo(res.summary().to_string(float_format=lambda x: f"{x:.3g}"))
+    _print_robustness(res.summary())
     click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.json, "
                "robustness.png")
+
+
+def _print_robustness(summary) -> None:
+    """The robustness summary as a console table (one row per controller)."""
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    cols = [("samples", "rigs", "{:.0f}"), ("stable_runs", "stable", "{:.0f}"),
+            ("unstable_fraction", "unstable", "{:.0%}"),
+            ("median_task_mm_stable", "median", "{:.2f}"),
+            ("p90_task_mm_stable", "p90", "{:.2f}"), ("max_task_mm_stable", "max", "{:.2f}"),
+            ("saturated_ticks_median_stable", "sat. ticks", "{:.0f}")]
+    table = Table(title=escape("mean task-space L2 error [mm] on the rigs where the controller "
+                               "stayed stable (sat. ticks: median saturated ticks)"))
+    table.add_column("controller")
+    for _, head, _ in cols:
+        table.add_column(escape(head), justify="right")
+    for name, row in summary.iterrows():
+        cells = []
+        for key, _, fmt in cols:
+            v = row.get(key)
+            cells.append("-" if v is None or v != v else fmt.format(v))
+        table.add_row(escape(str(name)), *cells)
+    Console().print(table)
 
 
 def _register_commands() -> None:

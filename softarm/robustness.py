@@ -80,14 +80,14 @@ class RobustnessResult:
         data = [self.table.loc[(self.table.controller == c) & self.table.stable,
                                "mean_task_mm"].to_numpy() for c in names]
         colors = {"AP": "tab:red", "PDFL": "tab:blue"}
-        bp = ax.boxplot(data, tick_labels=names, patch_artist=True)
+        s = self.summary()
+        # the unstable fraction goes under each tick label: an annotation inside the axes
+        # overlapped a tall box
+        ticks = [f"{c}\nunstable on {s.loc[c, 'unstable_fraction']:.0%} of rigs" for c in names]
+        bp = ax.boxplot(data, tick_labels=ticks, patch_artist=True)
         for patch, c in zip(bp["boxes"], names):
             patch.set_facecolor(colors.get(c, "tab:green"))
             patch.set_alpha(0.35)
-        s = self.summary()
-        for i, c in enumerate(names):
-            ax.annotate(f"unstable on {s.loc[c, 'unstable_fraction']:.0%} of rigs", (i + 1, 0.97),
-                        xycoords=("data", "axes fraction"), ha="center", va="top", fontsize=8)
         ax.set_ylabel("mean task-space L2 error [mm]")
         sc = self.scenario
         ax.set_title(f"{len(self.table) // max(1, len(names))} rigs, ±{self.spread:.0%} parameters; "

@@ -31,7 +31,10 @@ def test_cli_writes_files(tmp_path):
     r = CliRunner().invoke(main, ["robustness", "--samples", "2", "--duration", "4",
                                   "--jobs", "1", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
-    for f in ("robustness.csv", "robustness-summary.csv", "robustness.png"):
+    # a console table, not a raw DataFrame; the "wrote" line lists every file
+    assert "median" in r.output and "unstable_fraction" not in r.output, r.output
+    assert "robustness.json" in r.output.splitlines()[-1]
+    for f in ("robustness.csv", "robustness-summary.csv", "robustness.png", "robustness.json"):
         assert (tmp_path / f).stat().st_size > 100
 
 
@@ -49,3 +52,18 @@ def test_summary_error_statistics_leave_out_unstable_runs():
     assert s.loc["PDFL", "median_task_mm_stable"] == 20.0
     assert s.loc["AP", "unstable_fraction"] == pytest.approx(1 / 3)
     assert s.loc["PDFL", "stable_runs"] == 1 and s.loc["PDFL", "samples"] == 2
+
+
+def test_plot_keeps_the_unstable_fraction_out_of_the_boxes():
+    import pandas as pd
+    from softarm.robustness import RobustnessResult
+    # a box that reaches the top of the axes: text inside the axes would overlap it
+    table = pd.DataFrame({"controller": ["AP", "AP", "PDFL", "PDFL"], "sample": [0, 1, 0, 1],
+                          "mean_task_mm": [5.0, 7.0, 20.0, 400.0], "saturated_ticks": [0] * 4,
+                          "stable": [True, True, True, True]})
+    res = RobustnessResult(scenario={"omega": 3.0, "payload_kg": 0.5}, spread=0.1, seed=0,
+                           table=table)
+    ax = res.plot().axes[0]
+    assert not ax.texts
+    labels = [t.get_text() for t in ax.get_xticklabels()]
+    assert labels == ["AP\nunstable on 0% of rigs", "PDFL\nunstable on 0% of rigs"]
