@@ -244,10 +244,18 @@ class KinematicValidationResult:
         ax3 = fig.add_subplot(grid[1, 0:3], projection="3d")
         ax3.plot(*meas.T, **style_meas)
         ax3.plot(*model.T, **style_model)
-        ax3.set(title="(d) Position in XYZ", xlabel="X [mm]", ylabel="Y [mm]", zlabel="Z [mm]")
+        ax3.set_title("(d) Position in XYZ")
+        ax3.set_xlabel("X [mm]", labelpad=8)
+        ax3.set_ylabel("Y [mm]", labelpad=8)
+        ax3.set_zlabel("Z [mm]", labelpad=8)
         span = np.ptp(np.vstack([meas, model]), axis=0)
-        ax3.set_box_aspect(np.maximum(span, 1e-3 * max(span.max(), 1e-9)))
-        # z points down along the hanging arm (the project's model notes, default parameters): show it hanging.
+        # true proportions, except that no axis is drawn shorter than 2/3 of the longest:
+        # a path that moves mostly along one axis otherwise becomes an unreadable sliver
+        ax3.set_box_aspect(np.maximum(span, max(span.max(), 1e-9) / 1.5), zoom=0.85)
+        from matplotlib.ticker import MaxNLocator
+        for axis in (ax3.xaxis, ax3.yaxis, ax3.zaxis):
+            axis.set_major_locator(MaxNLocator(4))
+        # z points down along the hanging arm (the project's model notes): show it hanging.
         ax3.invert_zaxis()
         ax3.legend(loc="upper left", fontsize="small")
         ax = fig.add_subplot(grid[1, 3:6])

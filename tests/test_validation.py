@@ -218,3 +218,12 @@ def test_plot_renders_png(tmp_path):
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(data) > 20_000  # five panels of curves, not a blank canvas
+
+
+def test_plot_3d_panel_is_not_a_sliver():
+    # a path that moves mostly along z (the hanging arm) made panel (d) a thin unreadable column
+    t, q, t_cam, p_cam, *_ = tracker_data(20.0, 0.03, 1e-3, seed=10)
+    res = validate_kinematics(t, q, t_cam, p_cam, cc_tip, arm_length=0.149)
+    ax3 = res.plot().axes[3]
+    aspect = np.asarray(ax3.get_box_aspect(), dtype=float)
+    assert aspect.min() >= aspect.max() * (2 / 3) - 1e-9, aspect
