@@ -684,13 +684,22 @@ def _integrated_time(acf: np.ndarray) -> float:
     return float(1.0 + 2.0 * np.sum(acf[1:stop]))
 
 
+#: NRMSE above which a channel's fit counts as poor (chosen: the simulated elongation misses a
+#: quarter of the measured channel's spread)
+POOR_FIT_NRMSE = 0.25
+
+
 def _fit_quality(y: np.ndarray, yhat: np.ndarray) -> dict:
     e = y - yhat
     sd = float(np.std(y))
     var = sd ** 2
-    rmse = float(np.sqrt(np.mean(e ** 2)))
+    mse = float(np.mean(e ** 2))
+    rmse = math.sqrt(mse)
+    # VAF from the mean-square error, offset included (1 - NRMSE^2): a fit that follows the
+    # shape at a constant offset does not account for the variance it misses
     return {"rmse_m": rmse, "nrmse": rmse / sd if sd > 0 else math.inf,
-            "vaf_percent": 100.0 * (1.0 - float(np.var(e)) / var) if var > 0 else -math.inf}
+            "vaf_percent": 100.0 * (1.0 - mse / var) if var > 0 else -math.inf,
+            "offset_m": float(np.mean(e))}
 
 
 # --------------------------------------------------------------------------- the result
@@ -720,7 +729,9 @@ class IdentificationResult:
     fit : pandas.DataFrame
         One row per (experiment, channel): ``experiment``, ``channel`` (``q_1..q_3``),
         ``rmse_m``, ``nrmse`` (RMSE / std of the measured channel), ``vaf_percent``
-        (``100 (1 - var(e) / var(y))``), ``lag1_autocorrelation``,
+        (``100 (1 - mean(e^2) / var(y))`` = ``100 (1 - nrmse^2)``: the offset counts as
+        unexplained), ``offset_m`` (mean residual [m]), ``poor`` (``nrmse`` above
+        `POOR_FIT_NRMSE`), ``lag1_autocorrelation``,
         ``integrated_autocorrelation_time`` [samples] of the residual.
     experiments : list of Experiment
     q_model : list of (N_e, 3) arrays
@@ -1144,6 +1155,7 @@ def identify(logs, *, shared: bool = True, hysteresis: bool = True,
                          "lag1_autocorrelation": float(acf[1]) if acf.size > 1 else 0.0,
                          "integrated_autocorrelation_time": _integrated_time(acf)})
     fit = pd.DataFrame(rows)
+    fit["poor"] = fit["nrmse"] > POOR_FIT_NRMSE
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = se_hac / se_iid
     diag.update({

@@ -54,6 +54,7 @@ def test_excite_then_identify_writes_every_file(tmp_path):
     for name in est.index:
         assert name in r.output
     assert "VAF" in r.output and "NRMSE" in r.output
+    assert "poor fit" not in r.output and "converged)" in r.output  # not scipy's raw message
     fit = json.loads((out / "fit.json").read_text())
     assert len(fit["channels"]) == 3 and fit["diagnostics"]["success"]
 
@@ -118,3 +119,31 @@ def test_bad_input_gives_clean_errors(tmp_path):
     assert r.exit_code == 1 and "regulator minimum" in r.output
     r = CliRunner().invoke(excite, ["--rig", "no-such-rig", "--out", str(tmp_path / "x.csv")])
     assert r.exit_code == 2 and "no-such-rig" in r.output and "--rig" in r.output
+
+
+def test_vaf_counts_the_offset_as_unexplained():
+    from softarm.identification import _fit_quality
+
+    t = np.linspace(0.0, 10.0, 2001)
+    y = 0.01 * np.sin(t)
+    fq = _fit_quality(y, y - 0.02)  # the right shape, 20 mm off
+    assert fq["offset_m"] == pytest.approx(0.02)
+    assert fq["nrmse"] > 1.0
+    assert fq["vaf_percent"] == pytest.approx(100.0 * (1.0 - fq["nrmse"] ** 2))
+    assert fq["vaf_percent"] < 0.0  # was ~100 %: var(e) ignored the offset
+
+
+def test_identify_flags_a_poor_shared_fit_and_recommends_per_actuator(tmp_path):
+    # actuators that differ (stiffness, area): the default shared model cannot fit them
+    rig_file = tmp_path / "differ.toml"
+    rig_file.write_text("stiffness = [380.0, 720.0, 540.0]\n[actuator]\n"
+                        "area_ratio = [1.25, 0.8, 1.0]\n")
+    log = tmp_path / "ms.csv"
+    r = run(excite, ["--signal", "multisine", "--actuator", "all", "--duration", 4, "--f0", 0.25,
+                     "--rig", rig_file, "--out", log])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(identify, [str(log), "--out", str(tmp_path / "o"), "--no-figures"],
+                           terminal_width=200)
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert "poor fit" in text and "--per-actuator" in text and "offset" in text

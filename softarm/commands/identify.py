@@ -60,6 +60,7 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
     from rich.markup import escape
     from rich.table import Table
 
+    from ..identification import POOR_FIT_NRMSE
     from ..identification import identify as run_identification
     from ..logs import LogFormatError
 
@@ -96,8 +97,10 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
     directory = Path(out) if out is not None else _default_out(logs[0])
     files = res.save(directory, figures=not no_figures)
 
+    # (scipy's raw termination message stays in fit.json; the title says only whether it converged)
+    state = "converged" if res.diagnostics.get("success") else "did NOT converge"
     table = Table(title=escape(f"identified parameters ({len(res.experiments)} log(s), input "
-                               f"{input_}; {res.diagnostics['message']})"))
+                               f"{input_}; {state})"))
     for col, just in (("parameter", "left"), ("estimate", "right"), ("± std. error", "right"),
                       ("(iid)", "right"), ("unit", "left"), ("initial", "right")):
         table.add_column(col, justify=just)
@@ -108,14 +111,26 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
                       f"{row['initial']:.6g}")
     console.print(table)
     fit = Table(title="fit quality (measured vs simulated elongation)")
-    for col in ("log", "channel", "NRMSE", "VAF %", "RMSE [mm]", "residual lag-1 autocorr."):
+    for col in ("log", "channel", "NRMSE", "VAF %", "RMSE [mm]", "offset [mm]",
+                "residual lag-1 autocorr."):
         fit.add_column(escape(col), justify="left" if col in ("log", "channel") else "right")
     for _, row in res.fit.iterrows():
         fit.add_row(escape(str(row["experiment"])), escape(str(row["channel"])),
-                    f"{row['nrmse']:.4f}",
+                    f"{row['nrmse']:.4f}" + (" poor" if row["poor"] else ""),
                     f"{row['vaf_percent']:.2f}", f"{1e3 * row['rmse_m']:.4f}",
+                    f"{1e3 * row['offset_m']:+.3f}",
                     f"{row['lag1_autocorrelation']:.2f}")
     console.print(fit)
+    poor = res.fit[res.fit["poor"]]
+    if len(poor):
+        worst_row = poor.loc[poor["nrmse"].idxmax()]
+        hint = ("the actuators may differ: try --per-actuator" if shared else
+                "try --regulator-lag, --dead-time, or check the log's units and rig")
+        console.print("[yellow]" + escape(
+            f"poor fit on {len(poor)} channel(s) (NRMSE above {POOR_FIT_NRMSE:g}; worst "
+            f"{worst_row['experiment']} {worst_row['channel']}: NRMSE {worst_row['nrmse']:.2f}, "
+            f"offset {1e3 * worst_row['offset_m']:+.2f} mm): the estimates are not trustworthy; "
+            f"{hint}") + "[/yellow]")
     ratio = res.diagnostics["se_ratio_median"]
     console.print(escape("standard errors: autocorrelation-consistent (HAC, prewhitened "
                          f"Bartlett); they are {ratio:.2f}x the white-residual ones (median)"
