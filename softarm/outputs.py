@@ -49,6 +49,11 @@ def check_out_dir(path, *, replace: bool = True) -> Path:
     if not text or "\x00" in text:
         raise ValueError(f"{text!r} is not a valid folder name")
     out = Path(text)
+    if replace:
+        here, target = Path.cwd().resolve(), out.resolve()
+        if target == here or target in here.parents:
+            raise ValueError(f"{out} is (or holds) the current folder: a run replaces its output "
+                             "folder as a whole; give a subfolder, e.g. --out paper-out")
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out} exists and is not a folder")
     if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
@@ -80,8 +85,8 @@ def staged_dir(path, command: str = "softarm"):
     command : str
         Written into the `MARKER` file.
     """
-    out = check_out_dir(path)
-    parent = out.absolute().parent
+    out = check_out_dir(path).absolute()
+    parent = out.parent
     parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.incomplete-", dir=parent))
     umask = os.umask(0)

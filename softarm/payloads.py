@@ -27,6 +27,11 @@ _MODES = {"none": MODE_NONE, "rigid": MODE_RIGID, "loose": MODE_LOOSE}
 jit = nb.njit(cache=True, error_model="numpy")
 
 
+def _isnum(v) -> bool:
+    return (isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+            and math.isfinite(v))
+
+
 @dataclass(frozen=True)
 class Payload:
     """A payload hanging from (or fixed to) the end plate.
@@ -59,16 +64,19 @@ class Payload:
     def __post_init__(self):
         if self.mode not in _MODES:
             raise ValueError(f"payload mode must be one of {sorted(_MODES)} (got {self.mode!r})")
-        if not (math.isfinite(self.mass) and self.mass >= 0):
-            raise ValueError(f"payload_kg must be >= 0 (got {self.mass!r})")
-        off = tuple(float(x) for x in np.asarray(self.offset, dtype=float).reshape(-1))
-        if len(off) != 3:
-            raise ValueError(f"payload offset must have 3 components [m] (got {self.offset!r})")
+        if not (_isnum(self.mass) and 0 <= self.mass <= 1e3):
+            raise ValueError(f"payload_kg must be a number in [0, 1000] [kg] (got {self.mass!r})")
+        try:
+            off = tuple(float(x) for x in np.asarray(self.offset, dtype=float).reshape(-1))
+        except (TypeError, ValueError):
+            off = ()
+        if len(off) != 3 or not all(math.isfinite(x) for x in off) or isinstance(self.offset, str):
+            raise ValueError(f"payload offset must be 3 finite numbers [m] (got {self.offset!r})")
         object.__setattr__(self, "offset", off)
         for f in ("string_length", "string_stiffness", "string_damping"):
             v = getattr(self, f)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"payload {f} must be >= 0 (got {v!r})")
+            if not (_isnum(v) and v >= 0):
+                raise ValueError(f"payload {f} must be a finite number >= 0 (got {v!r})")
         if self.mode == "loose" and (self.string_length <= 0 or self.string_stiffness <= 0):
             raise ValueError("a loose payload needs string_length > 0 and string_stiffness > 0")
         mode = _MODES[self.mode] if self.mass > 0 else MODE_NONE

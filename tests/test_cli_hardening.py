@@ -238,3 +238,14 @@ def test_single_track_report_shows_only_what_the_run_holds(tmp_path):
     assert "Fig. 11" not in html                 # a one-box boxplot compares nothing
     assert "PDFL blue" not in html and "AP red" in html
     assert "hold no pair" in html
+
+
+def test_the_current_folder_is_never_replaced(tmp_path, monkeypatch):
+    from softarm.outputs import check_out_dir
+
+    monkeypatch.chdir(tmp_path)
+    for bad in (".", str(tmp_path), str(tmp_path.parent)):
+        with pytest.raises(ValueError, match="current folder"):
+            check_out_dir(bad)
+    assert check_out_dir("sub").name == "sub"
+    check_out_dir(".", replace=False)  # `run` writes into a folder without replacing it

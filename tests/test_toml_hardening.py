@@ -120,3 +120,14 @@ def test_commands_refuse_an_impossible_rig_naming_the_file(tmp_path, monkeypatch
     assert r.exit_code == 2, (r.output, r.exception)
     assert "impossible.toml" in r.output and "no static equilibrium" in r.output
     assert "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("kw", [{"mass": "5"}, {"mass": float("nan")}, {"mass": 1e300},
+                                {"mass": True}, {"mass": 0.5, "offset": "abc"},
+                                {"mass": 0.5, "offset": (0.0, float("inf"), 0.0)},
+                                {"mass": 0.5, "string_length": "x"}])
+def test_payload_values_are_checked(kw):
+    from softarm.payloads import Payload
+
+    with pytest.raises(ValueError, match="payload"):
+        Payload(mode="loose", **kw)
