@@ -14,7 +14,6 @@ pressures, payload position (3) and velocity (3).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
