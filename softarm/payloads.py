@@ -65,7 +65,7 @@ class Payload:
         if self.mode not in _MODES:
             raise ValueError(f"payload mode must be one of {sorted(_MODES)} (got {self.mode!r})")
         if not (_isnum(self.mass) and 0 <= self.mass <= 1e3):
-            raise ValueError(f"payload_kg must be a number in [0, 1000] [kg] (got {self.mass!r})")
+            raise ValueError(f"payload_kg must be >= 0 and at most 1000 [kg] (got {self.mass!r})")
         try:
             off = tuple(float(x) for x in np.asarray(self.offset, dtype=float).reshape(-1))
         except (TypeError, ValueError):

@@ -66,7 +66,8 @@ BENCH_UNITS = {
     "rig_stale_ticks": "host ticks without a fresh rig sample",
     "rig_packets_lost": "STATE packets lost (sequence gaps)",
     "rig_packets_late": "STATE packets late (transit > fastest + 2 periods)",
-    "rig_mean_task_mm": "mm, mean task-space error of the AP run over UDP (after the transient)",
+    "rig_mean_task_mm": "mm, mean task-space error of the AP run over UDP (after the transient; "
+                        "--quick: after the 2 s ramp)",
     "rig_sim_mean_task_mm": "mm, same scenario by the offline simulator",
 }
 
@@ -524,8 +525,9 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
        one policy update (sense, AP step, pressures), send the COMMAND, then PING the rig and
        wait for the PONG -- the host-measured time of a controller step plus a packet round
        trip, without the wait for the rig's tick (``rig_step_rtt_p50_us``/``_p99_us``);
-    2. **run**: a 20 s (3.5 s when quick: just past the 3 s start-up transient, so that the
-       error statistics have samples) AP run of the paper's circle at 1 rad/s through
+    2. **run**: a 20 s (4 s when quick, with the statistics from 2 s on, right after the
+       start-up ramp, so that a loaded machine's missed ticks still leave samples) AP run of
+       the paper's circle at 1 rad/s through
        :func:`run_experiment`: ``rig_deadlines_met_pct``, ``rig_jitter_*_us``, missed/late/stale
        ticks, lost/late packets, and its mean task-space error next to the offline simulator's
        for the same scenario.
@@ -542,7 +544,9 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
     from .sim_plant import SimPlant
     from .udp import UdpRig
 
-    duration = 3.5 if quick else 20.0
+    duration = 4.0 if quick else 20.0
+    # quick: statistics from the end of the 2 s ramp (default: after the 3 s transient)
+    transient = 2.0 if quick else None
     n_rtt = 300 if quick else 2000
     rate = 1000.0
     dt = 1.0 / rate
@@ -594,7 +598,7 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
         "rig_stale_ticks": t["stale_ticks"],
         "rig_packets_lost": pk.get("lost", 0),
         "rig_packets_late": pk.get("late", 0),
-        "rig_mean_task_mm": res.metrics()["mean_task_mm"],
-        "rig_sim_mean_task_mm": sim.metrics()["mean_task_mm"],
+        "rig_mean_task_mm": res.metrics(transient)["mean_task_mm"],
+        "rig_sim_mean_task_mm": sim.metrics(transient)["mean_task_mm"],
         "rig_stop_reason": res.stop_reason,
     }
