@@ -133,11 +133,17 @@ def boxplot_figure(results: Sequence, transient: float | None = None) -> Figure:
 _TABLE_COLUMNS = ["label", "controller", "omega", "payload_kg", "loose", "mean_task_mm",
                   "std_task_mm", "rms_task_mm", "max_task_mm", "mean_actuator_mm",
                   "mean_task_true_mm", "stable", "saturated_ticks", "paper_mean_task_mm",
-                  "status"]
+                  "paper_stable", "status"]
 
 
 def study_table(results: Sequence):
-    """One row per run: the simulated statistics next to the paper's Table II (pandas)."""
+    """One row per run: the simulated statistics next to the paper's Table II (pandas).
+
+    ``paper_mean_task_mm`` is the paper's error [mm] (empty where it is not a number) and
+    ``paper_stable`` says ``yes`` / ``no`` (``no``: the paper reports the run "unstable"; empty:
+    the run is not one of the paper's). The study's own ``mean_task_mm`` / ``stable`` follow
+    the observed-table format `softarm.calibration` reads.
+    """
     import pandas as pd
 
     from .study import PAPER_TABLE_II
@@ -154,7 +160,11 @@ def study_table(results: Sequence):
             **{k: m[k] for k in ("mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
                                  "mean_actuator_mm", "mean_task_true_mm", "stable",
                                  "saturated_ticks")},
+            # the paper's cell: its error (empty where the paper's run went unstable, as in
+            # softarm/data/table2.csv) and its own stable flag (yes / no; empty: not a paper run)
             "paper_mean_task_mm": PAPER_TABLE_II.get(r.label),
+            "paper_stable": ("" if r.label not in PAPER_TABLE_II
+                             else "no" if PAPER_TABLE_II[r.label] is None else "yes"),
             "status": r.message,
         })
     return pd.DataFrame(rows, columns=_TABLE_COLUMNS)
@@ -195,10 +205,12 @@ def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
         return m["mean_task_mm"] if m and m["stable"] else float("inf")
 
     out = []
+    # only the findings these runs can check (a single `track` run compares nothing)
     pairs = [(a, a.replace("AP-", "PDFL-")) for a in by if a.startswith("AP-")]
     ok = [mean(a) < mean(p) for a, p in pairs if p in by]
     ev = ", ".join(f"{a}: {mean(a):.2f} vs {mean(p):.2f}" for a, p in pairs if p in by)
-    out.append(("AP better than PDFL in every scenario", all(ok) and bool(ok), ev))
+    if ok:
+        out.append(("AP better than PDFL in every scenario", all(ok), ev))
     for ctrl in ("AP", "PDFL"):
         grows = []
         ev = []
@@ -210,9 +222,10 @@ def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
         if grows:
             out.append((f"{ctrl} error grows with speed (1 -> 3 rad/s)", all(grows), ", ".join(ev)))
     stable_ap = [r.stable for r in results if r.label.startswith("AP-")]
-    out.append(("AP stable in every scenario", all(stable_ap) and bool(stable_ap),
-                ", ".join(r.label for r in results if r.label.startswith("AP-") and not r.stable)
-                or "all stable"))
+    if len(stable_ap) > 1:
+        out.append(("AP stable in every scenario", all(stable_ap),
+                    ", ".join(r.label for r in results
+                              if r.label.startswith("AP-") and not r.stable) or "all stable"))
     if "AP-F-1" in by and "AP-L5-1" in by:
         f, l5 = mean("AP-F-1"), mean("AP-L5-1")
         out.append(("AP robust to payload (L5 within 2x of free, as the paper's 8.51 vs 6.81)",
@@ -588,6 +601,10 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     check_rows = "".join(
         f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>{'reproduced' if h else 'not reproduced'}"
         f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)
+    names = sorted({_name(r) for r in results})
+    # name only the controllers these runs hold
+    colours = ", ".join(f"{n} {COLORS[n].removeprefix('tab:')}" for n in names if n in COLORS)
+    fig_caption = _FIG_CAPTION.replace("(AP red, PDFL blue)", f"({colours})" if colours else "")
     data = viewer_data(results)
     index = {g["key"]: i for i, g in enumerate(data["groups"])}
     sections = []
@@ -597,7 +614,7 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
         sections.append(
             f"<h3 id='scenario-{esc(key)}'>{esc(title)}</h3>{viewer}"
             f"<figure><img alt='tracking figure {esc(key)}' src='data:image/png;base64,{b64}'>"
-            f"<figcaption>{_FIG_CAPTION}</figcaption></figure>")
+            f"<figcaption>{fig_caption}</figcaption></figure>")
     unstable = [r for r in results if not r.stable]
     unstable_html = "".join(f"<li><b>{esc(r.label)}</b>: {esc(r.message)}</li>" for r in unstable) \
         or "<li>none</li>"
@@ -608,7 +625,19 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     load_txt = ", ".join("no load" if m == "none" or kg == 0 else
                          f"{kg * 1e3:.0f} g {'loosely attached' if m == 'loose' else 'rigid'}"
                          for kg, m in loads)
-    ctrl_txt = " and ".join(sorted({_name(r) for r in results}))
+    ctrl_txt = " and ".join(names)
+    if len(results) > 1:
+        box_html = (f"<h2>Boxplot (Fig. 11)</h2>\n<figure><img alt=\"boxplot of the L2 errors\" "
+                    f"src='data:image/png;base64,{box}'>\n"
+                    f"<figcaption>{_BOX_CAPTION}</figcaption></figure>")
+    else:  # one box is no comparison: the run's statistics are in the table above
+        box_html = ""
+    if not checks:
+        checks_html = ("<p>These runs hold no pair the paper's findings compare (AP against "
+                       "PDFL in one scenario, or one controller at both speeds).</p>")
+    else:
+        checks_html = ("<table><tr><th>claim</th><th class=text>simulation</th><th class=text>"
+                       f"evidence (mean task error, mm)</th></tr>{check_rows}</table>")
     payload_json = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>softarm: the paper's tracking study</title>
@@ -617,7 +646,7 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
 <h1>Dynamic control of a soft robotic arm: the experimental study, simulated</h1>
 <p>softarm {esc(__version__)} — circle tracking (X = 0.05 sin ωt, Y = 0.05 cos ωt, Z = 0.19 m) at
 ω = {esc(", ".join(f"{w:g}" for w in omegas))} rad/s ({esc(load_txt)}); {esc(ctrl_txt)}
-(AP red, PDFL blue). The controllers use their own (nominal or identified) model; the plant is
+({esc(colours)}). The controllers use their own (nominal or identified) model; the plant is
 the simulated rig. All parameters are listed at the end.
 Errors are per-sample L2 norms after the transient of {first.metrics()['transient_s']:.1f} s;
 task-space errors use the forward kinematics of the encoder-measured elongations, as the paper
@@ -626,11 +655,9 @@ does. The base frame has +z pointing down along gravity: the arm hangs from its 
 <table><tr><th>data ID</th><th>mean task [mm]</th><th>paper [mm]</th><th>std</th><th>RMS</th>
 <th>max</th><th>mean actuator [mm]</th><th>saturated ticks</th><th>stable</th></tr>{rows}</table>
 <h2>The paper's findings, checked</h2>
-<table><tr><th>claim</th><th class=text>simulation</th><th class=text>evidence (mean task error, mm)</th></tr>{check_rows}</table>
+{checks_html}
 <h2>Unstable runs</h2><ul>{unstable_html}</ul>
-<h2>Boxplot (Fig. 11)</h2>
-<figure><img alt="boxplot of the L2 errors" src='data:image/png;base64,{box}'>
-<figcaption>{_BOX_CAPTION}</figcaption></figure>
+{box_html}
 <h2>The runs: 3-D replay and tracking figures</h2>
 <p>For each scenario, a replay of the arm as the log recorded it (backbone black, actuators
 orange/green/purple, disks grey, payload brown on its string, tip trail in the controller's
