@@ -286,7 +286,7 @@ class Bound:
 REGISTRY: dict[str, Bound] = {
     "piston_area": Bound(
         2.0e-4, 3.4e-4, "value", "m^2",
-        "assumed: nominal 2.6e-4 m^2 is itself assumed (two chambers of ~1.3e-4 m^2, MODEL.md "
+        "assumed: nominal 2.6e-4 m^2 is itself assumed (two chambers of ~1.3e-4 m^2, the project's model notes "
         "§5); the effective area of a fibre-reinforced chamber changes with its inflation, so "
         "-25 %/+30 % is allowed"),
     "stiffness": Bound(

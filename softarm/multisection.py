@@ -10,7 +10,7 @@ every T_j the singularity-free one-section transform of `softarm.kinematics`. Th
 uses the point Jacobian of one section: with c_j the tip expressed in section j's end frame,
 d tip / d q_j = R_{<j} J_point(section j, q_j, c_j), R_{<j} the rotation of section j's base.
 
-The dynamics (MODEL.md §7: mass matrix, Christoffel matrix, gravity, Bouc–Wen, forward
+The dynamics (the project's model notes §7, docs/model.md §9: mass matrix, Christoffel matrix, gravity, Bouc–Wen, forward
 dynamics) are the compiled kernels of `softarm.multisection_dynamics`, which take the stacked
 parameter array `MultiSectionArm.vector` (N, N_PARAMS).
 """
@@ -180,7 +180,7 @@ class MultiSectionArm:
         return 0.5 * float(qd @ self.mass_matrix(q) @ qd)
 
     def forward_dynamics(self, q, qd, tau, h=None, f_tip=None) -> np.ndarray:
-        """Accelerations qdd (3N,) [m/s^2] of MODEL.md §7's equation of motion.
+        """Accelerations qdd (3N,) [m/s^2] of the N-section equation of motion (docs/model.md §9).
 
         ``M qdd + C qd + D qd + K q + G + H = J^T f_tip + tau``.
 

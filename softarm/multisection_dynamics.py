@@ -1,4 +1,4 @@
-"""Euler–Lagrange dynamics of N PCC sections in series (MODEL.md §7), compiled and exact.
+"""Euler–Lagrange dynamics of N PCC sections in series (docs/model.md §9), compiled and exact.
 
 Section j (0-based here) has its own parameters ``P[j] = Arm.vector`` and coordinates
 z_j = (u_j, v_j, s_j) = A_j q_j + b_j. Its base frame is the end plate of section j-1, moving

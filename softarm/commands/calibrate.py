@@ -9,6 +9,7 @@ import math
 
 import click
 
+from ._options import SEED
 from ..calibration import DEFAULT_BASE, DEFAULT_BUDGET, DEFAULT_DURATION, DEFAULT_FREE
 
 __all__ = ["calibrate"]
@@ -35,7 +36,7 @@ __all__ = ["calibrate"]
               type=click.FloatRange(min=0.5), help="Simulated seconds per run.")
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
               help="Worker processes.")
-@click.option("--seed", default=0, show_default=True, type=int,
+@click.option("--seed", default=0, show_default=True, type=SEED,
               help="Seeds the optimiser and the runs (as softarm paper --seed).")
 @click.option("--budget", default=DEFAULT_BUDGET, show_default=True,
               type=click.IntRange(min=2), help="Maximum number of study evaluations.")
