@@ -109,7 +109,11 @@ class RigModel:
 
     @classmethod
     def from_toml(cls, path: str | Path, base: "RigModel | str | None" = "paper-rig") -> "RigModel":
-        """Read a rig file; values it does not give come from `base` (a preset or a RigModel)."""
+        """Read a rig file; values it does not give come from `base` (a preset or a RigModel).
+
+        A file can name its own base preset with a top-level ``base = "paper-rig-idealised"``
+        (e.g. to start from the rig without the twin's fitted effects); it overrides `base`.
+        """
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"rig file {path} does not exist")
@@ -130,6 +134,13 @@ class RigModel:
         # size, UTF-8 (with the line), TOML syntax and nesting depth: short errors
         data = parse_toml(text, source)
         data.pop("softarm_version", None)
+        # a file may name the preset it is written over (default: the caller's base)
+        over = data.pop("base", None)
+        if over is not None:
+            if not (isinstance(over, str) and over in PRESETS):
+                raise ValueError(f"{source}: base must be a preset name ({', '.join(PRESETS)}; "
+                                 f"got {show(over)})")
+            base = cls.preset(over)
         name = data.pop("name", name)
         if not (isinstance(name, str) and 0 < len(name) <= 100 and name.isprintable()
                 and not set(name) & set('"\\')):

@@ -550,8 +550,11 @@ def _twin_cells(rows, esc) -> str:
 
 def _twin_section(results) -> str:
     """The report's account of the digital twin, when the runs used the shipped one."""
-    names = {r.meta.get("rig", {}).get("name") for r in results}
-    if names != {"paper-rig"}:
+    from .plant import RigModel
+
+    # the shipped twin, value for value (a renamed copy or an older "paper-rig" is not it)
+    twin = RigModel.preset("paper-rig").to_dict()
+    if not results or any(r.meta.get("rig") != twin for r in results):
         return ""
     prov = twin_provenance()
     if prov is None:

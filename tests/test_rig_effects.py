@@ -17,7 +17,8 @@ FS = 0.5e6
 
 
 def _rig(**reg):
-    base = RigModel.preset("paper-rig")
+    # the idealised rig: every effect off, so each test turns on only its own
+    base = RigModel.preset("paper-rig-idealised")
     return base.replace(regulator=dataclasses.replace(base.regulator, **reg))
 
 
@@ -30,7 +31,7 @@ def _hold(rig, p, seconds=0.6, seed=0):
 
 
 def test_defaults_are_off_and_a_zero_table_changes_nothing(tmp_path):
-    rig = RigModel.preset("paper-rig")
+    rig = RigModel.preset("paper-rig-idealised")
     assert not rig.regulator.has_static_errors and rig.regulator.flow_max == 0
     assert rig.actuator.is_nominal
     # writing the tables out explicitly with their defaults gives the same run, bit for bit
@@ -49,7 +50,7 @@ def test_gain_and_offset_errors_as_percent_of_full_scale():
     rig = _rig(gain_error=[2.0, -1.0, 0.0], offset=[0.0, 0.5, -0.4], dead_time=0.0)
     p = np.array([1.0e5, 1.1e5, 1.2e5])
     got = _hold(rig, p).p[-1]
-    set_ = _hold(RigModel.preset("paper-rig").replace(
+    set_ = _hold(RigModel.preset("paper-rig-idealised").replace(
         regulator=dataclasses.replace(rig.regulator, gain_error=(0, 0, 0), offset=(0, 0, 0))), p).p[-1]
     want = set_ * (1 + np.array([0.02, -0.01, 0.0])) + FS * np.array([0.0, 0.005, -0.004])
     assert np.allclose(got, want, rtol=0, atol=1.0)

@@ -11,11 +11,12 @@ from softarm.plant import RigModel
 from softarm.reports import _twin_section, twin_provenance
 
 DATA = resources.files("softarm").joinpath("data")
+EXAMPLES = __import__("pathlib").Path(__file__).resolve().parents[1] / "examples"
 
 
 def test_twin_preset_is_the_fit_its_provenance_file_records():
     meta = json.loads(DATA.joinpath("paper-rig-fit.json").read_text())
-    base = RigModel.from_toml("examples/twin-base.toml", base=None)
+    base = RigModel.from_toml(EXAMPLES / "twin-base.toml", base=None)
     free = resolve_free([f"{p['name']}={p['lower']}:{p['upper']}" for p in meta["spec"]["free"]],
                         base)
     rebuilt = apply_free(base, free, [meta["best"][p.name] for p in free])
@@ -42,12 +43,28 @@ def test_report_section_lists_fitted_and_held_out_cells():
                                          for p in ("F", "L2", "L5")}
 
     class Run:
-        meta = {"rig": {"name": "paper-rig"}}
+        meta = {"rig": RigModel.preset("paper-rig").to_dict()}
     html = _twin_section([Run()])
     assert "a digital twin, fitted to Table II" in html and "predicted (held out)" in html
     for p in prov["fit"]["meta"]["spec"]["free"]:
         assert p["name"] in html
 
     class Other:
-        meta = {"rig": {"name": "my-rig"}}
+        meta = {"rig": {**RigModel.preset("paper-rig-idealised").to_dict(), "name": "paper-rig"}}
     assert _twin_section([Other()]) == ""
+
+
+def test_a_rig_file_can_name_its_base_preset(tmp_path):
+    f = tmp_path / "stiffer.toml"
+    f.write_text('base = "paper-rig-idealised"\nstiffness = [600.0, 600.0, 600.0]\n')
+    rig = RigModel.from_toml(f)
+    assert rig.arm.stiffness == (600.0, 600.0, 600.0)
+    assert rig.actuator.is_nominal and not rig.regulator.has_static_errors
+    # without it, the values not given are the twin's (its fitted effects included)
+    g = tmp_path / "plain.toml"
+    g.write_text("stiffness = [600.0, 600.0, 600.0]\n")
+    assert RigModel.from_toml(g).actuator == RigModel.preset("paper-rig").actuator
+    h = tmp_path / "bad.toml"
+    h.write_text('base = "no-such"\n')
+    with pytest.raises(ValueError, match="base must be a preset name"):
+        RigModel.from_toml(h)
