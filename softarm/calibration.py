@@ -971,8 +971,12 @@ def identifiability(free: Sequence[FreeParameter], evaluations: Sequence[dict],
       ``spread = (high - low) / (upper - lower)``; more than `IDENT_SPREAD` means other values
       fit about as well (judged with at least 5 such points);
     - profile: the loss at the best point moved by ± `PROFILE_STEP` of the bounds in this
-      parameter alone; a change below `IDENT_ABS` on both sides means the cells barely feel
-      it.
+      parameter alone; pinned only if the loss rises by at least `IDENT_ABS` on every side
+      that could be evaluated (a side where it falls means the fit is not at a minimum along
+      it, which counts as not pinned).
+
+    `evaluations` are the optimiser's own; the profile runs are not part of the spread (they
+    sit on the axes through the best point by construction).
 
     Returns ``[{"name", "spread", "low", "high", "n_near_best", "profile_minus",
     "profile_plus", "pinned"}]`` where ``pinned`` is False if a check says not pinned, True if
@@ -994,8 +998,11 @@ def identifiability(free: Sequence[FreeParameter], evaluations: Sequence[dict],
             verdicts.append(spread <= IDENT_SPREAD)
         pr = prof.get(p.name, {})
         dm, dp = pr.get("minus", float("nan")), pr.get("plus", float("nan"))
-        if math.isfinite(dm) or math.isfinite(dp):
-            verdicts.append(max(abs(d) for d in (dm, dp) if math.isfinite(d)) >= IDENT_ABS)
+        sides = [d for d in (dm, dp) if math.isfinite(d)]
+        if sides:
+            # pinned only if moving it either way costs at least IDENT_ABS; a side where the
+            # loss falls means the fit is not at a minimum along this parameter
+            verdicts.append(min(sides) >= IDENT_ABS)
         out.append({"name": p.name, "spread": spread, "low": float(lo), "high": float(hi),
                     "n_near_best": int(near.sum()), "profile_minus": dm, "profile_plus": dp,
                     "pinned": (all(verdicts) if verdicts else None)})
@@ -1116,6 +1123,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                               "fatol": 1e-5, "initial_simplex": _simplex(bx, bounds)})
             rec.budget = budget
         profile = []
+        n_search = len(rec.records)        # the optimiser's evaluations; profile runs follow
         if n_profile:
             best_i = int(np.argmin([r["loss"] for r in rec.records]))
             bx, bl = np.array(rec.records[best_i]["x"]), rec.records[best_i]["loss"]
@@ -1156,7 +1164,8 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     return CalibrationResult(rig=rig_fit, base=base, free=params, x=x, loss=float(best["loss"]),
                              loss_held_out=loss_h, cells=cells, observed=obs, fitted=fitted,
                              held_out=held, evaluations=rec.records,
-                             identifiability=identifiability(params, rec.records, profile),
+                             identifiability=identifiability(params, rec.records[:n_search],
+                                                             profile),
                              settings=settings)
 
 

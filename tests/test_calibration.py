@@ -246,3 +246,15 @@ def test_cli_small_run_writes_every_file(tmp_path):
     best = df.loc[df.loss.idxmin()]
     assert rig.arm.piston_area == best["piston_area"]
     assert rig.arm.stiffness[0] == pytest.approx(538.18 * best["stiffness[0]"])
+
+
+def test_profile_verdict_needs_a_rise_on_every_side():
+    from softarm.calibration import IDENT_ABS, identifiability, resolve_free
+    free = resolve_free("piston_area", "nominal")
+    evals = [{"loss": 1.0, "x": [2.6e-4]}, {"loss": 2.0, "x": [2.2e-4]}]
+    up = identifiability(free, evals, [{"name": "piston_area", "minus": 2 * IDENT_ABS,
+                                        "plus": 3 * IDENT_ABS}])
+    down = identifiability(free, evals, [{"name": "piston_area", "minus": -2 * IDENT_ABS,
+                                          "plus": 3 * IDENT_ABS}])
+    assert up[0]["pinned"] is True
+    assert down[0]["pinned"] is False      # not at a minimum along it: not pinned
