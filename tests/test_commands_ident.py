@@ -147,3 +147,22 @@ def test_identify_flags_a_poor_shared_fit_and_recommends_per_actuator(tmp_path):
     assert r.exit_code == 0, r.output
     text = " ".join(r.output.split())
     assert "poor fit" in text and "--per-actuator" in text and "offset" in text
+
+
+def test_validate_kinematics_reports_a_bad_sidecar_rig_cleanly(tmp_path):
+    import json
+    from click.testing import CliRunner
+    from softarm.cli import main
+    run = CliRunner()
+    log = tmp_path / "cam.csv"
+    r = run.invoke(main, ["excite", "--signal", "multisine", "--duration", "3", "--camera",
+                          "--out", str(log)])
+    assert r.exit_code == 0, r.output
+    side = tmp_path / "cam.json"
+    meta = json.loads(side.read_text())
+    meta["extra"]["rig"]["arm"]["stiffness"] = "abc"
+    side.write_text(json.dumps(meta))
+    r = run.invoke(main, ["validate-kinematics", str(log)])
+    assert r.exit_code == 1
+    assert "sidecar is not valid" in r.output and "stiffness" in r.output
+    assert "Traceback" not in r.output

@@ -49,7 +49,12 @@ def validate_kinematics(log, out, rig_spec, delay):
         except (ValueError, OSError) as exc:
             raise click.ClickException(f"--rig {rig_spec}: {exc}") from None
     else:
-        rig = rig_from_metadata(data.meta) or RigModel.preset("paper-rig")
+        try:
+            rig = rig_from_metadata(data.meta) or RigModel.preset("paper-rig")
+        except (ValueError, TypeError) as exc:
+            # as identify does: a bad rig in the sidecar is the log's fault, said cleanly
+            raise click.ClickException(f"{log}: the rig in the log's sidecar is not valid: "
+                                       f"{exc}; pass --rig to use another") from None
     arm = rig.arm
     try:
         res = from_log(data, arm.tip_position, arm_length=arm.length0, delay=delay)
