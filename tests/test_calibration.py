@@ -118,7 +118,7 @@ def test_free_names_are_validated(name, words):
 
 
 def test_free_parameters_set_the_rig_fields():
-    base = RigModel.preset("paper-rig")
+    base = RigModel.preset("paper-rig-idealised")
     free = cal.resolve_free("stiffness,damping[2],piston_area,regulator.time_constant,"
                             "regulator.p_min=4000:6000", base)
     assert [p.start for p in free] == [1.0, 1.0, 2.5e-4, 0.03, 5000.0]

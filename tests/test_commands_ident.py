@@ -25,7 +25,8 @@ def test_excite_then_identify_writes_every_file(tmp_path):
     # a rig file giving only what differs from paper-rig: shared K and D, so that the
     # default shared fit is the right model
     rig_file = tmp_path / "shared.toml"
-    rig_file.write_text("stiffness = [545.0, 545.0, 545.0]\ndamping = [125.0, 125.0, 125.0]\n")
+    rig_file.write_text('base = "paper-rig-idealised"\n'
+                        "stiffness = [545.0, 545.0, 545.0]\ndamping = [125.0, 125.0, 125.0]\n")
     log = tmp_path / "chirp.csv"
     r = run(excite, ["--signal", "chirp", "--actuator", "1", "--duration", 8, "--f0", 0.1,
                      "--rig", rig_file, "--seed", 3, "--out", log])
@@ -62,7 +63,8 @@ def test_excite_then_identify_writes_every_file(tmp_path):
 def test_identify_options_per_actuator_without_hysteresis(tmp_path):
     log = tmp_path / "all.csv"
     assert run(excite, ["--signal", "multisine", "--actuator", "all", "--duration", 4,
-                        "--f0", 0.2, "--f1", 3, "--amplitude", 40, "--out", log]).exit_code == 0
+                        "--f0", 0.2, "--f1", 3, "--amplitude", 40, "--rig",
+                        "paper-rig-idealised", "--out", log]).exit_code == 0
     r = run(identify, [log, "--per-actuator", "--no-hysteresis", "--no-figures",
                        "--out", tmp_path / "o"])
     assert r.exit_code == 0, r.output

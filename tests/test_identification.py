@@ -18,7 +18,9 @@ from softarm.logs import ExperimentLog, LogFormatError
 from softarm.plant import RigModel
 from softarm.simulation import simulate_open_loop
 
-PAPER_RIG = RigModel.preset("paper-rig")
+#: identification's model has no actuator friction, area mismatch or valve repeatability, so
+#: the exact-recovery tests use the idealised rig (the twin's effects are outside its class)
+PAPER_RIG = RigModel.preset("paper-rig-idealised")
 
 #: the truth for the recovery tests: per-actuator K and D of paper-rig, hysteresis and mass
 #: away from the paper's values (which are the identification's default start)
@@ -171,7 +173,8 @@ def test_joint_fit_of_two_logs_and_the_saved_files(tmp_path):
         assert files[name].is_file() and files[name].stat().st_size > 0, name
     assert Arm.from_toml(files["identified.toml"]) == out.arm
     rig = RigModel.from_toml(files["identified.toml"])
-    assert rig.arm == out.arm and rig.regulator == PAPER_RIG.regulator
+    # an arm-only file over the default base (the twin); identified-rig.toml is the whole rig
+    assert rig.arm == out.arm and rig.regulator == RigModel.preset("paper-rig").regulator
     assert RigModel.from_toml(files["identified-rig.toml"]).arm == out.arm
 
 
