@@ -89,7 +89,8 @@ class Regulator(Section):
         limited to +-`flow_max` (smoothly), and the chamber's pressure falls as its volume
         ``V = actuator.dead_volume + A_eff (L0 + l)`` grows (isothermal:
         ``V dP/dt = P_atm Q - P A_eff dl/dt``). 0 = off (pure lag, the pressure held against
-        volume changes).
+        volume changes). It needs a lag: with ``time_constant = 0`` (the ideal regulator sets
+        the pressure directly) it has no effect.
     """
 
     section = "regulator"

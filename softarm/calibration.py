@@ -336,8 +336,8 @@ REGISTRY: dict[str, Bound] = {
         "assumed: force per pressure of a fibre-reinforced pair relative to the model's "
         "piston_area (which is itself assumed); use area_ratio[i] for one actuator"),
     "actuator.friction_coulomb": Bound(
-        0.0, 4.0, "value", "N", "assumed: sleeve and string-guide friction, up to ~2 % of the "
-        "largest actuator force (130 N)"),
+        0.0, 4.0, "value", "N", "assumed: sleeve and string-guide friction, up to ~3 % of the "
+        "largest actuator force (125-130 N)"),
     "actuator.friction_viscous": Bound(
         0.0, 40.0, "value", "N s/m", "assumed: up to ~30 % of the identified damping"),
     "actuator.dead_volume": Bound(
