@@ -54,9 +54,9 @@ import scipy.fft
 import scipy.optimize
 
 from ._version import __version__
-from .actuation import R_TAU, R_TD, Actuator, Regulator, regulator_setpoint
+from .actuation import R_TAU, R_TD, Actuator, Regulator
 from .logs import ExperimentLog, LogFormatError
-from .parameters import N_PARAMS, P_AEFF, P_D, P_HA, P_HB, P_HG, P_K, P_L0, P_M, Arm
+from .parameters import N_PARAMS, P_AEFF, P_D, P_HA, P_HB, P_HG, P_K, P_M, Arm
 from .payloads import Payload
 from .plant import NX, RigModel, equilibrium, plant_workspace, rk4_step
 from .tick import Plant, apply, check, new_valves
@@ -268,15 +268,6 @@ class Experiment:
         return float(self.t[1] - self.t[0])
 
     @property
-    def u(self) -> np.ndarray:
-        """The model input [Pa] (N, 3): regulator setpoints of p_cmd, or p_meas."""
-        if self.input == "p_meas":
-            return np.ascontiguousarray(self.p_meas)
-        out = np.empty_like(self.p_cmd)
-        _setpoints(self.regulator.vector, np.ascontiguousarray(self.p_cmd), out)
-        return out
-
-    @property
     def p0(self) -> np.ndarray:
         """Pressure [Pa] (3,) the arm rests under at t0, as `simulate_open_loop` assumes."""
         if self.input == "p_meas":
@@ -377,13 +368,6 @@ def load_experiment(log: "ExperimentLog | str | Path", input: str = "p_cmd",
 
 
 # --------------------------------------------------------------------------- kernels
-@jit
-def _setpoints(reg, p_cmd, out):
-    """Regulator setpoints (N, 3) [Pa] of commands p_cmd (N, 3): DAC, 12-bit, clamp."""
-    for k in range(p_cmd.shape[0]):
-        regulator_setpoint(reg, p_cmd[k], out[k])
-
-
 @jit
 def _simulate(plant, td, mode, dt, u, p0, q0, use_q0, out):
     """Model elongations out (N, 3) [m] at the log samples; returns a status (0 = ok).

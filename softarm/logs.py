@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from softarm._version import __version__
+from softarm.parameters import decode_utf8
 from softarm.sensing import Encoder
 
 __all__ = [
@@ -672,13 +673,7 @@ class _Reader:
         if not self.json_path.exists():
             return None
         where = str(self.json_path)
-        raw = self.json_path.read_bytes()
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            line = raw[:exc.start].count(b"\n") + 1
-            raise LogFormatError(f"{where} line {line}: not UTF-8 (byte 0x{raw[exc.start]:02x}"
-                                 f" at offset {exc.start})") from None
+        text = decode_utf8(self.json_path.read_bytes(), where, LogFormatError)
         try:
             meta = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -718,13 +713,7 @@ class _Reader:
     def read_table(self) -> tuple[list[str], pd.DataFrame]:
         if not self.csv_path.exists():
             raise FileNotFoundError(f"log file {self.where} does not exist")
-        raw = self.csv_path.read_bytes()
-        try:
-            text = raw.decode("utf-8-sig")
-        except UnicodeDecodeError as exc:
-            line = raw[:exc.start].count(b"\n") + 1
-            raise LogFormatError(f"{self.where} line {line}: not UTF-8 (byte"
-                                 f" 0x{raw[exc.start]:02x}); the format is UTF-8 text") from None
+        text = decode_utf8(self.csv_path.read_bytes(), self.where, LogFormatError, "utf-8-sig")
         header = next(csv.reader(io.StringIO(text, newline="")), None)
         if (not getattr(self, "has_sidecar", True) and header
                 and {"tick", "stop"} <= {h.strip() for h in header}):

@@ -126,18 +126,27 @@ def read_toml(path: str | Path) -> dict:
     return parse_toml(raw, str(path))
 
 
+def decode_utf8(raw: bytes, where: str, error: type[Exception] = ValueError,
+                encoding: str = "utf-8") -> str:
+    """`raw` decoded as UTF-8, or `error` naming `where`, the line and the offending byte.
+
+    The one decoder behind rig/arm TOML files and experiment logs (CSV and sidecar).
+    """
+    try:
+        return raw.decode(encoding)
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise error(f"{where} line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at "
+                    f"offset {exc.start})") from None
+
+
 def parse_toml(raw: bytes | str, source: str) -> dict:
     """`read_toml` on bytes or text already in memory (`source` names it in errors)."""
     if isinstance(raw, bytes):
         if len(raw) > MAX_TOML_BYTES:
             raise ValueError(f"{source}: {len(raw)} bytes is too large for a rig/arm file "
                              f"(at most {MAX_TOML_BYTES})")
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            line = raw[:exc.start].count(b"\n") + 1
-            raise ValueError(f"{source}: line {line}: not UTF-8 text (byte "
-                             f"0x{raw[exc.start]:02x} at offset {exc.start})") from None
+        text = decode_utf8(raw, f"{source}:")
     else:
         text = raw
         if len(text) > MAX_TOML_BYTES:

@@ -39,7 +39,7 @@ from .payloads import Payload
 from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state
 from .references import Circle, TaskPath, actuator_reference
 from .sensing import S_RES, sensed_counts, sensed_elongations, velocity_update
-from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, check, command, control, estimate,
+from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, command, control, estimate,
                    make_valves, sense)
 
 __all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
@@ -55,9 +55,6 @@ Inputs = namedtuple("Inputs", ["noise", "xi", "fdist"])
 #: the tick's signals between stages: pressure readings, forces, commanded pressures,
 #: setpoints (3,) and the last healthy plant state (NX,)
 Signals = namedtuple("Signals", ["p_meas", "tau", "p_cmd", "p_set", "x_good"])
-
-# _check is kept as the simulator's name of the shared stage
-_check = check
 
 
 class SimulationDiverged(RuntimeError):

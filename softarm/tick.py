@@ -40,7 +40,7 @@ from .actuation import (R_GAIN, R_HYST, R_LIN, R_OFFSET, R_REP, force_to_pressur
                         regulator_setpoint, regulator_static, repeatability_step)
 from .controllers._kernels import controller_step
 from .plant import NX, rk4_step
-from .sensing import S_PRES, S_RES, pressure_reading, sensed_counts, sensed_elongations, velocity_update
+from .sensing import S_PRES, pressure_reading, sensed_counts, sensed_elongations, velocity_update
 
 __all__ = ["Plant", "Valves", "Estimate", "Ctrl", "Ref", "sense", "estimate", "control",
            "command", "apply", "advance", "check", "delayed_setpoint", "make_valves",
