@@ -68,3 +68,23 @@ def test_a_rig_file_can_name_its_base_preset(tmp_path):
     h.write_text('base = "no-such"\n')
     with pytest.raises(ValueError, match="base must be a preset name"):
         RigModel.from_toml(h)
+
+
+def test_twin_reproduces_the_papers_orderings_it_is_claimed_to():
+    """The README's and the report's claims on the default twin, on the paper's own seeds:
+    PDFL-L5-3 diverges, AP-L5-3 does not, AP beats PDFL and its error grows with speed."""
+    from softarm.study import paper_scenarios, run_scenario
+    rig = RigModel.preset("paper-rig")
+    model = RigModel.preset("nominal").arm
+    scen = {sc.label: (i, sc) for i, sc in enumerate(paper_scenarios())}
+
+    def run(label):
+        i, sc = scen[label]
+        return run_scenario(sc, rig, model, 20.0, i)     # softarm paper's seed for run i
+
+    ap51, ap53, pd53, pd51 = (run(x) for x in ("AP-L5-1", "AP-L5-3", "PDFL-L5-3", "PDFL-L5-1"))
+    assert not pd53.stable and pd53.t[-1] > 10.0           # late, as on the paper's rig
+    assert ap53.stable and ap51.stable and pd51.stable
+    m = lambda r: r.metrics()["mean_task_mm"]
+    assert m(ap53) > m(ap51)                                 # AP's error grows with speed
+    assert m(ap51) < m(pd51)                                 # AP better than PDFL
