@@ -157,6 +157,9 @@ def test_sigkill_leaves_a_log_valid_up_to_the_last_flush(sim_server, tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+        # the killed host never said STOP: the shared server keeps its session until the
+        # takeover timeout (1 s) of silence, and would refuse the next test's host as "busy"
+        time.sleep(1.5)
     with pytest.raises(LogFormatError, match="incomplete"):
         ExperimentLog.read(csv)
     log = ExperimentLog.read(csv, allow_incomplete=True)
