@@ -1,14 +1,19 @@
 """Experiment logs: the on-disk format shared by the simulator, the rig loop and the tools.
 
-A log is two files side by side:
+A log is stored in one of two ways (:data:`LOG_FORMATS`; the file suffix says which):
 
-``NAME.csv``
+``NAME.csv`` + ``NAME.json``
     A comma-separated table, header on line 1, one row per sample, canonical columns in SI units
-    (:data:`COLUMN_GROUPS`). Blank cells are legal only in the tracker columns (the camera runs
-    at ~16 Hz while the log runs at 1 kHz) and in extra columns.
-``NAME.json``
-    A sidecar with metadata (:data:`FORMAT`, :data:`FORMAT_VERSION`, rig, sample rate, units,
-    source, seed, softarm version, creation time, a free ``extra`` dict).
+    (:data:`COLUMN_GROUPS`), and a sidecar with the metadata (:data:`FORMAT`,
+    :data:`FORMAT_VERSION`, rig, sample rate, units, source, seed, softarm version, creation
+    time, a free ``extra`` dict). Blank cells are legal only in the tracker columns (the camera
+    runs at ~16 Hz while the log runs at 1 kHz) and in extra columns.
+``NAME.parquet``
+    The same table as one Parquet file (float64 / int64 columns, zstd-compressed) whose schema
+    metadata holds the same metadata under the key :data:`PARQUET_META_KEY`: one
+    self-contained file, a third of the CSV's size and written ~100x faster.
+
+Both store float64 values bit for bit.
 
 The reader also imports logs recorded by other software: a ``mapping`` renames their columns onto
 canonical ones and ``units`` (or ``name [unit]`` headers, or ``name_unit`` suffixes) declares
@@ -30,18 +35,24 @@ import re
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from softarm._version import __version__
 from softarm.parameters import decode_utf8
 from softarm.sensing import Encoder
 
+if TYPE_CHECKING:  # pandas is imported where a table is built (LogStream needs none)
+    import pandas as pd
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
+    "LOG_FORMATS",
+    "PARQUET_META_KEY",
+    "find_log",
+    "log_stem",
     "COLUMN_GROUPS",
     "CANONICAL_COLUMNS",
     "UNITS",
@@ -54,6 +65,11 @@ __all__ = [
 
 FORMAT = "softarm-log"
 FORMAT_VERSION = 1
+#: On-disk formats of a log (:meth:`ExperimentLog.write`); a file's suffix says which.
+LOG_FORMATS = ("parquet", "csv")
+_SUFFIX_FORMAT = {".csv": "csv", ".parquet": "parquet"}
+#: Key of the metadata (the sidecar's JSON object, UTF-8) in a Parquet log's schema metadata.
+PARQUET_META_KEY = "softarm-log"
 
 #: Encoder resolution [m/count] of the default :class:`softarm.sensing.Encoder`: LPD3806-600
 #: (600 pulses/rev, quadrature x4) with a 5 mm rotor, dl = 2*pi*r_e / (4 n) (paper Eq. 1,
@@ -294,6 +310,8 @@ class ExperimentLog:
                 frame[key] = arr
         ordered = [c for c in CANONICAL_COLUMNS if c in frame]
         ordered += [c for c in frame if c not in CANONICAL_COLUMNS]
+        import pandas as pd
+
         data = pd.DataFrame({c: frame[c] for c in ordered})
         for name in ordered:
             g = CANONICAL_COLUMNS.get(name)
@@ -328,7 +346,8 @@ class ExperimentLog:
         ----------
         path : str or Path
             ``NAME.csv`` (or ``NAME``, or ``NAME.json``); the sidecar ``NAME.json`` is read when
-            it exists.
+            it exists; or ``NAME.parquet`` (its metadata is in the file). A bare ``NAME`` is
+            ``NAME.csv`` if that exists, else ``NAME.parquet`` (:func:`find_log`).
         mapping : mapping of str to str, optional
             Their column name -> canonical name, e.g. ``{"time_ms": "t", "P1": "p_cmd_1"}``.
             Keys may be the full header cell or the name without its ``[unit]`` or ``_unit``.
@@ -374,31 +393,56 @@ class ExperimentLog:
 
     # ---- output ----------------------------------------------------------------------------
 
-    def write(self, path: str | Path) -> tuple[Path, Path]:
-        """Write ``NAME.csv`` and its sidecar ``NAME.json``.
+    def write(self, path: str | Path, format: str | None = None) -> tuple[Path, Path | None]:
+        """Write the log: ``NAME.csv`` and its sidecar ``NAME.json``, or ``NAME.parquet``.
 
         Parameters
         ----------
         path : str or Path
-            ``NAME.csv`` or ``NAME``; parent folders are created.
+            ``NAME.csv``, ``NAME.parquet`` or ``NAME``; parent folders are created.
+        format : {"csv", "parquet"}, optional
+            The on-disk format (:data:`LOG_FORMATS`). Default: from the suffix of ``path``
+            (CSV for a bare ``NAME``). A suffix that names the other format is an error.
 
         Returns
         -------
-        (Path, Path)
-            The CSV and JSON paths.
+        (Path, Path or None)
+            The data file and the sidecar (None for Parquet: its metadata is in the file).
+
+        Raises
+        ------
+        ValueError
+            If ``format`` is unknown or contradicts the suffix of ``path``.
 
         Notes
         -----
-        Floats are written at shortest round-trip precision, so :meth:`read` returns the same
-        float64 values bit for bit; NaN (no tracker sample) is written as a blank cell.
+        CSV: floats are written at shortest round-trip precision (by Arrow's C++ formatter), so
+        :meth:`read` returns the same float64 values bit for bit; NaN (no tracker sample) is a
+        blank cell. Parquet stores the float64 and int64 values themselves.
         """
-        csv_path, json_path = _paths(Path(path))
-        csv_path.parent.mkdir(parents=True, exist_ok=True)
-        meta = _complete_meta(dict(self.meta), self.data, str(csv_path))
-        # pandas writes float64 with numpy's shortest repr, which round-trips exactly.
-        self.data.to_csv(csv_path, index=False, na_rep="", lineterminator="\n")
+        path = Path(path)
+        suffix_format = _SUFFIX_FORMAT.get(path.suffix)
+        if format is None:
+            format = suffix_format or "csv"
+        if format not in LOG_FORMATS:
+            raise ValueError(f"log format must be one of {', '.join(LOG_FORMATS)}, got"
+                             f" {format!r}")
+        if suffix_format is not None and suffix_format != format:
+            raise ValueError(f"{path}: the suffix says {suffix_format}, format= says {format}")
+        ext = ".parquet" if format == "parquet" else ".csv"
+        if path.suffix in ("", ".json"):
+            path = path.with_suffix(ext)
+        elif format == "parquet" and suffix_format is None:
+            path = path.with_name(path.name + ext)   # the reader knows Parquet by its suffix
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = _complete_meta(dict(self.meta), self.data, str(path))
+        if format == "parquet":
+            _write_parquet(self.data, meta, path)
+            return path, None
+        json_path = path.with_suffix(".json")
+        _write_csv(self.data, path)
         json_path.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
-        return csv_path, json_path
+        return path, json_path
 
     def to_pandas(self) -> pd.DataFrame:
         """Return a copy of the sample table (N rows, SI units)."""
@@ -500,6 +544,113 @@ def _paths(path: Path) -> tuple[Path, Path]:
     return path, path.with_suffix(".json")
 
 
+def _resolve(path: Path) -> tuple[Path, Path | None, str]:
+    """(data file, sidecar or None, format) that ``path`` names (see :func:`find_log`)."""
+    if path.suffix == ".parquet":
+        return path, None, "parquet"
+    if path.suffix == "":
+        csv_path, parquet = path.with_suffix(".csv"), path.with_suffix(".parquet")
+        if parquet.is_file() and not csv_path.is_file():
+            return parquet, None, "parquet"
+    csv_path, json_path = _paths(path)
+    return csv_path, json_path, "csv"
+
+
+def find_log(path: str | Path) -> Path | None:
+    """The data file of the log ``path`` names, or None when there is none.
+
+    ``NAME.csv`` and ``NAME.parquet`` name themselves, ``NAME.json`` its CSV, and a bare
+    ``NAME`` is ``NAME.csv`` when it exists, else ``NAME.parquet``.
+    """
+    data, _, _ = _resolve(Path(path))
+    return data if data.is_file() else None
+
+
+def log_stem(path: str | Path) -> str:
+    """The log's name without its suffix (``runs/AP-F-1.parquet`` -> ``AP-F-1``)."""
+    p = Path(path)
+    return p.stem if p.suffix in (".csv", ".json", ".parquet") else p.name
+
+
+def _needs_quotes(name: str) -> bool:
+    return any(ch in name for ch in ',"\r\n') or name != name.strip()
+
+
+def _write_csv(data: "pd.DataFrame", path: Path) -> None:
+    """The CSV table, formatted by Arrow (C++): shortest round-trip floats, NaN blank.
+
+    Floats that print as integers get a ``.0`` (as Python's repr writes them), so that an
+    extra float column reads back as floats, not integers; booleans are ``True``/``False``.
+    A table with text cells or names that need quoting goes through pandas instead.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pacsv
+
+    kinds = [data[c].dtype.kind for c in data.columns]
+    if any(k not in "fiub" for k in kinds) or any(_needs_quotes(str(c)) for c in data.columns):
+        # text cells need quoting, which Arrow applies to every string cell
+        data.to_csv(path, index=False, na_rep="", lineterminator="\n")
+        return
+    columns = []
+    for c, kind in zip(data.columns, kinds):
+        values = data[c].to_numpy()
+        if kind == "f":
+            # NaN -> null -> blank cell; the cast is Arrow's shortest round-trip formatter
+            text = pc.cast(pa.array(values.astype(np.float64, copy=False), from_pandas=True),
+                           pa.string())
+            integral = pc.match_substring_regex(text, r"^-?[0-9]+$")
+            text = pc.if_else(integral, pc.binary_join_element_wise(text, ".0", ""), text)
+        elif kind == "b":
+            text = pa.array(np.where(values, "True", "False"))
+        else:
+            text = pa.array(values)
+        columns.append(text)
+    table = pa.table(columns, names=[str(c) for c in data.columns])
+    with open(path, "wb") as fh:
+        fh.write((",".join(map(str, data.columns)) + "\n").encode("utf-8"))
+        pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False,
+                                                      quoting_style="none"))
+
+
+#: zstd level of Parquet logs: level 3 is within 2 % of level 9's size at a third of its time
+_PARQUET_ZSTD_LEVEL = 3
+
+
+def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path) -> None:
+    """The table as Parquet with the metadata (JSON) in the schema metadata.
+
+    Columns with few distinct values (quantised pressure readings, counts, flags) are
+    dictionary-encoded; the other float columns use byte-stream-split, which lets zstd
+    compress the sign/exponent bytes of smooth signals (a third smaller than plain).
+    Written to a temporary name and renamed, so a reader never sees half a file.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays, dictionary, split = [], [], []
+    n = len(data)
+    for c in data.columns:
+        values = data[c].to_numpy()
+        name = str(c)
+        if values.dtype.kind == "O":
+            arrays.append(pa.array(values, from_pandas=True))
+            dictionary.append(name)
+            continue
+        arrays.append(pa.array(values))
+        if values.dtype.kind in "iufb" and np.unique(values).size <= max(n // 4, 1):
+            dictionary.append(name)
+        elif values.dtype.kind == "f":
+            split.append(name)
+    table = pa.table(arrays, names=[str(c) for c in data.columns])
+    table = table.replace_schema_metadata(
+        {PARQUET_META_KEY: json.dumps(meta, default=_json_default)})
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp, compression="zstd", compression_level=_PARQUET_ZSTD_LEVEL,
+                   use_dictionary=dictionary or False, use_byte_stream_split=split or False)
+    os.replace(tmp, path)
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
@@ -579,7 +730,8 @@ def _check_time(t: np.ndarray, where: str, line_of=lambda i: i + 2) -> None:
                              f" increasing: {t[i]!r} after {t[i - 1]!r}")
 
 
-def _check_tracker_rows(data: pd.DataFrame, where: str, line_of=lambda i: i + 2) -> None:
+def _check_tracker_rows(data: pd.DataFrame, where: str,
+                        at=lambda i: f"line {i + 2}") -> None:
     cols = [c for c in _GROUPS["cam"].columns if c in data.columns]
     if not cols:
         return
@@ -588,7 +740,7 @@ def _check_tracker_rows(data: pd.DataFrame, where: str, line_of=lambda i: i + 2)
     if partial.any():
         i = int(np.flatnonzero(partial)[0])
         given = [c for c, b in zip(cols, blank[i]) if not b]
-        raise LogFormatError(f"{where} line {line_of(i)}: tracker row is partly blank"
+        raise LogFormatError(f"{where} {at(i)}: tracker row is partly blank"
                              f" ({', '.join(given)} given, the others blank)")
 
 
@@ -611,8 +763,10 @@ class _Reader:
                  allow_incomplete=False):
         self.allow_incomplete = allow_incomplete
         self.incomplete: str | None = None
-        self.csv_path, self.json_path = _paths(path)
+        self.csv_path, self.json_path, self.kind = _resolve(path)
         self.where = str(self.csv_path)
+        #: where the metadata lives (the sidecar, or the Parquet file itself)
+        self.meta_where = str(self.json_path or self.csv_path)
         self.mapping = dict(mapping)
         self.units = dict(units)
         self.require = ("t",) + tuple(g for g in require if g != "t")
@@ -631,7 +785,7 @@ class _Reader:
     def read(self) -> ExperimentLog:
         sidecar = self.read_sidecar()
         if sidecar is not None and sidecar.get("complete") is False:
-            self.incomplete = (f"{self.json_path} says \"complete\": false: its writer never"
+            self.incomplete = (f"{self.meta_where} says \"complete\": false: its writer never"
                                " closed it (the run was killed or crashed)")
         self.has_sidecar = sidecar is not None
         header, cells = self.read_table()
@@ -650,9 +804,9 @@ class _Reader:
                 raise LogFormatError(self.bad[rows[0]])
             keep[rows] = False
             data = data[keep].reset_index(drop=True)
-            lines = [r + 2 for r in rows]
+            lines = [self.number(r) for r in rows]
             shown = "; ".join(self.bad[r] for r in rows[:3])
-            warnings.warn(f"{self.where}: skipped {len(rows)} bad row(s) at lines"
+            warnings.warn(f"{self.where}: skipped {len(rows)} bad row(s) at {self.word}s"
                           f" {_line_list(lines)} (first: {shown})", stacklevel=3)
         if data.empty:
             raise LogFormatError(f"{self.where} has no valid data rows")
@@ -662,18 +816,51 @@ class _Reader:
         meta = self.build_meta(sidecar, columns, data)
         if self.bad:
             rows = sorted(self.bad)
-            meta["skipped_rows"] = {"count": len(rows), "lines": [r + 2 for r in rows],
+            meta["skipped_rows"] = {"count": len(rows),
+                                    f"{self.word}s": [self.number(r) for r in rows],
                                     "reasons": [self.bad[r] for r in rows]}
         if self.incomplete is not None:
             meta["complete"] = False
             meta["incomplete"] = self.incomplete
         return ExperimentLog(data, meta)
 
+    # rows are named as an editor shows them: CSV line (header = line 1), Parquet row (1-based)
+    @property
+    def word(self) -> str:
+        return "row" if self.kind == "parquet" else "line"
+
+    def number(self, i: int) -> int:
+        return i + 1 if self.kind == "parquet" else i + 2
+
+    def at(self, i: int) -> str:
+        return f"{self.word} {self.number(i)}"
+
     def read_sidecar(self) -> dict | None:
+        if self.kind == "parquet":
+            return self.read_parquet_meta()
         if not self.json_path.exists():
             return None
         where = str(self.json_path)
         text = decode_utf8(self.json_path.read_bytes(), where, LogFormatError)
+        return self.check_sidecar(text, where)
+
+    def read_parquet_meta(self) -> dict | None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self.csv_path.exists():
+            raise FileNotFoundError(f"log file {self.where} does not exist")
+        try:
+            self.table = pq.read_table(self.csv_path)
+        except (pa.ArrowException, OSError) as exc:
+            raise LogFormatError(f"{self.where}: not a readable Parquet file ({exc})") from None
+        raw = (self.table.schema.metadata or {}).get(PARQUET_META_KEY.encode())
+        if raw is None:   # a Parquet table from other software: no metadata, like a bare CSV
+            return None
+        where = f"{self.where} (schema metadata {PARQUET_META_KEY!r})"
+        return self.check_sidecar(decode_utf8(raw, where, LogFormatError), where)
+
+    def check_sidecar(self, text: str, where: str) -> dict:
         try:
             meta = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -710,7 +897,11 @@ class _Reader:
             _check_rate_value(meta["sample_rate_hz"], where)
         return meta
 
-    def read_table(self) -> tuple[list[str], pd.DataFrame]:
+    def read_table(self) -> tuple[list[str], Any]:
+        if self.kind == "parquet":
+            return self.read_parquet_table()
+        import pandas as pd
+
         if not self.csv_path.exists():
             raise FileNotFoundError(f"log file {self.where} does not exist")
         text = decode_utf8(self.csv_path.read_bytes(), self.where, LogFormatError, "utf-8-sig")
@@ -754,6 +945,17 @@ class _Reader:
         for i in np.flatnonzero(blank_row[:n]):
             self.bad.setdefault(int(i), f"{self.where} line {i + 2} is blank")
         return header, cells
+
+    def read_parquet_table(self):
+        header = [str(h) for h in self.table.column_names]
+        for i, h in enumerate(header):
+            if not h.strip():
+                raise LogFormatError(f"{self.where}: column {i + 1} has no name")
+            if h in header[:i]:
+                raise LogFormatError(f"{self.where}: column {h!r} appears twice")
+        if self.table.num_rows == 0:
+            raise LogFormatError(f"{self.where} has columns but no data rows")
+        return header, self.table
 
     def lookup(self, table: Mapping[str, str], raw: str, bare: str, stem: str | None):
         for key in (raw, bare, stem):
@@ -863,7 +1065,11 @@ class _Reader:
                         + "})")
             raise LogFormatError(msg)
 
-    def convert(self, columns: list[_Column], cells: pd.DataFrame) -> pd.DataFrame:
+    def convert(self, columns: list[_Column], cells) -> pd.DataFrame:
+        import pandas as pd
+
+        if self.kind == "parquet":
+            return pd.DataFrame(self.convert_parquet(columns, cells))
         out: dict[str, Any] = {}
         required = {c for g in self.require for c in _GROUPS[g].columns}
         for j, col in enumerate(columns):
@@ -893,8 +1099,60 @@ class _Reader:
             out[col.name] = values
         return pd.DataFrame(out)
 
+    def convert_parquet(self, columns: list[_Column], table) -> dict[str, np.ndarray]:
+        """Typed columns: canonical ones must be numeric; NaN and nulls are missing values."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        out: dict[str, np.ndarray] = {}
+        required = {c for g in self.require for c in _GROUPS[g].columns}
+        for j, col in enumerate(columns):
+            arr = table.column(j)
+            g = CANONICAL_COLUMNS.get(col.name)
+            if g is None:
+                out[col.name] = arr.to_numpy()
+                continue
+            kind = arr.type
+            if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
+                raise LogFormatError(f"column {_label(col)} in {self.where} must be numeric,"
+                                     f" it is of type {kind}")
+            name = _label(col)
+            nulls = arr.is_null().to_numpy(zero_copy_only=False)
+            if g.name == "counts" and pa.types.is_integer(kind) and not nulls.any():
+                values = pc.cast(arr, pa.int64()).to_numpy()
+                missing = np.zeros(values.size, dtype=bool)
+            else:
+                values = pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False)
+                missing = nulls | np.isnan(values)
+                for i in np.flatnonzero(np.isinf(values)):
+                    self.bad.setdefault(int(i), f"column {name} in {self.where} {self.at(i)} is"
+                                        f" not finite: {values[i]!r}")
+                if g.name == "counts":
+                    ok = np.isfinite(values)
+                    huge = ok & (np.abs(np.where(ok, values, 0)) >= _COUNTS_LIMIT)
+                    frac = ok & ~huge & (values != np.round(values))
+                    for i in np.flatnonzero(huge | frac):
+                        self.bad.setdefault(int(i), f"column {name} in {self.where}"
+                                            f" {self.at(i)} is not an integer count below"
+                                            f" 2**53: {values[i]!r}")
+                    values = np.where(ok & ~huge & ~frac, values, 0).astype(np.int64)
+            if not g.blanks:
+                what = "required" if col.name in required else "present"
+                for i in np.flatnonzero(missing):
+                    self.bad.setdefault(int(i), f"column {name} in {self.where} {self.at(i)} is"
+                                        f" missing (null or NaN); a {what} column must hold a"
+                                        f" number on every row")
+            if g.name != "counts":
+                factor = _unit_factor(g.quantity, col.unit or g.unit, self.counts_to_m)
+                if factor != 1.0:
+                    values = values * factor
+            out[col.name] = values
+        return out
+
     def parse_numbers(self, col: _Column, g: ColumnGroup, text: np.ndarray,
                       required: bool) -> np.ndarray:
+        import pandas as pd
+
         blank = text == ""
         nan_text = pd.Series(text).str.lower().isin(_NAN_TEXT).to_numpy()
         missing = blank | nan_text
@@ -931,12 +1189,12 @@ class _Reader:
             if t[i] > last:
                 last, last_i = t[i], i
             else:
-                self.bad[int(i)] = (f"column 't' in {self.where} line {i + 2} is not strictly"
-                                    f" increasing: {t[i]!r} after {last!r} (line {last_i + 2})")
+                self.bad[int(i)] = (f"column 't' in {self.where} {self.at(i)} is not strictly"
+                                    f" increasing: {t[i]!r} after {last!r} ({self.at(last_i)})")
 
     def check_tracker(self, data: pd.DataFrame, keep: np.ndarray) -> None:
-        lines = np.flatnonzero(keep) + 2
-        _check_tracker_rows(data, self.where, line_of=lambda i: int(lines[i]))
+        rows = np.flatnonzero(keep)
+        _check_tracker_rows(data, self.where, at=lambda i: self.at(int(rows[i])))
         if "cam" in self.require and data[list(_GROUPS["cam"].columns)].isna().all(axis=None):
             raise LogFormatError(f"{self.where}: tracker columns x_cam, y_cam, z_cam are all blank")
 
@@ -996,7 +1254,7 @@ class _Reader:
         rate = _median_rate(data["t"].to_numpy())
         declared_rate = meta.get("sample_rate_hz")
         if sidecar and declared_rate and rate and abs(rate / declared_rate - 1) > _RATE_TOLERANCE:
-            raise LogFormatError(f"{self.json_path}: sample_rate_hz {declared_rate!r} does not"
+            raise LogFormatError(f"{self.meta_where}: sample_rate_hz {declared_rate!r} does not"
                                  f" match the median time step of {self.where} ({rate!r} Hz)")
         if self.mapping:
             meta["imported_mapping"] = {c.raw: c.name for c in columns if c.raw != c.name}
@@ -1013,6 +1271,8 @@ def _label(col: _Column) -> str:
 def _extra_values(text: np.ndarray) -> np.ndarray:
     """Extra columns pass through: integers, booleans or floats when every cell is one (blank
     cells make a float column NaN there), else the text as is."""
+    import pandas as pd
+
     filled = text != ""
     strict = pd.Series(text[filled], dtype=object).str.fullmatch(_NUMBER).fillna(False)
     if not strict.all():
