@@ -81,6 +81,13 @@ def _load_rig_option(value, hint: str = "--rig"):
         raise click.BadParameter(str(exc), param_hint=hint) from None
 
 
+def _log_format_option(f):
+    """``--log-format parquet|csv`` of the commands that write run logs (docs/log-format.md)."""
+    return click.option("--log-format", "log_format", type=click.Choice(["parquet", "csv"]),
+                        default="parquet", show_default=True,
+                        help="Run logs as one Parquet file each, or CSV + JSON sidecar.")(f)
+
+
 def _simulation_error(exc: Exception, rig: str) -> click.ClickException:
     """A simulation refused to start (no static equilibrium, ...): say so, naming the rig."""
     return click.ClickException(f"cannot simulate on rig {rig!r}: {exc}")
@@ -95,31 +102,26 @@ def _simulation_error(exc: Exception, rig: str) -> click.ClickException:
               help="Worker processes.")
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
               help="Truth plant: a preset (paper-rig = the calibrated twin, paper-rig-idealised, nominal) or a TOML file.")
-def paper(out_dir, duration, seed, jobs, rig):
+@_log_format_option
+def paper(out_dir, duration, seed, jobs, rig, log_format):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
 
-    from .reports import orderings, write_study
-    from .study import paper_scenarios, run_study
-
-    from .outputs import staged_dir
+    from .reports import orderings
+    from .study import write_paper
 
     out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
     t0 = time.perf_counter()
-    scenarios = paper_scenarios()
     with _progress() as bar:
-        task = bar.add_task("simulating", total=len(scenarios))
+        # each job simulates one scenario and writes its logs and figure
+        task = bar.add_task("simulating, logs and figures", total=12)
         try:
-            results = run_study(scenarios, rig=rig_model, duration=duration, seed=seed,
-                                jobs=jobs, progress=lambda r: bar.advance(task))
+            results, written, _ = write_paper(out_dir, duration=duration, seed=seed, jobs=jobs,
+                                              rig=rig_model, log_format=log_format,
+                                              progress=lambda r: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
-        task2 = bar.add_task("figures and report", total=1)
-        settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "jobs": jobs}
-        with staged_dir(out_dir, "softarm paper") as stage:
-            written = write_study(results, stage, settings=settings, jobs=jobs)
-        bar.advance(task2)
     _print_summary(results)
     for claim, holds, evidence in orderings(results):
         click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")
@@ -164,7 +166,9 @@ def _print_summary(results):
                    "identified.toml; missing keys from the nominal preset).")
 @click.option("--out", "out_dir", default="track-out", show_default=True,
               type=click.Path(file_okay=False))
-def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir):
+@_log_format_option
+def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir,
+          log_format):
     """Run one tracking scenario of the study with the same outputs as `softarm paper`.
 
     The exit status is 1 when the run diverged (after its outputs are written).
@@ -173,7 +177,7 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
     from .parameters import Arm
     from .plant import PRESETS, RigModel
     from .reports import write_study
-    from .study import Scenario, run_study
+    from .study import Scenario, run_study_outputs
 
     out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
@@ -185,13 +189,16 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
         except (OSError, ValueError) as exc:
             raise click.BadParameter(str(exc), param_hint="--model") from None
     sc = Scenario(controller.lower(), omega, payload_kg, loose=loose)
+    settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "model": model}
     try:
-        results = run_study([sc], rig=rig_model, model=arm, duration=duration, seed=seed)
+        with staged_dir(out_dir, "softarm track") as stage:
+            outs = run_study_outputs([sc], stage, rig=rig_model, model=arm, duration=duration,
+                                     seed=seed, log_format=log_format)
+            results = outs.results
+            written = write_study(results, stage, settings=settings, save_runs=False,
+                                  figures=outs.figures, viewer_groups=outs.viewer_groups)
     except ValueError as exc:
         raise _simulation_error(exc, rig) from None
-    with staged_dir(out_dir, "softarm track") as stage:
-        written = write_study(results, stage, settings={"duration_s": duration, "seed": seed,
-                                                        "rig": rig_model.name, "model": model})
     _print_summary(results)
     click.echo(f"wrote {len(written)} files to {out_dir}/")
     if not results[0].stable:

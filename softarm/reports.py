@@ -8,7 +8,9 @@
 - `write_study(results, out_dir)`: all of the above plus one self-contained HTML report.
 
 Figures use `matplotlib.figure.Figure` directly (no pyplot global state), so they render in
-worker processes and headless CI alike.
+worker processes and headless CI alike. Their layout is fixed (no constrained layout: it
+re-measures every text on each draw) and long traces are decimated to what the figure can show
+(`minmax_indices`, which keeps every bin's extremes, so peaks stay visible).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import html
 import io
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -27,9 +29,55 @@ from . import __version__
 from .metrics import error_series
 
 __all__ = ["tracking_figure", "boxplot_figure", "study_table", "write_study", "orderings",
-           "COLORS"]
+           "COLORS", "minmax_indices", "FIGURE_DPI", "PLOT_BINS"]
 
 COLORS = {"AP": "tab:red", "PDFL": "tab:blue"}
+
+#: resolution [dots per inch] the PNG figures are saved at
+FIGURE_DPI = 110
+#: bins of `minmax_indices` per trace: more than the pixel columns of a trace's axes even at
+#: 150 dpi (a time axes of the 13 in tracking figure is < 4.3 in = 650 px wide at 150 dpi), so
+#: each pixel column still gets its samples' extremes and the drawn envelope is unchanged
+PLOT_BINS = 1000
+
+
+def minmax_indices(values: np.ndarray, bins: int = PLOT_BINS) -> np.ndarray:
+    """Sample indices that keep the shape of long traces: each bin's minimum and maximum.
+
+    The samples are split into ``bins`` runs of consecutive samples; from each run the
+    indices of the minimum and maximum of every column are kept (with the first and last
+    sample), in time order. A line through the kept samples has the same extremes per bin as
+    the full trace, so peaks and spikes stay visible however narrow they are.
+
+    Parameters
+    ----------
+    values : array_like, shape (N,) or (N, k)
+        The trace(s) (k columns decimated together, e.g. X and Y of a path). NaN is ignored
+        within a bin (an all-NaN bin keeps its first sample).
+    bins : int
+        Number of bins (>= 1). With N <= 2 * bins * k all indices are returned.
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (M,)
+        Sorted, unique indices, M <= 2 * bins * k + 2.
+    """
+    v = np.asarray(values, dtype=float)
+    v = v[:, None] if v.ndim == 1 else v
+    n, k = v.shape
+    bins = max(int(bins), 1)
+    if n <= 2 * bins * k:
+        return np.arange(n)
+    size = -(-n // bins)                       # samples per bin (the last one may be short)
+    pad = size * bins - n
+    stacked = np.concatenate([v, np.full((pad, k), np.nan)]) if pad else v
+    blocks = stacked.reshape(bins, size, k)
+    filled = ~np.isnan(blocks).all(axis=1)     # (bins, k)
+    lo = np.where(filled, np.nanargmin(np.where(np.isnan(blocks), np.inf, blocks), axis=1), 0)
+    hi = np.where(filled, np.nanargmax(np.where(np.isnan(blocks), -np.inf, blocks), axis=1), 0)
+    start = (np.arange(bins) * size)[:, None]
+    idx = np.concatenate([(start + lo).ravel(), (start + hi).ravel(), [0, n - 1]])
+    return np.unique(idx[idx < n])
 
 
 def _color(run) -> str:
@@ -48,14 +96,20 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     runs : sequence of TrackingResult
         Typically (AP, PDFL) of the same scenario; the first run's reference is drawn.
     """
-    fig = Figure(figsize=(13, 7.5), layout="constrained")
-    gs = fig.add_gridspec(2, 6)
+    # a fixed layout (constrained layout measures every text again on each draw)
+    fig = Figure(figsize=(13, 7.5))
+    gs = fig.add_gridspec(2, 6, left=0.045, right=0.99, bottom=0.065, top=0.9 if title else 0.96,
+                          wspace=0.75, hspace=0.3)
     axes = [fig.add_subplot(gs[0, 2 * i:2 * i + 2]) for i in range(3)]
     ref = runs[0]
+    # decimated by min/max per bin: the figure cannot show more, and the peaks stay
     for i, ax in enumerate(axes):
-        ax.plot(ref.t, ref.q_ref[:, i] * 1e3, color="black", lw=1.6, ls="--", label="desired")
+        ri = minmax_indices(ref.q_ref[:, i])
+        ax.plot(ref.t[ri], ref.q_ref[ri, i] * 1e3, color="black", lw=1.6, ls="--",
+                label="desired")
         for run in runs:
-            ax.plot(run.t, run.q_meas[:, i] * 1e3, color=_color(run), lw=1.0,
+            ri = minmax_indices(run.q_meas[:, i])
+            ax.plot(run.t[ri], run.q_meas[ri, i] * 1e3, color=_color(run), lw=1.0,
                     label=_name(run) + ("" if run.stable else " (unstable)"))
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"$l_{i + 1}$ [mm]")
@@ -63,11 +117,11 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
     ax = fig.add_subplot(gs[1, 0:3])
-    ax.plot(ref.p_ref[:, 0] * 1e3, ref.p_ref[:, 1] * 1e3, color="black", ls="--", lw=1.6,
-            label="desired")
-    for run in runs:
-        ax.plot(run.tip_meas[:, 0] * 1e3, run.tip_meas[:, 1] * 1e3, color=_color(run), lw=0.9,
-                label=_name(run))
+    ref_p = ref.p_ref[minmax_indices(ref.p_ref)] * 1e3
+    tips = [run.tip_meas[minmax_indices(run.tip_meas)] * 1e3 for run in runs]
+    ax.plot(ref_p[:, 0], ref_p[:, 1], color="black", ls="--", lw=1.6, label="desired")
+    for run, tip in zip(runs, tips):
+        ax.plot(tip[:, 0], tip[:, 1], color=_color(run), lw=0.9, label=_name(run))
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
@@ -76,11 +130,9 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax = fig.add_subplot(gs[1, 3:6], projection="3d")
-    ax.plot(ref.p_ref[:, 0] * 1e3, ref.p_ref[:, 1] * 1e3, ref.p_ref[:, 2] * 1e3, color="black",
-            ls="--", lw=1.6)
-    for run in runs:
-        ax.plot(run.tip_meas[:, 0] * 1e3, run.tip_meas[:, 1] * 1e3, run.tip_meas[:, 2] * 1e3,
-                color=_color(run), lw=0.9)
+    ax.plot(ref_p[:, 0], ref_p[:, 1], ref_p[:, 2], color="black", ls="--", lw=1.6)
+    for run, tip in zip(runs, tips):
+        ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color=_color(run), lw=0.9)
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
     ax.set_zlabel("Z [mm], +z down (gravity)")
@@ -94,7 +146,8 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
 
 def boxplot_figure(results: Sequence, transient: float | None = None) -> Figure:
     """Fig. 11: boxplots of the per-sample L2 error, actuator space and task space [mm]."""
-    fig = Figure(figsize=(13, 7), layout="constrained")
+    fig = Figure(figsize=(13, 7))
+    fig.subplots_adjust(left=0.06, right=0.99, top=0.93, bottom=0.14, hspace=0.5)
     axes = [fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)]
     labels = [r.label for r in results]
     for ax, key, name in ((axes[0], "actuator", "actuator space"), (axes[1], "task", "task space")):
@@ -238,7 +291,7 @@ def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
 
 def _png(fig: Figure, path: Path) -> str:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=FIGURE_DPI)
     data = buf.getvalue()
     path.write_bytes(data)
     return base64.b64encode(data).decode("ascii")
@@ -253,8 +306,12 @@ def _scenario_groups(results):
 
 
 def _save_run(args):
-    r, d = args
-    r.save(d)
+    r, d, *fmt = args
+    # a result's own default format unless one is asked for (a rig run's log is its own CSV)
+    if fmt and fmt[0] is not None:
+        r.save(d, log_format=fmt[0])
+    else:
+        r.save(d)
     return r.label
 
 
@@ -282,14 +339,25 @@ def _boxplot_png(args):
 
 
 def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
-                jobs: int = 1, save_runs: bool = True) -> dict:
+                jobs: int = 1, save_runs: bool = True, log_format: str | None = None,
+                figures: Sequence | None = None, viewer_groups: Mapping | None = None) -> dict:
     """Write figures, table and report for a study; returns the paths written.
 
     Files: ``fig-<scenario>.png`` per scenario (AP red, PDFL blue, desired black),
-    ``boxplot.png``, ``table.md``, ``table.csv``, ``runs/<label>.csv|.json`` (per-run logs in
-    the experiment-log format, if `save_runs`), ``report.html`` (self-contained) and
-    ``study.json`` (settings and metrics). With ``jobs > 1`` the files are rendered in forked
-    worker processes (figures and CSV formatting dominate the wall time).
+    ``boxplot.png``, ``table.md``, ``table.csv``, ``runs/<label>.parquet`` or
+    ``runs/<label>.csv|.json`` (per-run logs in the experiment-log format, if `save_runs`),
+    ``report.html`` (self-contained) and ``study.json`` (settings and metrics). With
+    ``jobs > 1`` the files are rendered in forked worker processes.
+
+    Parameters
+    ----------
+    log_format : {"parquet", "csv"}, optional
+        Format of the run logs; default: each result's own (`TrackingResult.save`: Parquet).
+    figures : sequence of (key, title, base64 PNG), optional
+        Tracking figures already written to ``out_dir`` (by `softarm.study.run_study_outputs`,
+        in the simulation workers); then they are not rendered again.
+    viewer_groups : mapping of key to dict, optional
+        The replay data of those scenarios (`viewer_group`), likewise computed already.
     """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -298,12 +366,13 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     groups = list(_scenario_groups(results).items())
-    fig_tasks = [(key, runs, out) for key, runs in groups]
+    done = {f[0]: f for f in figures or ()}
+    fig_tasks = [(key, runs, out) for key, runs in groups if key not in done]
     run_tasks = []
     if save_runs:
         (out / "runs").mkdir(exist_ok=True)
-        run_tasks = [(r, out / "runs") for r in results]
-    if jobs > 1:
+        run_tasks = [(r, out / "runs", log_format) for r in results]
+    if jobs > 1 and (fig_tasks or run_tasks):
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as pool:
             box_f = pool.submit(_boxplot_png, (results, out))
             figs = list(pool.map(_scenario_png, fig_tasks))
@@ -314,6 +383,8 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
         box = _boxplot_png((results, out))
         for t in run_tasks:
             _save_run(t)
+    figs = [done[key] if key in done else next(f for f in figs if f[0] == key)
+            for key, _ in groups]
     for key, _, _ in figs:
         written[f"fig-{key}"] = out / f"fig-{key}.png"
     written["boxplot"] = out / "boxplot.png"
@@ -331,7 +402,7 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     (out / "study.json").write_text(json.dumps(study, indent=2, default=str))
     written["study.json"] = out / "study.json"
     written["report.html"] = _html(results, figs, box, df, checks, settings or {},
-                                   out / "report.html")
+                                   out / "report.html", viewer_groups)
     return written
 
 
@@ -360,48 +431,56 @@ def viewer_data(results: Sequence, *, max_frames: int = VIEWER_MAX_FRAMES,
     attachment point and position (``pay``, (n, 2, 3)), all int16 in 0.1 mm; the task and
     actuator errors (``err``, (n, 2)) int16 in 0.01 mm; base64 strings (see ``viewer.js``).
     """
+    groups = []
+    for key, runs in _scenario_groups(results).items():
+        g = viewer_group(key, runs, max_frames=max_frames, fps=fps)
+        if g is not None:
+            groups.append(g)
+    return {"nxi": VIEWER_NXI, "disks": list(range(0, VIEWER_NXI, (VIEWER_NXI - 1) // 4)),
+            "groups": groups}
+
+
+def viewer_group(key: str, runs: Sequence, *, max_frames: int = VIEWER_MAX_FRAMES,
+                 fps: float = VIEWER_FPS) -> dict | None:
+    """One scenario's group of `viewer_data` (None when no run has samples)."""
     import matplotlib.colors
 
     from .animate import Scene, arm_geometry, frame_indices
 
-    groups = []
-    for key, runs in _scenario_groups(results).items():
-        runs = [r for r in runs if np.asarray(r.t).size > 0]
-        if not runs:
-            continue
-        span = max(float(r.t[-1] - r.t[0]) for r in runs)
-        step = max(1.0 / fps, span / max(1, max_frames - 1))
-        specs = []
-        for r in runs:
-            scene = Scene.from_result(r)
-            idx, _ = frame_indices(scene.t, fps=1.0 / step)
-            geo = arm_geometry(scene.arm, scene.q[idx], n_backbone=VIEWER_NXI, n_disks=5)
-            pts = np.concatenate([geo["backbone"][:, :, None],
-                                  geo["actuators"].transpose(0, 2, 1, 3)], axis=2)
-            spec = {"label": r.label, "controller": scene.controller,
-                    "color": matplotlib.colors.to_hex(_color(r)), "n": int(idx.size),
-                    "pts": _int16_b64(pts, 1e-4),
-                    "actuator_radius_mm": scene.arm.actuator_radius * 1e3,
-                    "disk_radius_mm": float(np.linalg.norm(geo["disks"][0, 0, 0]
-                                                           - geo["backbone"][0, 0])) * 1e3,
-                    "payload_kg": scene.payload.mass if scene.payload is not None else 0.0,
-                    "stable": bool(r.stable), "message": str(r.message),
-                    "des": None, "err": None, "pay": None}
-            des = scene.desired()
-            if des is not None:
-                err = scene.errors()
-                spec["des"] = _int16_b64(des[idx], 1e-4)
-                spec["err"] = _int16_b64(np.stack([err["task"][idx], err["actuator"][idx]],
-                                                  axis=1), 1e-5)
-            if scene.payload is not None:
-                attach, ppos, _ = scene.payload_positions(geo["tip_frame"])
-                if scene.payload_pos is not None and np.all(np.isfinite(scene.payload_pos)):
-                    ppos = scene.payload_pos[idx]
-                spec["pay"] = _int16_b64(np.stack([attach, ppos], axis=1), 1e-4)
-            specs.append(spec)
-        groups.append({"key": key, "title": _scenario_title(runs), "step": step, "runs": specs})
-    return {"nxi": VIEWER_NXI, "disks": list(range(0, VIEWER_NXI, (VIEWER_NXI - 1) // 4)),
-            "groups": groups}
+    runs = [r for r in runs if np.asarray(r.t).size > 0]
+    if not runs:
+        return None
+    span = max(float(r.t[-1] - r.t[0]) for r in runs)
+    step = max(1.0 / fps, span / max(1, max_frames - 1))
+    specs = []
+    for r in runs:
+        scene = Scene.from_result(r)
+        idx, _ = frame_indices(scene.t, fps=1.0 / step)
+        geo = arm_geometry(scene.arm, scene.q[idx], n_backbone=VIEWER_NXI, n_disks=5)
+        pts = np.concatenate([geo["backbone"][:, :, None],
+                              geo["actuators"].transpose(0, 2, 1, 3)], axis=2)
+        spec = {"label": r.label, "controller": scene.controller,
+                "color": matplotlib.colors.to_hex(_color(r)), "n": int(idx.size),
+                "pts": _int16_b64(pts, 1e-4),
+                "actuator_radius_mm": scene.arm.actuator_radius * 1e3,
+                "disk_radius_mm": float(np.linalg.norm(geo["disks"][0, 0, 0]
+                                                       - geo["backbone"][0, 0])) * 1e3,
+                "payload_kg": scene.payload.mass if scene.payload is not None else 0.0,
+                "stable": bool(r.stable), "message": str(r.message),
+                "des": None, "err": None, "pay": None}
+        des = scene.desired()
+        if des is not None:
+            err = scene.errors()
+            spec["des"] = _int16_b64(des[idx], 1e-4)
+            spec["err"] = _int16_b64(np.stack([err["task"][idx], err["actuator"][idx]],
+                                              axis=1), 1e-5)
+        if scene.payload is not None:
+            attach, ppos, _ = scene.payload_positions(geo["tip_frame"])
+            if scene.payload_pos is not None and np.all(np.isfinite(scene.payload_pos)):
+                ppos = scene.payload_pos[idx]
+            spec["pay"] = _int16_b64(np.stack([attach, ppos], axis=1), 1e-4)
+        specs.append(spec)
+    return {"key": key, "title": _scenario_title(runs), "step": step, "runs": specs}
 
 
 # --------------------------------------------------------------------------- the HTML page
@@ -588,7 +667,8 @@ budget {fit['meta']['settings'].get('budget')} evaluations, loss {fit['meta']['l
 {_twin_cells(hold['cells'], esc)}"""
 
 
-def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
+def _html(results, figs, box, df, checks, settings, path: Path,
+          viewer_groups: Mapping | None = None) -> Path:
     from .viewer import asset
 
     first = results[0]
@@ -608,7 +688,11 @@ def _html(results, figs, box, df, checks, settings, path: Path) -> Path:
     # name only the controllers these runs hold
     colours = ", ".join(f"{n} {COLORS[n].removeprefix('tab:')}" for n in names if n in COLORS)
     fig_caption = _FIG_CAPTION.replace("(AP red, PDFL blue)", f"({colours})" if colours else "")
-    data = viewer_data(results)
+    if viewer_groups is None:
+        data = viewer_data(results)
+    else:
+        data = {"nxi": VIEWER_NXI, "disks": list(range(0, VIEWER_NXI, (VIEWER_NXI - 1) // 4)),
+                "groups": [g for g in viewer_groups.values() if g is not None]}
     index = {g["key"]: i for i, g in enumerate(data["groups"])}
     sections = []
     for key, title, b64 in figs:

@@ -246,18 +246,25 @@ class TrackingResult(_RunStatus):
             return {}
         return {f"payload_pos_{i + 1}": self.payload_pos[:, i] for i in range(3)}
 
-    def save(self, directory) -> dict:
-        """Write ``<label>.csv`` + ``<label>.json`` (log format) and ``<label>-metrics.json``."""
+    def save(self, directory, log_format: str = "parquet") -> dict:
+        """Write the log (``<label>.parquet``, or ``<label>.csv`` + ``<label>.json`` with
+        ``log_format="csv"``; see docs/log-format.md) and ``<label>-metrics.json``.
+
+        Returns the paths written: ``log``, ``metrics`` and, for CSV, ``csv`` and ``json``.
+        """
         import json
         from pathlib import Path
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        csv, side = self.to_log().write(d / f"{self.label}.csv")
+        log, side = self.to_log().write(d / self.label, format=log_format)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, "status": self.message,
                                      **self.metrics()}, indent=2, default=_json_default))
-        return {"csv": csv, "json": side, "metrics": mpath}
+        out = {"log": log, "metrics": mpath}
+        if side is not None:
+            out.update(csv=log, json=side)
+        return out
 
     def animate(self, out, **kw):
         """Render the run as an MP4 or GIF (see `softarm.animate.animate` for the options)."""
