@@ -176,17 +176,17 @@ class Scene:
         preset named by ``rig``; else ``paper-rig``), the controller and its model
         (``extra.controller``) and the payload (``extra.payload``).
         """
-        from .logs import ExperimentLog, LogFormatError
+        from .logs import ExperimentLog, LogFormatError, find_log, log_stem
 
         if not isinstance(log, ExperimentLog):
             path = Path(log)
-            if not (path.is_file() or path.with_suffix(".csv").is_file()):
+            if find_log(path) is None:
                 raise AnimationError(f"log file {path} does not exist")
             try:
                 log = ExperimentLog.read(path, require=("t", "q"))
             except LogFormatError as exc:
                 raise AnimationError(str(exc)) from None
-            label = label or (path.stem if path.suffix in (".csv", ".json") else path.name)
+            label = label or log_stem(path)
         elif not log.has("q"):
             raise AnimationError("log has no elongation columns q_1, q_2, q_3 (group 'q')")
         meta = log.meta

@@ -55,7 +55,7 @@ import scipy.optimize
 
 from ._version import __version__
 from .actuation import R_TAU, R_TD, Actuator, Regulator
-from .logs import ExperimentLog, LogFormatError
+from .logs import ExperimentLog, LogFormatError, find_log
 from .parameters import N_PARAMS, P_AEFF, P_D, P_HA, P_HB, P_HG, P_K, P_M, Arm
 from .payloads import Payload
 from .plant import NX, RigModel, equilibrium, plant_workspace, rk4_step
@@ -345,7 +345,7 @@ def load_experiment(log: "ExperimentLog | str | Path", input: str = "p_cmd",
         name = str(log.meta.get("name", "experiment"))
     else:
         path = Path(log)
-        if not path.exists() and not path.with_suffix(".csv").exists():
+        if find_log(path) is None:   # NAME, NAME.csv or NAME.parquet
             raise FileNotFoundError(f"log file {path} does not exist")
         log = ExperimentLog.read(path, require=("t", input, "q"))
         where, name = str(path), path.stem

@@ -32,7 +32,7 @@ def run():
 @pytest.fixture(scope="module")
 def log_path(run, tmp_path_factory):
     d = tmp_path_factory.mktemp("log")
-    return run.save(d)["csv"]
+    return run.save(d)["log"]   # the default Parquet log: `softarm animate` reads it as CSV
 
 
 # --------------------------------------------------------------------------- geometry

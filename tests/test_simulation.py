@@ -139,7 +139,7 @@ def test_divergence_stops_with_message_and_keeps_partial_log(tmp_path):
     assert res.t.size < 10000
     assert "unstable" in res.message and "t =" in res.message
     with pytest.warns(RuntimeWarning, match="no samples after"):
-        files = res.save(tmp_path)      # the statistics of a 0.1 s run are NaN, and say so
+        files = res.save(tmp_path, log_format="csv")   # a 0.1 s run: NaN statistics, said so
     lines = files["csv"].read_text().splitlines()
     assert len(lines) == res.t.size + 1          # header + every tick up to the stop
     metrics = json.loads(files["metrics"].read_text())

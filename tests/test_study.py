@@ -28,7 +28,9 @@ def test_paper_command_writes_every_file(tmp_path):
     assert set(required) <= set(df.columns)
     assert list(df["label"]) == list(PAPER_TABLE_II)
     assert df.loc[df.label == "AP-F-1", "paper_mean_task_mm"].item() == 6.81
-    assert len(list((out / "runs").glob("*.csv"))) == 12
+    # Parquet run logs by default, each self-contained (no CSV, no sidecar)
+    assert len(list((out / "runs").glob("*.parquet"))) == 12
+    assert not list((out / "runs").glob("*.csv")) and not list((out / "runs").glob("AP-F-1.json"))
     md = (out / "table.md").read_text()
     assert "| PDFL-L5-3 |" in md and "unstable" in md.split("| PDFL-L5-3 |")[1].splitlines()[0]
     html = (out / "report.html").read_text()
@@ -41,7 +43,47 @@ def test_track_command_one_scenario(tmp_path):
                                        "--payload", "0.2", "--rigid", "--duration", "3.5",
                                        "--out", str(out)])
     assert result.exit_code == 0, result.output
-    assert (out / "fig-R2-3.png").exists() and (out / "runs" / "PDFL-R2-3.csv").exists()
+    assert (out / "fig-R2-3.png").exists() and (out / "runs" / "PDFL-R2-3.parquet").exists()
+
+
+def test_track_logs_in_either_format_hold_the_simulated_values_bit_for_bit(tmp_path):
+    """--log-format csv and parquet store the same values and metadata as the run itself."""
+    import numpy as np
+
+    from softarm.logs import ExperimentLog
+    from softarm.study import Scenario, run_study
+
+    args = ["track", "--controller", "ap", "--omega", "3", "--payload", "0.2", "--duration",
+            "3.5", "--seed", "4"]
+    logs = {}
+    for fmt in ("csv", "parquet"):
+        out = tmp_path / fmt
+        result = CliRunner().invoke(main, args + ["--out", str(out), "--log-format", fmt])
+        assert result.exit_code == 0, result.output
+        files = sorted(p.name for p in (out / "runs").iterdir())
+        expected = (["AP-L2-3-metrics.json", "AP-L2-3.csv", "AP-L2-3.json"] if fmt == "csv"
+                    else ["AP-L2-3-metrics.json", "AP-L2-3.parquet"])
+        assert files == expected
+        logs[fmt] = ExperimentLog.read(out / "runs" / f"AP-L2-3.{fmt}")
+    direct = run_study([Scenario("ap", 3.0, 0.2)], duration=3.5, seed=4)[0].to_log()
+    for fmt, log in logs.items():
+        assert list(log.data.columns) == list(direct.data.columns), fmt
+        for c in direct.data.columns:
+            a, b = direct.data[c].to_numpy(), log.data[c].to_numpy()
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (fmt, c)
+        # the metadata round-trips too (but for the creation and wall times of the two runs)
+        def meta(m):
+            return {**{k: v for k, v in m.items() if k != "created"},
+                    "extra": {k: v for k, v in m["extra"].items() if k != "wall_time_s"}}
+        assert meta(log.meta) == meta(logs["csv"].meta)
+        assert log.meta["extra"]["controller"]["name"] == "AP"
+    assert np.isfinite(logs["parquet"].q).all()
+
+
+def test_track_rejects_an_unknown_log_format(tmp_path):
+    result = CliRunner().invoke(main, ["track", "--log-format", "xlsx", "--out",
+                                       str(tmp_path / "t")])
+    assert result.exit_code != 0 and "--log-format" in result.output
 
 
 def test_track_rejects_bad_rig():

@@ -11,7 +11,7 @@ __all__ = ["animate"]
 
 
 @click.command("animate")
-@click.argument("log", metavar="LOG.csv")
+@click.argument("log", metavar="LOG")
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Output file, .mp4 (H.264 through imageio-ffmpeg) or .gif (Pillow) "
                    "[default: LOG.mp4 next to the log].")
@@ -31,8 +31,9 @@ __all__ = ["animate"]
 def animate(log, out, speed, fps, width, start, end, rig_spec):
     """Animate a run log: backbone, disks, actuators, payload, desired path and tip trail.
 
-    LOG is any log in the experiment-log format (``softarm track --out DIR`` writes
-    DIR/runs/LABEL.csv; rig runs write one too). The arm is drawn by forward kinematics of
+    LOG is any log in the experiment-log format, CSV or Parquet (``softarm track --out DIR``
+    writes DIR/runs/LABEL.parquet, or LABEL.csv with --log-format csv; rig runs write one
+    too). The arm is drawn by forward kinematics of
     the logged elongations q; the time and the current errors are shown.
     """
     from rich.console import Console
@@ -43,8 +44,9 @@ def animate(log, out, speed, fps, width, start, end, rig_spec):
 
     p = Path(log)
     if out is None:
-        stem = p.stem if p.suffix in (".csv", ".json") else p.name
-        out = p.parent / f"{stem}.mp4"
+        from ..logs import log_stem
+
+        out = p.parent / f"{log_stem(p)}.mp4"
     if Path(out).suffix.lower() not in SUFFIXES:
         raise click.BadParameter(f"{out}: the output must end in .mp4 or .gif",
                                  param_hint="--out")

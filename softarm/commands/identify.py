@@ -10,19 +10,21 @@ __all__ = ["identify"]
 
 
 def _default_out(first: str) -> Path:
+    from ..logs import log_stem
+
     p = Path(first)
-    stem = p.stem if p.suffix in (".csv", ".json") else p.name
-    return p.parent / f"{stem}-identification"
+    return p.parent / f"{log_stem(p)}-identification"
 
 
 def _check_exists(path: str) -> None:
-    p = Path(path)
-    if not (p.is_file() or p.with_suffix(".csv").is_file()):
+    from ..logs import find_log
+
+    if find_log(path) is None:
         raise click.ClickException(f"log file {path} does not exist")
 
 
 @click.command("identify")
-@click.argument("logs", nargs=-1, required=True, metavar="LOG.csv [LOG2.csv ...]")
+@click.argument("logs", nargs=-1, required=True, metavar="LOG [LOG2 ...]")
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Output folder [default: LOG-identification next to the first log].")
 @click.option("--shared/--per-actuator", default=True, show_default=True,
@@ -53,7 +55,8 @@ def identify(logs, out, shared, no_hysteresis, piston_area, regulator_lag, dead_
     """Identify mass, stiffness, damping (and Bouc–Wen hysteresis) from experiment logs.
 
     Simulation-error least squares: the model is driven by each log's pressures and its
-    elongations are fitted to the logged ones, all logs jointly.
+    elongations are fitted to the logged ones, all logs jointly. Each LOG is an experiment
+    log, CSV (with its JSON sidecar) or Parquet (docs/log-format.md).
     """
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn

@@ -16,7 +16,7 @@ def _rotation_angle_deg(r: np.ndarray) -> float:
 
 
 @click.command("validate-kinematics")
-@click.argument("log", metavar="LOG.csv")
+@click.argument("log", metavar="LOG")
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Output folder [default: LOG-kinematics next to the log].")
 @click.option("--rig", "rig_spec", default=None,
@@ -27,17 +27,19 @@ def _rotation_angle_deg(r: np.ndarray) -> float:
 def validate_kinematics(log, out, rig_spec, delay):
     """Compare tracker positions with the forward kinematics of the logged elongations.
 
+    LOG is an experiment log, CSV (with its JSON sidecar) or Parquet (docs/log-format.md).
+
     The tracker frame is registered onto the arm base (rigid least squares) and its latency
     estimated; prints the tip error as the paper does (mean ± std mm, % of arm length) and
     writes the aligned samples, the statistics and the figure.
     """
     from ..identification import rig_from_metadata
-    from ..logs import ExperimentLog, LogFormatError
+    from ..logs import ExperimentLog, LogFormatError, find_log, log_stem
     from ..plant import RigModel, load_rig
     from ..validation import from_log
 
     p = Path(log)
-    if not (p.is_file() or p.with_suffix(".csv").is_file()):
+    if find_log(p) is None:
         raise click.ClickException(f"log file {log} does not exist")
     try:
         data = ExperimentLog.read(p, require=("t", "q", "cam"))
@@ -60,7 +62,7 @@ def validate_kinematics(log, out, rig_spec, delay):
         res = from_log(data, arm.tip_position, arm_length=arm.length0, delay=delay)
     except ValueError as exc:
         raise click.ClickException(f"{log}: {exc}") from None
-    stem = p.stem if p.suffix in (".csv", ".json") else p.name
+    stem = log_stem(p)
     directory = Path(out) if out is not None else p.parent / f"{stem}-kinematics"
     files = res.save(directory, plot=True)
     click.echo(f"{res.summary()}  [rig {rig.name}, arm length L0 = {1e3 * arm.length0:.0f} mm]")
