@@ -1,0 +1,60 @@
+"""Figures: min/max decimation keeps every peak; the tracking figure draws decimated traces."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from softarm.reports import PLOT_BINS, minmax_indices, tracking_figure
+
+
+def test_minmax_indices_keep_each_bins_extremes():
+    rng = np.random.default_rng(0)
+    n, bins = 20_000, 500
+    y = np.cumsum(rng.standard_normal(n))
+    y[7_777] += 1e3          # one-sample spikes, up and down
+    y[12_345] -= 1e3
+    idx = minmax_indices(y, bins)
+    assert idx.size <= 2 * bins + 2 and np.all(np.diff(idx) > 0)
+    assert idx[0] == 0 and idx[-1] == n - 1
+    assert {7_777, 12_345} <= set(idx.tolist())
+    # every bin of consecutive samples keeps its own minimum and maximum
+    size = -(-n // bins)
+    for b in range(bins):
+        part = y[b * size:(b + 1) * size]
+        kept = y[idx[(idx >= b * size) & (idx < (b + 1) * size)]]
+        assert kept.min() == part.min() and kept.max() == part.max()
+
+
+def test_minmax_indices_columns_nan_and_short_traces():
+    xy = np.stack([np.sin(np.linspace(0, 60, 9_000)), np.cos(np.linspace(0, 60, 9_000))], 1)
+    xy[4_000, 1] = 5.0
+    xy[100:200, 0] = np.nan
+    idx = minmax_indices(xy, 100)
+    assert 4_000 in idx and idx.size <= 2 * 100 * 2 + 2
+    assert np.nanmax(xy[idx, 1]) == 5.0 and np.nanmin(xy[idx, 0]) == np.nanmin(xy[:, 0])
+    assert minmax_indices(np.arange(10.0), 100).tolist() == list(range(10))   # nothing to drop
+    assert minmax_indices(np.full(10_000, np.nan), 10).size >= 2
+
+
+def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
+    from softarm.controllers import make_controller
+    from softarm.plant import RigModel
+    from softarm.references import Circle
+    from softarm.simulation import simulate
+
+    run = simulate(make_controller("ap", RigModel.preset("nominal").arm),
+                   RigModel.preset("paper-rig"), Circle(omega=1.0), duration=4.0, seed=0)
+    assert run.t.size > 2 * PLOT_BINS        # long enough to be decimated
+    q = run.q_meas.copy()
+    q[2_345, 0] = 0.5                        # a 1 ms spike to 500 mm
+    run = dataclasses.replace(run, q_meas=q)
+    fig = tracking_figure([run])
+    ax = fig.axes[0]
+    lines = [ln for ln in ax.get_lines() if ln.get_label() == "AP"]
+    assert len(lines) == 1
+    y = np.asarray(lines[0].get_ydata())
+    assert y.size < run.t.size               # decimated ...
+    assert y.max() == pytest.approx(500.0)   # ... and the peak is still drawn
+    assert np.asarray(lines[0].get_xdata())[np.argmax(y)] == run.t[2_345]
+    assert not fig.get_layout_engine()       # a fixed layout, no constrained layout
