@@ -6,15 +6,33 @@ to run the same controllers on real hardware.
 """
 
 from ._version import __version__
-from .multisection import MultiSectionArm
-from .parameters import Arm
 
 __all__ = ["Arm", "MultiSectionArm", "__version__"]
+
+# Imported on first use (PEP 562): `import softarm` and `softarm --help` load neither numba nor
+# the model until a command needs them.
+_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def warmup() -> None:
     """Compile (or load from the numba cache) the kernels of the core model."""
     import numpy as np
+
+    from .parameters import Arm
 
     arm = Arm.paper()
     q = np.array([0.01, 0.02, 0.03])

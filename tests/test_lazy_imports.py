@@ -1,0 +1,52 @@
+"""Start-up cost: help and commands that plot nothing import neither matplotlib nor pandas.
+
+Each check runs in a fresh interpreter (a test process has imported everything already).
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("matplotlib", "pandas", "pyarrow")
+
+
+def _modules_after(code: str) -> set:
+    probe = (code + "\nimport json, sys\n"
+             f"print(json.dumps([m for m in {HEAVY!r} + ('numba',) if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"], ["paper", "--help"],
+                                  ["track", "--help"], ["identify", "--help"],
+                                  ["rig", "--help"], ["run", "--help"], ["excite", "--help"],
+                                  ["animate", "--help"], ["bench", "--help"]])
+def test_help_imports_no_plotting_or_tables(args):
+    code = ("from softarm.cli import main\n"
+            "try:\n"
+            f"    main({args!r})\n"
+            "except SystemExit as exc:\n"
+            "    assert exc.code in (0, None), exc.code\n")
+    assert not _modules_after(code) & set(HEAVY)
+
+
+def test_import_softarm_loads_no_numba_until_the_model_is_used():
+    assert _modules_after("import softarm") == set()
+    code = ("import softarm\nfrom softarm.parameters import Arm\n"
+            "assert softarm.Arm is Arm and 'Arm' in dir(softarm)\nsoftarm.MultiSectionArm")
+    assert _modules_after(code) == {"numba"}     # loaded when the model is first used
+
+
+def test_streaming_a_log_needs_no_pandas(tmp_path):
+    # the rig loop's writer (LogStream) runs in the real-time process: no pandas, no Arrow
+    code = ("from softarm.logs import LogStream\n"
+            f"s = LogStream({str(tmp_path / 'live.csv')!r}, ['t', 'q_1'])\n"
+            "s.write_row([0.0, 0.01]); s.close()\n")
+    assert not _modules_after(code) & set(HEAVY)
