@@ -41,6 +41,11 @@ FIGURE_DPI = 110
 PLOT_BINS = 1000
 
 
+#: titles at a fixed height above their axes: no axes has ticks on top, and an automatic title
+#: position measures every tick label of the axes on each draw
+_TITLE_Y = 1.0
+
+
 def minmax_indices(values: np.ndarray, bins: int = PLOT_BINS) -> np.ndarray:
     """Sample indices that keep the shape of long traces: each bin's minimum and maximum.
 
@@ -113,7 +118,7 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
                     label=_name(run) + ("" if run.stable else " (unstable)"))
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"$l_{i + 1}$ [mm]")
-        ax.set_title(f"({'abc'[i]}) $l_{i + 1}$ tracking")
+        ax.set_title(f"({'abc'[i]}) $l_{i + 1}$ tracking", y=_TITLE_Y)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
     ax = fig.add_subplot(gs[1, 0:3])
@@ -126,7 +131,7 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     ax.set_xlabel("X [mm]")
     ax.set_ylabel("Y [mm]")
     ax.set_title("(d) position tracking in XY plane\n(seen from below: +z, down along gravity, "
-                 "points at you)", fontsize=10)
+                 "points at you)", fontsize=10, y=_TITLE_Y)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax = fig.add_subplot(gs[1, 3:6], projection="3d")
@@ -138,7 +143,7 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     ax.set_zlabel("Z [mm], +z down (gravity)")
     ax.invert_zaxis()   # the arm hangs: z points down
     ax.set_box_aspect((1, 1, 0.6))
-    ax.set_title("(e) position tracking in XYZ")
+    ax.set_title("(e) position tracking in XYZ", y=_TITLE_Y)
     if title:
         fig.suptitle(title)
     return fig
