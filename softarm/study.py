@@ -97,6 +97,30 @@ def _job(args):
     return run_scenario(sc, rig, model, duration, seed, **options)
 
 
+#: The jobs' arguments, set before the worker processes fork: the workers read them from their
+#: copy of this process's memory instead of unpickling them. Unpickled parameter arrays are
+#: writeable where the originals are read-only, a different numba signature, which made every
+#: worker compile the closed loop again (~30 s of CPU each with an empty numba cache).
+_FORKED_ARGS: list = []
+
+
+def _forked(index_and_fn):
+    index, fn = index_and_fn
+    return fn(_FORKED_ARGS[index])
+
+
+def _fork_map(fn, args, jobs):
+    """``map(fn, args)`` over `jobs` forked workers that inherit `args` (see `_FORKED_ARGS`)."""
+    global _FORKED_ARGS
+    _FORKED_ARGS = list(args)
+    try:
+        ctx = mp.get_context("fork")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            yield from pool.map(_forked, [(i, fn) for i in range(len(_FORKED_ARGS))])
+    finally:
+        _FORKED_ARGS = []
+
+
 def run_study(scenarios=None, *, rig="paper-rig", model: Arm | None = None,
               duration: float = 20.0, seed: int = 0, jobs: int = 1, progress=None,
               **sim_options) -> list[TrackingResult]:
@@ -138,12 +162,10 @@ def run_study(scenarios=None, *, rig="paper-rig", model: Arm | None = None,
             if progress:
                 progress(r)
         return results
-    ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        for r in pool.map(_job, tasks[1:]):
-            results.append(r)
-            if progress:
-                progress(r)
+    for r in _fork_map(_job, tasks[1:], jobs):
+        results.append(r)
+        if progress:
+            progress(r)
     return results
 
 
@@ -284,10 +306,8 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
         for a in args:
             collect(_group_job(a))
     else:
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            for done in pool.map(_group_job, args):
-                collect(done)
+        for done in _fork_map(_group_job, args, jobs):
+            collect(done)
     order = {key: k for k, key in enumerate(groups)}
     figures.sort(key=lambda f: order[f[0]])
     return StudyOutputs(results, figures, {k: viewers[k] for k in groups}, sim_cpu)

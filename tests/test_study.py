@@ -123,3 +123,24 @@ def test_report_lists_every_controller_setup(tmp_path):
     assert "AP-L2-3" in html and "<caption" in html and ">Controllers</caption>" in html
     assert "Lambda = 8" in html
     assert "ω = 3 rad/s" in html and "200 g loosely attached" in html
+
+
+def _signatures_after_job(task):
+    from softarm import simulation
+    from softarm.study import _job
+
+    _job(task)
+    return len(simulation._closed_loop.signatures)
+
+
+def test_workers_reuse_the_loop_the_parent_compiled():
+    """Workers get the jobs' arguments by fork, not by pickle: an unpickled read-only parameter
+    array comes back writeable, a new numba signature that every worker compiled again."""
+    from softarm import simulation, study
+    from softarm.plant import RigModel
+
+    rig, model = RigModel.preset("paper-rig"), RigModel.preset("nominal").arm
+    tasks = [(sc, rig, model, 0.5, i, {}) for i, sc in enumerate(paper_scenarios()[:3])]
+    study._job(tasks[0])
+    before = len(simulation._closed_loop.signatures)
+    assert list(study._fork_map(_signatures_after_job, tasks[1:], 2)) == [before, before]
