@@ -122,15 +122,16 @@ def paper(out_dir, duration, seed, jobs, rig, log_format):
                                               progress=lambda r: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
-    _print_summary(results)
-    for claim, holds, evidence in orderings(results):
+    metrics = [r.metrics() for r in results]
+    _print_summary(results, metrics)
+    for claim, holds, evidence in orderings(results, metrics):
         click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")
     click.echo(f"wrote {len(written)} files to {out_dir}/ (report: "
                f"{Path(out_dir) / written['report.html'].name}) "
                f"in {time.perf_counter() - t0:.1f} s")
 
 
-def _print_summary(results):
+def _print_summary(results, metrics=None):
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
@@ -140,8 +141,7 @@ def _print_summary(results):
     table = Table(title=escape("mean task-space L2 error after the transient [mm]"))
     for col in ("data ID", "simulated", "paper", "actuator", "saturated ticks", "status"):
         table.add_column(col, justify="right" if col not in ("data ID", "status") else "left")
-    for r in results:
-        m = r.metrics()
+    for r, m in zip(results, metrics or [r.metrics() for r in results]):
         table.add_row(escape(r.label), f"{m['mean_task_mm']:.2f}", escape(_paper_text(r.label)),
                       f"{m['mean_actuator_mm']:.2f}", str(m["saturated_ticks"]),
                       "ok" if r.stable else escape(str(r.message)))

@@ -149,17 +149,34 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     return fig
 
 
-def boxplot_figure(results: Sequence, transient: float | None = None) -> Figure:
-    """Fig. 11: boxplots of the per-sample L2 error, actuator space and task space [mm]."""
+def _metrics_of(results: Sequence, metrics: Sequence | None) -> list:
+    """Each run's `TrackingResult.metrics()`, computed here unless the caller has them."""
+    if metrics is None:
+        return [r.metrics() for r in results]
+    if len(metrics) != len(results):
+        raise ValueError(f"metrics has {len(metrics)} entries for {len(results)} results")
+    return list(metrics)
+
+
+def boxplot_figure(results: Sequence, transient: float | None = None,
+                   metrics: Sequence | None = None) -> Figure:
+    """Fig. 11: boxplots of the per-sample L2 error, actuator space and task space [mm].
+
+    `metrics` (optional) are the runs' `TrackingResult.metrics()`, if already computed.
+    """
     fig = Figure(figsize=(13, 7))
     fig.subplots_adjust(left=0.06, right=0.99, top=0.93, bottom=0.14, hspace=0.5)
     axes = [fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)]
     labels = [r.label for r in results]
+    if transient is None:
+        starts = [m["transient_s"] for m in _metrics_of(results, metrics)]
+    else:
+        starts = [transient] * len(results)
+    series = [error_series(r) for r in results]
     for ax, key, name in ((axes[0], "actuator", "actuator space"), (axes[1], "task", "task space")):
         data, colors = [], []
-        for r in results:
-            tr = transient if transient is not None else r.metrics()["transient_s"]
-            e = error_series(r)[key][r.t >= tr] * 1e3
+        for r, tr, es in zip(results, starts, series):
+            e = es[key][r.t >= tr] * 1e3
             data.append(e if e.size else np.array([np.nan]))
             colors.append(_color(r))
         bp = ax.boxplot(data, tick_labels=labels, showfliers=False, patch_artist=True)
@@ -194,7 +211,7 @@ _TABLE_COLUMNS = ["label", "controller", "omega", "payload_kg", "loose", "mean_t
                   "paper_stable", "status"]
 
 
-def study_table(results: Sequence):
+def study_table(results: Sequence, metrics: Sequence | None = None):
     """One row per run: the simulated statistics next to the paper's Table II (pandas).
 
     ``paper_mean_task_mm`` is the paper's error [mm] (empty where it is not a number) and
@@ -207,8 +224,7 @@ def study_table(results: Sequence):
     from .study import PAPER_TABLE_II
 
     rows = []
-    for r in results:
-        m = r.metrics()
+    for r, m in zip(results, _metrics_of(results, metrics)):
         pay = r.meta.get("payload", {})
         rows.append({
             "label": r.label, "controller": _name(r),
@@ -254,9 +270,9 @@ def _markdown(df) -> str:
     return "\n".join(lines) + "\n"
 
 
-def orderings(results: Sequence) -> list[tuple[str, bool, str]]:
+def orderings(results: Sequence, metrics: Sequence | None = None) -> list[tuple[str, bool, str]]:
     """The paper's qualitative findings, checked on the results: (claim, holds, evidence)."""
-    by = {r.label: r.metrics() for r in results}
+    by = {r.label: m for r, m in zip(results, _metrics_of(results, metrics))}
 
     def mean(label):
         m = by.get(label)
@@ -339,13 +355,15 @@ def _scenario_png(args):
 
 
 def _boxplot_png(args):
-    results, out = args
-    return _png(boxplot_figure(results), Path(out) / "boxplot.png")
+    results, out, *metrics = args
+    return _png(boxplot_figure(results, metrics=metrics[0] if metrics else None),
+                Path(out) / "boxplot.png")
 
 
 def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
                 jobs: int = 1, save_runs: bool = True, log_format: str | None = None,
-                figures: Sequence | None = None, viewer_groups: Mapping | None = None) -> dict:
+                figures: Sequence | None = None, viewer_groups: Mapping | None = None,
+                metrics: Sequence | None = None) -> dict:
     """Write figures, table and report for a study; returns the paths written.
 
     Files: ``fig-<scenario>.png`` per scenario (AP red, PDFL blue, desired black),
@@ -363,6 +381,8 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
         in the simulation workers); then they are not rendered again.
     viewer_groups : mapping of key to dict, optional
         The replay data of those scenarios (`viewer_group`), likewise computed already.
+    metrics : sequence of dict, optional
+        The runs' `TrackingResult.metrics()`, if computed already (else computed once here).
     """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -370,6 +390,7 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
+    metrics = _metrics_of(results, metrics)
     groups = list(_scenario_groups(results).items())
     done = {f[0]: f for f in figures or ()}
     fig_tasks = [(key, runs, out) for key, runs in groups if key not in done]
@@ -379,13 +400,13 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
         run_tasks = [(r, out / "runs", log_format) for r in results]
     if jobs > 1 and (fig_tasks or run_tasks):
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as pool:
-            box_f = pool.submit(_boxplot_png, (results, out))
+            box_f = pool.submit(_boxplot_png, (results, out, metrics))
             figs = list(pool.map(_scenario_png, fig_tasks))
             list(pool.map(_save_run, run_tasks))
             box = box_f.result()
     else:
         figs = [_scenario_png(t) for t in fig_tasks]
-        box = _boxplot_png((results, out))
+        box = _boxplot_png((results, out, metrics))
         for t in run_tasks:
             _save_run(t)
     figs = [done[key] if key in done else next(f for f in figs if f[0] == key)
@@ -393,16 +414,16 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     for key, _, _ in figs:
         written[f"fig-{key}"] = out / f"fig-{key}.png"
     written["boxplot"] = out / "boxplot.png"
-    df = study_table(results)
+    df = study_table(results, metrics)
     df.to_csv(out / "table.csv", index=False)
     md = _markdown(df)
     (out / "table.md").write_text(
         "# Mean task-space L2 error: simulation vs the paper's Table II\n\n" + md)
     written["table.md"] = out / "table.md"
     written["table.csv"] = out / "table.csv"
-    checks = orderings(results)
+    checks = orderings(results, metrics)
     study = {"softarm_version": __version__, "settings": settings or {},
-             "runs": {r.label: r.metrics() for r in results},
+             "runs": {r.label: m for r, m in zip(results, metrics)},
              "orderings": [{"claim": c, "holds": h, "evidence": e} for c, h, e in checks]}
     (out / "study.json").write_text(json.dumps(study, indent=2, default=str))
     written["study.json"] = out / "study.json"
