@@ -144,3 +144,17 @@ def test_workers_reuse_the_loop_the_parent_compiled():
     study._job(tasks[0])
     before = len(simulation._closed_loop.signatures)
     assert list(study._fork_map(_signatures_after_job, tasks[1:], 2)) == [before, before]
+
+
+def test_paper_cost_measures_the_paper_pipeline_and_leaves_nothing_behind(tmp_path,
+                                                                          monkeypatch):
+    import tempfile
+
+    from softarm.study import paper_cost
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    cost = paper_cost(duration=3.5, jobs=2)
+    assert set(cost) == {"cpu_s", "wall_s", "simulation_cpu_s", "output_mb"}
+    assert 0 < cost["simulation_cpu_s"] < cost["cpu_s"] and cost["wall_s"] > 0
+    assert cost["output_mb"] > 1.0               # 12 logs, 7 figures and the report
+    assert not list(tmp_path.iterdir())          # the temporary output folder is removed
