@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from .parameters import Section
 
@@ -256,7 +257,7 @@ class Actuator(Section):
         return d
 
 
-@jit
+@hot
 def _quantise(x, full, bits):
     if bits <= 0.0:
         return x
@@ -264,7 +265,7 @@ def _quantise(x, full, bits):
     return math.floor(x / full * levels + 0.5) * full / levels
 
 
-@jit
+@hot
 def regulator_setpoint(reg, p_cmd, p_set):
     """Pressure setpoints p_set (3,) [Pa] the regulators act on, for commands p_cmd (3,) [Pa].
 
@@ -280,7 +281,7 @@ def regulator_setpoint(reg, p_cmd, p_set):
         p_set[i] = min(max(ps, reg[R_PMIN]), reg[R_PMAX])
 
 
-@jit
+@hot
 def regulator_static(reg, p_set, hs, rep, out):
     """The valve's static errors: the pressure out (3,) [Pa] it regulates to for p_set (3,).
 
@@ -308,7 +309,7 @@ def regulator_static(reg, p_set, hs, rep, out):
         out[i] = min(max(p, 0.0), reg[R_PMAX])
 
 
-@jit
+@hot
 def repeatability_step(reg, dt, xi, rep):
     """Advance the repeatability error rep (3,) [Pa] by dt [s] with standard normals xi (3,).
 
@@ -324,7 +325,7 @@ def repeatability_step(reg, dt, xi, rep):
         rep[i] = a * rep[i] + b * xi[i]
 
 
-@jit
+@hot
 def force_to_pressure(tau, area, p_min, p_max, p_cmd):
     """Commanded pressures p_cmd (3,) [Pa] = tau / A_eff, clipped to [p_min, p_max].
 

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import numba as nb
@@ -20,6 +21,7 @@ import numpy as np
 from .dynamics import forward_dynamics
 from .multisection_dynamics import forward_dynamics as _ms_forward_dynamics
 from .parameters import Arm
+from .plant import rk4_step
 
 #: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
 BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
@@ -36,9 +38,15 @@ UNITS = {
     "import_cold_s": "s, import + compile, empty numba cache",
     "import_warm_s": "s, import + compile, warm numba cache",
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
+    "closed_loop_tick_us": "µs CPU per 1 kHz tick of that run (median), compiled loop",
+    "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations",
+    "plant_step_us": "µs CPU per plant RK4 step (twin, loose 0.5 kg payload), compiled loop",
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
     "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
+    "paper_warm_cpu_s": "s CPU (all processes) of that run",
+    "paper_output_mb": "MB written by that run",
     "identify_60s_wall_s": "s wall, identification from 60 s of 1 kHz data (compiled)",
+    "identify_60s_cpu_s": "s CPU (all threads) of that identification",
     "identify_60s_nfev": "model simulations (function evaluations) of that fit",
     "identify_60s_njev": "Jacobian evaluations of that fit",
     "simulate_60s_s": "s, one model simulation of the 60 s log",
@@ -140,7 +148,8 @@ def bench_multisection(quick: bool = False) -> dict:
     return out
 
 
-@benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s")
+@benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s; the "
+           "plant step alone")
 def bench_closed_loop(quick: bool = False) -> dict:
     from .controllers import AdaptivePassivity, PythonController
     from .payloads import Payload
@@ -150,8 +159,11 @@ def bench_closed_loop(quick: bool = False) -> dict:
     duration = 5.0 if quick else 20.0
     kw = dict(payload=Payload.loose(0.5), duration=duration)
     simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 0.1})
-    walls = [simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **kw)
-             .meta["wall_time_s"] for _ in range(3 if quick else 7)]
+    metas = [simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **kw).meta
+             for _ in range(3 if quick else 7)]
+    wall = float(np.median([m["wall_time_s"] for m in metas]))
+    # CPU time of the compiled loop alone (set-up and result arrays not counted)
+    tick = float(np.median([m["cpu_time_s"] for m in metas])) / round(duration / 1e-3) * 1e6
 
     class _Py(PythonController):
         # the same AP law through the Python path: a Python call per tick
@@ -165,20 +177,61 @@ def bench_closed_loop(quick: bool = False) -> dict:
         def step(self, state, t, dt, q, qd, qr, qdr, qddr):
             return self._ap.step(state, t, dt, q, qd, qr, qdr, qddr)
 
+    simulate(_Py(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 0.05})   # compile
     py = simulate(_Py(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 2.0})
-    return {"closed_loop_rtf": duration / float(np.median(walls)),
+    fd = bench_dynamics(quick)["forward_dynamics_us"]
+    return {"closed_loop_rtf": duration / wall, "closed_loop_tick_us": tick,
+            "closed_loop_tick_floor_ratio": tick / (4.0 * fd),
+            "plant_step_us": _plant_step_us(quick),
             "closed_loop_python_rtf": 2.0 / py.meta["wall_time_s"]}
+
+
+@nb.njit(cache=True)
+def _rk4_loop(arm, reg, act, pay, x0, n, x, ps, f, ws):
+    for k in range(n):
+        for i in range(x.shape[0]):
+            x[i] = x0[i]
+        # a different setpoint each step, so that nothing can be hoisted out of the loop
+        ps[0] = x0[9] + (k & 7)
+        rk4_step(arm, reg, act, pay, x, ps, f, 1e-3, ws)
+    return x[0]
+
+
+def _plant_step_us(quick: bool) -> float:
+    """CPU µs per RK4 step of the twin (paper-rig) plant with a swinging 0.5 kg payload."""
+    from .payloads import Payload
+    from .plant import RigModel, initial_state, plant_workspace
+
+    rig = RigModel.preset("paper-rig")
+    pay = Payload.loose(0.5)
+    x0 = initial_state(rig, pay, np.full(3, 1e5))
+    x0[3:9] = [0.05, -0.03, 0.02, 0.1, 0.2, 0.1]   # moving, with hysteresis
+    x0[13] += 0.003                                  # the payload off its rest
+    args = (rig.arm.vector, rig.regulator.vector, rig.actuator.vector, pay.vector, x0)
+    scratch = (np.empty_like(x0), x0[9:12].copy(), np.zeros(3), plant_workspace())
+    _rk4_loop(*args, 10, *scratch)
+    n = 20_000 if quick else 200_000
+    _, cpu = _median_times(lambda: _rk4_loop(*args, n, *scratch), 5 if quick else 9)
+    return cpu / n * 1e6
 
 
 @benchmark("paper", "`softarm paper` end to end (warm), default duration")
 def bench_paper(quick: bool = False) -> dict:
+    import resource
+
     with tempfile.TemporaryDirectory() as out:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         args = [sys.executable, "-m", "softarm.cli", "paper", "--out", out]
         if quick:
             args += ["--duration", "4"]
         subprocess.run(args, check=True, capture_output=True)
-        return {"paper_warm_s": time.perf_counter() - t0}
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
+    # the CLI and its worker processes (reaped children are counted by RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"paper_warm_s": wall, "paper_warm_cpu_s": cpu, "paper_output_mb": size / 1e6}
 
 
 @benchmark("identification", "identify m, K, D, Bouc-Wen from 60 s of 1 kHz chirp data")

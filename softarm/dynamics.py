@@ -34,6 +34,7 @@ import math
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from . import _series
 from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, solve3_scalars, z_of_q
@@ -55,7 +56,7 @@ jit = nb.njit(cache=True, error_model="numpy")
 NWORK = 14
 
 
-@jit
+@hot
 def _integrals(x, c):
     """A1, A2, A3, A4, B1, F1, F2 and their x-derivatives at x = phi^2, into c (14,)."""
     n = n_terms(x, _DCUTS)
@@ -66,7 +67,7 @@ def _integrals(x, c):
             c[j] = c[j] * x + _DYN[k, j]
 
 
-@jit
+@hot
 def model_z_into(p, z, mz, dmz, gz, c):
     """Inertia M_z (3, 3), its derivatives dmz[i] = dM_z/dz_i (3, 3, 3) and gravity dV/dz (3,).
 
@@ -117,7 +118,7 @@ def model_z_into(p, z, mz, dmz, gz, c):
     d[2, 2] = 0.0
 
 
-@jit
+@hot
 def _congruence(a, mz, out):
     """out = A^T mz A for 3x3 matrices."""
     for i in range(3):
@@ -165,7 +166,7 @@ def mass_matrix_derivative(p, q):
     return out
 
 
-@jit
+@hot
 def _christoffel_z(dmz, zd, cz):
     """C_z[k, j] = sum_i 1/2 (dM[k,j]/dz_i + dM[k,i]/dz_j - dM[i,j]/dz_k) zd_i (paper Eq. 8)."""
     for k in range(3):
@@ -212,7 +213,7 @@ def potential_energy(p, q):
     return vg + ve
 
 
-@jit
+@hot
 def hysteresis_rate_into(p, qd, h, out):
     """Bouc–Wen rate form (docs/model.md §7), written into out (3,) [N/s].
 
@@ -232,7 +233,7 @@ def hysteresis_rate(p, qd, h):
     return out
 
 
-@jit
+@hot
 def _coefficients(p, u, v, s):
     """The scalar coefficients of T and V at z = (u, v, s), without arrays (hot path).
 
@@ -242,7 +243,7 @@ def _coefficients(p, u, v, s):
     return coefficients_g(p, u, v, s, p[P_G], p[P_G + 1], p[P_G + 2])
 
 
-@jit
+@hot
 def coefficients_g(p, u, v, s, gx, gy, gz):
     """`_coefficients` with the gravity vector (gx, gy, gz) [m/s^2] given in the section's base
     frame (a section of a multi-section arm sees the base-frame g rotated into its own base)."""
@@ -291,7 +292,7 @@ def coefficients_g(p, u, v, s, gx, gy, gz):
     return a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs
 
 
-@jit
+@hot
 def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
     """C_z(z, zd) zd in closed form, from Lagrange's equations of
     2T = a |rhod|^2 + b sigma^2 + 2 e sigma sd + c sd^2:
@@ -312,7 +313,7 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
     return hu, hv, hs
 
 
-@jit
+@hot
 def _state_terms(p, q, qd, o, gx, gy, gz):
     """z = (u, v, s), the inertia coefficients a, b, e, c, dV/dz and C_z zd at (q, qd) (the
     section's entries o..o+2)."""
@@ -328,7 +329,7 @@ def _state_terms(p, q, qd, o, gx, gy, gz):
     return u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs
 
 
-@jit
+@hot
 def section_rhs(p, q, qd, tau, h, o, ft0, ft1, ft2, gx, gy, gz, tip):
     """One section's own terms of the equation of motion in z = (u, v, s); scalars only.
 
@@ -359,7 +360,7 @@ def section_rhs(p, q, qd, tau, h, o, ft0, ft1, ft2, gx, gy, gz, tip):
     return (u, v, s, fu, fv, fs, a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c)
 
 
-@jit
+@hot
 def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     """qdd (3,) [m/s^2] of the equation of motion; allocation-free, scalars only.
 
@@ -394,7 +395,7 @@ def forward_dynamics_alloc(p, q, qd, tau, h, f_tip):
     return qdd
 
 
-@jit
+@hot
 def mass_gravity_into(p, q, mq, gq):
     """M(q) (3, 3) and G(q) (3,) into caller arrays; scalars only, no allocation."""
     ir = 1.0 / p[P_R]
@@ -406,7 +407,7 @@ def mass_gravity_into(p, q, mq, gq):
                 mq, gq, 0)
 
 
-@jit
+@hot
 def z_to_q_into(p, m00, m01, m02, m11, m12, m22, gu, gv, gs, mq, gq, o):
     """mq[o:o+3, o:o+3] = A^T M_z A and gq[o:o+3] = A^T g_z for a symmetric M_z given by its
     upper entries (A = dz/dq of section `p`); scalars only."""
@@ -427,7 +428,7 @@ def z_to_q_into(p, m00, m01, m02, m11, m12, m22, gu, gv, gs, mq, gq, o):
         gq[o + i] = au[i] * gu + av[i] * gv + t * gs
 
 
-@jit
+@hot
 def velocity_product_into(p, q, qd, out):
     """C(q, qd) qd (3,) [N] (Coriolis and centrifugal forces) in closed form."""
     ir = 1.0 / p[P_R]

@@ -65,7 +65,7 @@ __all__ = ["identify", "IdentificationResult", "Experiment", "ParameterSpec", "p
            "rig_from_metadata",
            "load_experiment", "simulate_response", "bench_identification", "INPUTS"]
 
-jit = nb.njit(cache=True, error_model="numpy")
+from ._jit import hot, jit
 
 #: input signals an identification can be driven by
 INPUTS = ("p_cmd", "p_meas")
@@ -381,41 +381,48 @@ def _simulate(plant, td, mode, dt, u, p0, q0, use_q0, out):
     """
     n = u.shape[0]
     x = np.zeros(NX)
-    x_good = np.zeros(NX)
-    ws = plant_workspace()
-    f_tip = np.zeros(3)
-    xi = np.zeros(3)
-    p_set = np.zeros(3)
-    ps = np.zeros(3)
     q = np.zeros(3)
-    status = 0
     if use_q0:
         for i in range(3):
             q[i] = q0[i]
     elif not equilibrium(plant.arm, plant.act, plant.pay, p0, q):
-        status = 4
+        for j in range(n):
+            for i in range(3):
+                out[j, i] = _FAIL_Q
+        return 4
     for i in range(3):
         x[i] = q[i]
         x[9 + i] = p0[i]
     valves = new_valves(p0, td if mode == 0 else 0.0, dt)
+    scratch = (np.zeros(NX), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    return _run(plant, valves, mode, dt, u, x, plant_workspace(), scratch, out)
+
+
+@hot
+def _run(plant, valves, mode, dt, u, x, ws, scratch, out):
+    """The time loop of `_simulate` from state x (NX,); allocation-free (`softarm._jit.hot`).
+
+    scratch = (x_good (NX,), f_tip, xi, p_set, ps (3,)), all zero on entry.
+    """
+    x_good, f_tip, xi, p_set, ps = scratch
+    n = u.shape[0]
+    status = 0
     k = 0
-    if status == 0:
-        for k in range(n):
+    for k in range(n):
+        for i in range(3):
+            out[k, i] = x[i]
+        if mode == 0:
+            status, _ = apply(plant, valves, x, x_good, k, 1, dt, u[k], xi, f_tip, p_set, ws)
+        else:
+            kn = k + 1 if k + 1 < n else k
             for i in range(3):
-                out[k, i] = x[i]
-            if mode == 0:
-                status, _ = apply(plant, valves, x, x_good, k, 1, dt, u[k], xi, f_tip, p_set, ws)
-            else:
-                kn = k + 1 if k + 1 < n else k
-                for i in range(3):
-                    ps[i] = 0.5 * (u[k, i] + u[kn, i])
-                rk4_step(plant.arm, plant.reg, plant.act, plant.pay, x, ps, f_tip, dt, ws)
-                status = check(x, plant.limits)
-            if status != 0:
-                break
+                ps[i] = 0.5 * (u[k, i] + u[kn, i])
+            rk4_step(plant.arm, plant.reg, plant.act, plant.pay, x, ps, f_tip, dt, ws)
+            status = check(x, plant.limits)
+        if status != 0:
+            break
     if status != 0:
-        start = 0 if status == 4 else k + 1
-        for j in range(start, n):
+        for j in range(k + 1, n):
             for i in range(3):
                 out[j, i] = _FAIL_Q
     return status
@@ -1194,7 +1201,7 @@ def bench_identification(quick: bool = False) -> dict:
     Returns
     -------
     dict
-        ``identify_60s_wall_s`` [s], ``identify_60s_nfev``, ``identify_60s_njev``,
+        ``identify_60s_wall_s`` [s], ``identify_60s_cpu_s`` [s, all threads], ``identify_60s_nfev``, ``identify_60s_njev``,
         ``simulate_60s_s`` [s] (one model simulation of the 60 s log).
     """
     from .excitation import Programme
@@ -1213,9 +1220,10 @@ def bench_identification(quick: bool = False) -> dict:
         t0 = time.perf_counter()
         simulate_response(rig.arm, exp)
         sims.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = identify(log)
-    wall = time.perf_counter() - t0
-    return {"identify_60s_wall_s": wall, "identify_60s_nfev": res.diagnostics["nfev"],
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"identify_60s_wall_s": wall, "identify_60s_cpu_s": cpu,
+            "identify_60s_nfev": res.diagnostics["nfev"],
             "identify_60s_njev": res.diagnostics["njev"],
             "simulate_60s_s": float(np.median(sims))}

@@ -23,6 +23,7 @@ import math
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from . import _series
 from .parameters import P_L0, P_R
@@ -44,7 +45,7 @@ jit = nb.njit(cache=True, fastmath=False, error_model="numpy")
 
 
 # --------------------------------------------------------------------------- coordinates
-@jit
+@hot
 def z_of_q(p, q, z):
     """z = (u, v, s) of elongations q (3,); written into z (3,)."""
     ir = 1.0 / p[P_R]
@@ -53,7 +54,7 @@ def z_of_q(p, q, z):
     z[2] = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
 
 
-@jit
+@hot
 def q_of_z(p, z, q):
     """Elongations q (3,) of z = (u, v, s): l_i = s - L0 - r (u cos b_i + v sin b_i)."""
     r = p[P_R]
@@ -61,7 +62,7 @@ def q_of_z(p, z, q):
         q[i] = z[2] - p[P_L0] - r * (z[0] * _COSB[i] + z[1] * _SINB[i])
 
 
-@jit
+@hot
 def a_matrix(p, a):
     """A = dz/dq (3, 3), constant."""
     r = p[P_R]
@@ -70,7 +71,7 @@ def a_matrix(p, a):
     a[2, 0], a[2, 1], a[2, 2] = 1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0
 
 
-@jit
+@hot
 def n_terms(x, cuts):
     """Number of series terms needed at x (rows of cuts: x upper bound, terms)."""
     for i in range(cuts.shape[0]):
@@ -79,7 +80,7 @@ def n_terms(x, cuts):
     return int(cuts[cuts.shape[0] - 1, 1])
 
 
-@jit
+@hot
 def shape_scalars(y):
     """F1, F2, F3, F1', F2', F3', F1'', F2'' at xi = 1 as functions of y = phi^2.
 
@@ -101,13 +102,13 @@ def shape_scalars(y):
     return f0, f1, f2, f3, f4, f5, f6, f7
 
 
-@jit
+@hot
 def shape_functions(y, out):
     """`shape_scalars` written into out (8,)."""
     out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = shape_scalars(y)
 
 
-@jit
+@hot
 def solve3_scalars(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
     """x = A^-1 b for a 3x3 A given entry by entry, by the adjugate; returns 3 scalars.
 
@@ -129,7 +130,7 @@ def solve3_scalars(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
             (c20 * b0 + c21 * b1 + c22 * b2) * inv)
 
 
-@jit
+@hot
 def solve3(m, b0, b1, b2):
     """`solve3_scalars` for a (3, 3) array m."""
     return solve3_scalars(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0],
@@ -186,7 +187,7 @@ def transform(p, q, xi):
 
 
 # --------------------------------------------------------------------------- tip
-@jit
+@hot
 def tip_z(z, f, out):
     """Tip position (3,) from z and shape functions f (from `shape_functions`)."""
     out[0] = z[2] * f[0] * z[0]
@@ -194,7 +195,7 @@ def tip_z(z, f, out):
     out[2] = z[2] * f[1]
 
 
-@jit
+@hot
 def tip_jacobian_z(z, f, jz):
     """d tip / dz (3, 3) from z and shape functions f."""
     u, v, s = z[0], z[1], z[2]
@@ -210,7 +211,7 @@ def tip_jacobian_z(z, f, jz):
     jz[2, 2] = f2
 
 
-@jit
+@hot
 def tip_bias_z(z, zd, f, out):
     """Second-order term D^2 tip(z)[zd, zd] (3,): tip acceleration when zdd = 0."""
     u, v, s = z[0], z[1], z[2]
@@ -251,7 +252,7 @@ def jacobian(p, q):
     return jz @ a
 
 
-@jit
+@hot
 def point_jacobian_into(p, q, c, pos, jq):
     """Position (3,) and Jacobian (3, 3) d/dq of the end-plate point at offset c (3,).
 
@@ -300,7 +301,7 @@ def point_jacobian_into(p, q, c, pos, jq):
     jq[2, 2] = ku * ju2 + kv * jv2 + js2 / 3.0
 
 
-@jit
+@hot
 def point_jacobian(p, q, c, pos, jq):
     """Position (3,) and Jacobian (3, 3) of the end-plate point at offset c (3,) (see
     `point_jacobian_into`)."""
@@ -308,7 +309,7 @@ def point_jacobian(p, q, c, pos, jq):
 
 
 # --------------------------------------------------------------------------- inverse
-@jit
+@hot
 def _ik_z(pt, z):
     """z = (u, v, s) of the PCC arc whose tip is at pt (3,). Returns False if unreachable.
 

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from .kinematics import point_jacobian, point_jacobian_into
 
@@ -124,7 +125,7 @@ class Payload:
         return pos + g / gn * (self.string_length + stretch)
 
 
-@jit
+@hot
 def loose_payload_force(arm, pay, q, qd, xp, vp, pos, f_arm, jq):
     """String force on the arm f_arm (3,) [N, base frame] and J_c (3, 3) at the attachment.
 

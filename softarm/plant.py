@@ -21,6 +21,7 @@ from typing import Any
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from collections import namedtuple
 
@@ -256,7 +257,7 @@ def plant_workspace():
                      np.zeros((3, 3)), np.zeros(3), np.zeros(3))
 
 
-@jit
+@hot
 def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
     """qdd with a point mass fixed at the end-plate offset: (M + m Jc^T Jc) qdd = ...
 
@@ -300,7 +301,7 @@ def _rigid_payload_qdd(arm, pay, q, qd, tau, h, f_tip, qdd, ws):
     qdd[0], qdd[1], qdd[2] = solve3(mq, r0, r1, r2)
 
 
-@jit
+@hot
 def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
     """Time derivative dx (NX,) of the plant state x (NX,).
 
@@ -352,7 +353,7 @@ def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
             dx[9 + i] = (p_set[i] - p[i]) / tp
 
 
-@jit
+@hot
 def _pressure_rate(arm, act, i, qmax, tp, l, ld, p, ps):
     """dp/dt [Pa/s] of chamber i with the valve's flow limit and the chamber's volume change.
 
@@ -368,7 +369,7 @@ def _pressure_rate(arm, act, i, qmax, tp, l, ld, p, ps):
     return (w - (p + P_ATM) * a * ld) / v
 
 
-@jit
+@hot
 def rk4_step(arm, reg, act, pay, x, p_set, f_tip, dt, ws):
     """Advance x (NX,) in place by one classical Runge–Kutta step of dt [s]."""
     k1, k2, k3, k4, xs = ws.k1, ws.k2, ws.k3, ws.k4, ws.xs

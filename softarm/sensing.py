@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from .parameters import P_R, Section
 
@@ -198,7 +199,7 @@ class Sensing:
 
 
 # --------------------------------------------------------------------------- kernels
-@jit
+@hot
 def _counts(res, rs, r, q, counts):
     if res == 0.0:
         return
@@ -209,7 +210,7 @@ def _counts(res, rs, r, q, counts):
         counts[i] = np.int64(math.floor(ls / res + 0.5))
 
 
-@jit
+@hot
 def _elongations(res, rs, r, counts, q):
     l0 = counts[0] * res
     l1 = counts[1] * res
@@ -221,7 +222,7 @@ def _elongations(res, rs, r, counts, q):
     q[2] = lbar + ratio * (l2 - lbar)
 
 
-@jit
+@hot
 def sensed_counts(sens, q, counts):
     """Integer counts (3,) (int64) the string encoders read at true elongations q (3,) [m].
 
@@ -230,13 +231,13 @@ def sensed_counts(sens, q, counts):
     _counts(sens[S_RES], sens[S_RS], sens[S_R], q, counts)
 
 
-@jit
+@hot
 def sensed_elongations(sens, counts, q):
     """Compensated actuator elongations q (3,) [m] from counts (3,); sens = `Sensing.vector`."""
     _elongations(sens[S_RES], sens[S_RS], sens[S_R], counts, q)
 
 
-@jit
+@hot
 def encoder_counts(arm, enc, q, counts):
     """`sensed_counts` with the geometry as (`Arm.vector`, `Encoder.vector`).
 
@@ -246,13 +247,13 @@ def encoder_counts(arm, enc, q, counts):
     _counts(enc[0], enc[1], arm[P_R], q, counts)
 
 
-@jit
+@hot
 def encoder_elongations(arm, enc, counts, q):
     """Compensated actuator elongations q (3,) [m] from string-encoder counts (3,)."""
     _elongations(enc[0], enc[1], arm[P_R], counts, q)
 
 
-@jit
+@hot
 def velocity_update(alpha, q, q_prev, qd_est, first):
     """One step of the velocity estimate: qd_est <- qd_est + alpha (dq/dt - qd_est).
 
@@ -267,7 +268,7 @@ def velocity_update(alpha, q, q_prev, qd_est, first):
         q_prev[i] = q[i]
 
 
-@jit
+@hot
 def pressure_reading(p, noise, res, out):
     """Sensor readings out (3,) [Pa] = quantise(p + noise) with step res (0 = none)."""
     for i in range(3):

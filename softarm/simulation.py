@@ -26,7 +26,6 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 
 from collections import namedtuple
@@ -44,8 +43,7 @@ from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, command, control, 
 
 __all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
 
-jit = nb.njit(cache=True, error_model="numpy")
-inline = nb.njit(cache=True, error_model="numpy", inline="always")
+from ._jit import hot, inline, jit
 
 #: what one tick logs, one row per tick (see `TrackingResult` for the fields' meaning)
 Log = namedtuple("Log", ["x", "qm", "qdm", "counts", "pm", "tau", "pcmd", "pset", "sat", "cs"])
@@ -86,17 +84,20 @@ def _sim_estimate(sens, alpha, x, noise_k, first, est, p_meas):
 def _tick_begin(sens, alpha, x, noise_k, k, est, sig, log):
     """Sense and estimate at tick k; log the state and what the host saw."""
     _sim_estimate(sens, alpha, x, noise_k, k == 0, est, sig.p_meas)
-    log.x[k] = x
-    log.qm[k] = est.q
-    log.qdm[k] = est.qd
-    log.counts[k] = est.counts
-    log.pm[k] = sig.p_meas
+    for i in range(NX):
+        log.x[k, i] = x[i]
+    for i in range(3):
+        log.qm[k, i] = est.q[i]
+        log.qdm[k, i] = est.qd[i]
+        log.counts[k, i] = est.counts[i]
+        log.pm[k, i] = sig.p_meas[i]
 
 
 @inline
 def _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log):
     """Log the control, then actuate and advance the plant over the period; returns a status."""
-    log.tau[k] = sig.tau
+    for i in range(3):
+        log.tau[k, i] = sig.tau[i]
     for i in range(cstate.shape[0]):
         log.cs[k, i] = cstate[i]
     if n_sat < 0:
@@ -105,8 +106,9 @@ def _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log):
     status, _ = apply(plant, valves, x, sig.x_good, k * nsub, nsub, cfg[0] / nsub, sig.p_cmd,
                       inputs.xi[k], inputs.fdist[k], sig.p_set, ws)
     log.sat[k] = n_sat
-    log.pcmd[k] = sig.p_cmd
-    log.pset[k] = sig.p_set
+    for i in range(3):
+        log.pcmd[k, i] = sig.p_cmd[i]
+        log.pset[k, i] = sig.p_set[i]
     return status
 
 
@@ -118,15 +120,21 @@ def _buffers():
 
 
 @jit
-def _closed_loop(plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, log):
+def _loop_work():
+    """The scratch of one closed loop: (Estimate, Signals, PlantWork, controller scratch)."""
+    est, sig = _buffers()
+    return est, sig, plant_workspace(), ctrl_workspace()
+
+
+@hot
+def _closed_loop(plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, log, work):
     """The whole run in compiled code; returns (status, number of ticks logged).
 
-    cfg = (dt [s], RK4 substeps per tick).
+    cfg = (dt [s], RK4 substeps per tick); work = `_loop_work()` (allocated by the caller:
+    the loop itself allocates nothing, see `softarm._jit.hot`).
     """
     n = ref.q.shape[0]
-    est, sig = _buffers()
-    ws = plant_workspace()
-    cwork = ctrl_workspace()
+    est, sig, ws, cwork = work
     dt = cfg[0]
     for k in range(n):
         _tick_begin(sens, alpha, x, inputs.noise[k], k, est, sig, log)
@@ -370,14 +378,14 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
     cstate = np.ascontiguousarray(controller.initial_state(), dtype=float)
     log = _new_log(n, cstate.size)
     refs = Ref(ref.q, ref.qd, ref.qdd)
-    wall = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     if isinstance(controller, CompiledController):
         status, n_done = _closed_loop(plant, valves, sens, alpha, ctrl, cfg, refs, inputs, x,
-                                      cstate, log)
+                                      cstate, log, _loop_work())
     else:
         status, n_done = _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, refs,
                                       inputs, x, cstate, log)
-    wall = time.perf_counter() - wall
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
 
     k = n_done
     logs = log._asdict()
@@ -388,7 +396,7 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         "label": label, "controller": controller.describe(), "rig": rig.to_dict(),
         "payload": payload.to_dict(), "path": path.describe(), "duration": duration, "dt": dt,
         "substeps": substeps, "ramp": ramp, "seed": seed, "softarm_version": __version__,
-        "wall_time_s": wall, "status": STATUS[status],
+        "wall_time_s": wall, "cpu_time_s": cpu, "status": STATUS[status],
         "compiled": isinstance(controller, CompiledController),
     }
     return TrackingResult(
@@ -550,7 +558,7 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
     zeros = np.zeros((n, 3))
     log = _new_log(n, 0)
     status, k = _closed_loop(plant, valves, sens, alpha, ctrl, cfg, Ref(p_cmd, zeros, zeros),
-                             Inputs(noise, xi, fdist), x, np.zeros(0), log)
+                             Inputs(noise, xi, fdist), x, np.zeros(0), log, _loop_work())
     logs = [log.x, log.qm, log.qdm, log.counts, log.pm, log.pcmd, log.pset]
     xs = logs[0][:k]
     meta = {"rig": rig.to_dict(), "payload": payload.to_dict(), "dt": dt, "seed": seed,

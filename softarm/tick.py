@@ -35,6 +35,7 @@ from collections import namedtuple
 
 import numba as nb
 import numpy as np
+from ._jit import hot
 
 from .actuation import (R_GAIN, R_HYST, R_LIN, R_OFFSET, R_REP, force_to_pressure,
                         regulator_setpoint, regulator_static, repeatability_step)
@@ -77,7 +78,7 @@ Ctrl = namedtuple("Ctrl", ["kind", "params", "model", "prange"])
 Ref = namedtuple("Ref", ["q", "qd", "qdd"])
 
 
-@jit
+@hot
 def dead_time_steps(dead_time, h):
     """(whole steps, fraction) of a dead time [s] in plant steps of h [s]."""
     ratio = dead_time / h

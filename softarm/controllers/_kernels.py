@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from .._jit import hot
 
 from .adaptive_passivity import AP_KIND, ap_step
 from .pdfl import PDFL_KIND, pdfl_step
@@ -20,12 +21,12 @@ FEEDFORWARD_KIND = 2
 
 @nb.njit(cache=True)
 def ctrl_workspace():
-    """Scratch for the controller kernels: (unused, M, G, (3, 3), three (3,) vectors)."""
+    """Scratch for the controller kernels: (unused, M, G, (3, 3), seven (3,) vectors)."""
     return (np.zeros(0), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
-            np.zeros(3), np.zeros(3))
+            np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@hot
 def controller_step(kind, params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
     """Run controller `kind` for one period; writes tau (3,) [N], updates state in place."""
     if kind == PDFL_KIND:

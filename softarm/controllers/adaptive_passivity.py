@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from .._jit import hot
 
 from ..dynamics import mass_gravity_into, velocity_product_into
 from ..parameters import Arm
@@ -30,23 +31,19 @@ __all__ = ["AdaptivePassivity", "ap_step", "AP_KIND"]
 AP_KIND = 1
 
 
-@nb.njit(cache=True, error_model="numpy")
-def _c_times_v(model, q, qd, v, out):
-    """C(q, qd) v into out[:, 0] (out is (3, 3) scratch; columns 1, 2 are overwritten)."""
-    wp = out[:, 1].copy()
-    wm = out[:, 2].copy()
+@hot
+def _c_times_v(model, q, qd, v, out, wp, wm, hp, hm):
+    """C(q, qd) v into out[:, 0] (out is (3, 3) scratch); wp, wm, hp, hm (3,) scratch."""
     for i in range(3):
         wp[i] = qd[i] + v[i]
         wm[i] = qd[i] - v[i]
-    hp = np.empty(3)
-    hm = np.empty(3)
     velocity_product_into(model, q, wp, hp)
     velocity_product_into(model, q, wm, hm)
     for i in range(3):
         out[i, 0] = 0.25 * (hp[i] - hm[i])
 
 
-@nb.njit(cache=True, error_model="numpy")
+@hot
 def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
     """Eqs. 13–17. params = (Lambda, k_g, Gamma_K, Gamma_D, use_coriolis, sigma, use_bounds,
     K_lo, K_hi, D_lo, D_hi); state = thetahat (6,) = (Khat_1..3, Dhat_1..3)."""
@@ -63,7 +60,7 @@ def ap_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
     if use_c != 0.0:
         # C(q, qd) v: Christoffel symbols are symmetric in their velocity indices, so
         # C(q, qd) v = (h(qd + v) - h(qd - v)) / 4 with h(w) = C(q, w) w in closed form
-        _c_times_v(model, q, qd, v, cv)
+        _c_times_v(model, q, qd, v, cv, work[7], work[8], work[9], work[10])
     for i in range(3):
         acc = mq[i, 0] * a[0] + mq[i, 1] * a[1] + mq[i, 2] * a[2] + gq[i] - kg * r[i]
         acc += state[i] * q[i] + state[3 + i] * v[i]              # Y thetahat

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from .._jit import hot
 
 from ..dynamics import mass_gravity_into, velocity_product_into
 from ..parameters import P_D, P_K, Arm
@@ -23,7 +24,7 @@ __all__ = ["PDFL", "pdfl_step", "PDFL_KIND"]
 PDFL_KIND = 0
 
 
-@nb.njit(cache=True, error_model="numpy")
+@hot
 def pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
     """Eq. 12. params = (k_p, k_d, use_coriolis); no state."""
     kp, kd, use_c = params[0], params[1], params[2]

@@ -24,6 +24,7 @@ import math
 
 import numba as nb
 import numpy as np
+from .._jit import hot
 
 from ..controllers import CompiledController, Controller
 from ..controllers._kernels import ctrl_workspace
@@ -46,7 +47,7 @@ HOLD, FRESH, FIRST = 0, 1, 2
 jit = nb.njit(cache=True, error_model="numpy")
 
 
-@jit
+@hot
 def _log_row(ref, k, est, tau, n, cstate, logv):
     """The policy's log row (`TrackingPolicy.log_columns`) for tick k."""
     for i in range(3):
@@ -60,7 +61,7 @@ def _log_row(ref, k, est, tau, n, cstate, logv):
         logv[13 + i] = cstate[i]
 
 
-@jit
+@hot
 def _step(sens, alpha, mode, est, ctrl, cstate, t, dt, ref, k, io, cwork):
     """One whole compiled host tick: `estimate` on a fresh sample (mode FRESH or FIRST), then
     `control` on reference row k (NaN pressures if the forces are not finite), then the log
