@@ -38,7 +38,7 @@ from ._jit import hot
 
 from . import _series
 from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, solve3_scalars, z_of_q
-from .parameters import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
+from .indices import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["mass_matrix", "mass_matrix_derivative", "coriolis_matrix", "gravity_vector",
            "hysteresis_rate", "forward_dynamics", "forward_dynamics_alloc", "potential_energy",

@@ -26,7 +26,7 @@ import numpy as np
 from ._jit import hot
 
 from . import _series
-from .parameters import P_L0, P_R
+from .indices import P_L0, P_R
 
 __all__ = ["configuration", "transform", "tip_position", "jacobian", "inverse_kinematics",
            "z_of_q", "q_of_z", "shape_functions", "tip_z", "tip_jacobian_z", "tip_bias_z",

@@ -58,7 +58,7 @@ from . import _series
 from .dynamics import (_state_terms, coefficients_g, coriolis_matrix as _coriolis_one,
                        hysteresis_rate_into as _hysteresis_one, section_rhs, z_to_q_into)
 from .kinematics import _COSB, _SINB, _SQ3, n_terms, shape_scalars, solve3_scalars, z_of_q
-from .parameters import P_G, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
+from .indices import P_G, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R
 
 __all__ = ["forward_dynamics", "forward_dynamics_alloc", "mass_matrix", "gravity_vector",
            "coriolis_matrix", "velocity_product", "hysteresis_rate", "potential_energy",

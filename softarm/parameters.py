@@ -23,13 +23,10 @@ import numpy as np
 __all__ = ["Arm", "Section", "P_L0", "P_R", "P_M", "P_IXX", "P_IZZ", "P_K", "P_D", "P_G", "P_HA", "P_HB",
            "P_HG", "P_AEFF", "N_PARAMS"]
 
-# Layout of Arm.vector (one section). An N-section arm stacks N such rows.
-P_L0, P_R, P_M, P_IXX, P_IZZ = 0, 1, 2, 3, 4
-P_K = 5      # 5, 6, 7
-P_D = 8      # 8, 9, 10
-P_G = 11     # 11, 12, 13
-P_HA, P_HB, P_HG, P_AEFF = 14, 15, 16, 17
-N_PARAMS = 18
+# Layout of Arm.vector (one section; an N-section arm stacks N such rows): in the leaf module
+# `softarm.indices`, which the kernels import, re-exported here
+from .indices import (N_PARAMS, P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K,  # noqa: E402
+                      P_L0, P_M, P_R)
 
 _VECTOR_FIELDS = ("stiffness", "damping", "gravity")
 
