@@ -10,8 +10,7 @@ import numba as nb
 import numpy as np
 from .._jit import hot
 
-from .adaptive_passivity import AP_KIND, ap_step
-from .pdfl import PDFL_KIND, pdfl_step
+from .laws import AP_KIND, PDFL_KIND, ap_step, pdfl_step
 
 __all__ = ["controller_step", "ctrl_workspace", "FEEDFORWARD_KIND"]
 

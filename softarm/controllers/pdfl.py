@@ -11,40 +11,14 @@ dynamics  edd + k_d edot + k_p e = 0  (Table I: k_p = 30^2, k_d = 60, critically
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
-from .._jit import hot
 
-from ..dynamics import mass_gravity_into, velocity_product_into
-from ..parameters import P_D, P_K, Arm
+from ..parameters import Arm
 from .base import DEFAULT_P_RANGE, CompiledController
+# the compiled law lives in the package's leaf module; re-exported here
+from .laws import PDFL_KIND, pdfl_step
 
 __all__ = ["PDFL", "pdfl_step", "PDFL_KIND"]
-
-PDFL_KIND = 0
-
-
-@hot
-def pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Eq. 12. params = (k_p, k_d, use_coriolis); no state."""
-    kp, kd, use_c = params[0], params[1], params[2]
-    mq, gq, tp, cqd = work[1], work[2], work[4], work[5]
-    mass_gravity_into(model, q, mq, gq)
-    if use_c != 0.0:
-        velocity_product_into(model, q, qd, cqd)                 # C(q, qd) qd
-    else:
-        cqd[0] = 0.0
-        cqd[1] = 0.0
-        cqd[2] = 0.0
-    for i in range(3):
-        e = q[i] - qr[i]
-        ed = qd[i] - qdr[i]
-        tp[i] = qddr[i] - kd * ed - kp * e                      # tau'
-    for i in range(3):
-        acc = mq[i, 0] * tp[0] + mq[i, 1] * tp[1] + mq[i, 2] * tp[2]            # alpha tau'
-        acc += cqd[i] + model[P_D + i] * qd[i] + model[P_K + i] * q[i] + gq[i]  # beta
-        tau[i] = acc
-
 
 class PDFL(CompiledController):
     """PD + feedback linearisation (paper Eq. 12) on the nominal model.
