@@ -70,6 +70,7 @@ jit = nb.njit(cache=True, error_model="numpy")
 #: helpers inlined at numba-IR level: a njit-to-njit call with array arguments costs tens of
 #: nanoseconds here, as much as the helper's arithmetic
 jit_inline = nb.njit(cache=True, error_model="numpy", inline="always")
+from ._jit import hot  # noqa: E402
 
 
 # --------------------------------------------------------------------------- moment series
@@ -104,7 +105,7 @@ def workspace(n):
     return np.zeros((n, NWORK)), np.zeros((3 * n, 3 * n))
 
 
-@jit
+@hot
 def _moments(x):
     """The 16 moment series of `_moment_table` at x = phi^2 (Horner, scalars)."""
     n = n_terms(x, _DCUTS)
@@ -134,13 +135,13 @@ def _moments(x):
     return c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13, c14, c15
 
 
-@jit
+@hot
 def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 # --------------------------------------------------------------------------- one section
-@jit
+@hot
 def _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, end):
     """Coupling terms of section j, and (if `end`) the motion of the next section's base.
 
@@ -334,7 +335,7 @@ def _section_coupling(p, u, v, s, ud, vd, sd, work, j, gravity, end):
     _end_plate(u, v, s, ud, vd, sd, work, j)
 
 
-@jit
+@hot
 def _end_plate(u, v, s, ud, vd, sd, work, j):
     """End plate of section j: R(1), P(1), body Jacobian J_E into row j; the next base's
     twist and bias acceleration (V, Om, aV, aO) into work[j + 1, _WST:_WST + 12], and gravity
@@ -554,7 +555,7 @@ def _carry_inwards(work, j, c, u0, u1, u2, u3, u4, u5, mz):
             u0, u1, u2, u3, u4, u5 = _ad_t(work, k, u0, u1, u2, u3, u4, u5)
 
 
-@jit
+@hot
 def _coupling_inertia(work, n, mz):
     """Add the coupling blocks to the z-space inertia mz (3n, 3n) (composite-inertia
     algorithm, O(n^2))."""
@@ -688,7 +689,7 @@ def _self_blocks(P, q, qd, tau, h, work, mz, rhs, forces):
         mz[o + 2, o], mz[o + 2, o + 1], mz[o + 2, o + 2] = m02, m12, m22
 
 
-@jit
+@hot
 def forward_dynamics(P, q, qd, tau, h, f_tip, qdd, work, mz):
     """qdd (3N,) [m/s^2] of ``M qdd + C qd + D qd + K q + G + H = J^T f_tip + tau``.
 
@@ -729,7 +730,7 @@ def forward_dynamics_alloc(P, q, qd, tau, h, f_tip):
     return qdd
 
 
-@jit
+@hot
 def _z_to_q_force(p, fu, fv, fs, out, o):
     """out[o:o+3] = A^T (fu, fv, fs) (generalised forces pull back by A^T)."""
     ir = 1.0 / p[P_R]
@@ -739,7 +740,7 @@ def _z_to_q_force(p, fu, fv, fs, out, o):
     out[o + 2] = ku * fu + kv * fv + fs / 3.0
 
 
-@jit
+@hot
 def mass_gravity_into(P, q, work, mz, mq, gq):
     """M(q) (3N, 3N) [kg] and G(q) (3N,) [N] into mq, gq; scratch work, mz from `workspace`.
 
@@ -786,7 +787,7 @@ def mass_gravity_into(P, q, work, mz, mq, gq):
                     mq[ok + a, oj + b] = acc
 
 
-@jit
+@hot
 def _self_gravity(p, u, v, s, gx, gy, gz):
     from_coeffs = coefficients_g(p, u, v, s, gx, gy, gz)
     return from_coeffs[11], from_coeffs[12], from_coeffs[13]
@@ -813,7 +814,7 @@ def gravity_vector(P, q):
     return gq
 
 
-@jit
+@hot
 def coupling_forces_into(P, q, qd, work, out):
     """The coupling part of C(q, qd) qd (3N,) [N]: what the sections' motion relative to each
     other adds to their one-section velocity products (no gravity, in q coordinates)."""
@@ -828,7 +829,7 @@ def coupling_forces_into(P, q, qd, work, out):
         _z_to_q_force(P[j], out[o], out[o + 1], out[o + 2], out, o)
 
 
-@jit
+@hot
 def velocity_product_into(P, q, qd, work, out):
     """C(q, qd) qd (3N,) [N] into out; allocation-free (scratch work from `workspace`).
 
@@ -888,7 +889,7 @@ def coriolis_matrix(P, q, qd):
     return out
 
 
-@jit
+@hot
 def hysteresis_rate_into(P, qd, h, out):
     """Bouc–Wen hdot (3N,) [N/s] into out, each section with its own alpha_h, beta_h, gamma_h
     (`dynamics.hysteresis_rate_into` per section)."""
