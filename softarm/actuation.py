@@ -38,8 +38,8 @@ N_REG = 19
 
 # layout of Actuator.vector
 A_AREA = 0        # 0, 1, 2: effective-area ratio of each actuator to Arm.piston_area [-]
-A_V0, A_FC, A_FV, A_VS = 3, 4, 5, 6
-N_ACT = 7
+A_V0, A_FC, A_FV, A_VS, A_KS = 3, 4, 5, 6, 7
+N_ACT = 8
 
 #: atmospheric pressure [Pa] (gauge pressures throughout; absolute only in the flow model)
 P_ATM = 101325.0
@@ -212,19 +212,25 @@ class Actuator(Section):
         Viscous friction on top of the arm's damping [N s/m]. 0 = off.
     friction_velocity : float
         Velocity scale of the Coulomb smoothing [m/s] (assumed 1 mm/s).
+    strain_stiffening : float
+        Strain stiffening of the silicone [1/m]: actuator i's elastic force is
+        ``K_i l_i (1 + strain_stiffening |l_i|)``, its tangent stiffness
+        ``K_i (1 + 2 strain_stiffening |l_i|)`` (hyperelastic rubber stiffens as it
+        stretches; the lumped model's K is the tangent at rest). 0 = off (linear, as the model).
     """
 
     section = "actuator"
     #: ranges checked on reading a rig file (chosen, generous)
     bounds = {"area_ratio": (None, 10.0, "-"), "dead_volume": (0.0, 1.0, "m^3"),
               "friction_coulomb": (0.0, 1e4, "N"), "friction_viscous": (0.0, 1e6, "N s/m"),
-              "friction_velocity": (None, 10.0, "m/s")}
+              "friction_velocity": (None, 10.0, "m/s"), "strain_stiffening": (0.0, 1e3, "1/m")}
 
     area_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     dead_volume: float = 1e-5
     friction_coulomb: float = 0.0
     friction_viscous: float = 0.0
     friction_velocity: float = 1e-3
+    strain_stiffening: float = 0.0
 
     def __post_init__(self):
         arr = _vec3("actuator.area_ratio", self.area_ratio, "-", 10.0)
@@ -232,7 +238,7 @@ class Actuator(Section):
             raise ValueError(f"actuator.area_ratio must be > 0 (got {self.area_ratio!r})")
         object.__setattr__(self, "area_ratio", arr)
         for f, unit in (("dead_volume", "m^3"), ("friction_coulomb", "N"),
-                        ("friction_viscous", "N s/m")):
+                        ("friction_viscous", "N s/m"), ("strain_stiffening", "1/m")):
             v = getattr(self, f)
             if not (_isnum(v) and v >= 0):
                 raise ValueError(f"actuator.{f} must be a finite number >= 0 [{unit}] (got {v!r})")
@@ -244,12 +250,12 @@ class Actuator(Section):
     def vector(self) -> np.ndarray:
         """float64 packing (layout ``A_*``) for the compiled kernels."""
         return np.array([*self.area_ratio, self.dead_volume, self.friction_coulomb,
-                         self.friction_viscous, self.friction_velocity])
+                         self.friction_viscous, self.friction_velocity, self.strain_stiffening])
 
     @property
     def is_nominal(self) -> bool:
         return (self.area_ratio == (1.0, 1.0, 1.0) and self.friction_coulomb == 0
-                and self.friction_viscous == 0)
+                and self.friction_viscous == 0 and self.strain_stiffening == 0)
 
     def to_dict(self) -> dict:
         d = super().to_dict()

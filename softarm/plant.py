@@ -25,7 +25,7 @@ from ._jit import hot
 
 from collections import namedtuple
 
-from .actuation import A_AREA, A_FC, A_FV, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
+from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
 from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
 from .parameters import (MAX_TOML_BYTES, P_AEFF, P_G, P_K, P_L0, Arm, Section, parse_toml,
@@ -174,7 +174,7 @@ class RigModel:
         # elongation) cannot start a run: say why here rather than deep inside a command
         p_rest = np.full(3, rig.regulator.p_min)
         try:
-            static_equilibrium(rig.arm, p_rest, area_ratio=rig.actuator.area_ratio)
+            static_equilibrium(rig.arm, p_rest, actuator=rig.actuator)
         except ValueError as exc:
             raise ValueError(f"{source}: impossible rig: {exc} under the regulators' minimum "
                              "pressure (check stiffness, mass, gravity and piston_area)") from None
@@ -322,6 +322,11 @@ def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
         # actuator friction (sleeves, string guides): smoothed Coulomb + viscous
         for i in range(3):
             tau[i] -= fc * math.tanh(qd[i] / act[A_VS]) + fv * qd[i]
+    ks = act[A_KS]
+    if ks != 0.0:
+        # strain stiffening: the elastic force beyond the model's linear K_i l_i
+        for i in range(3):
+            tau[i] -= arm[P_K + i] * ks * q[i] * abs(q[i])
     mode = int(pay[0])
     for i in range(12, NX):
         dx[i] = 0.0
@@ -392,10 +397,12 @@ def rk4_step(arm, reg, act, pay, x, p_set, f_tip, dt, ws):
 
 
 def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
-                       q0=None, area_ratio=(1.0, 1.0, 1.0)) -> np.ndarray:
+                       q0=None, area_ratio=(1.0, 1.0, 1.0),
+                       actuator: Actuator | None = None) -> np.ndarray:
     """Elongations q (3,) [m] at rest under constant pressures (3,) [Pa] (and a payload).
 
-    Solves K q + G(q) = A_eff a_i p + J_c^T m_p g (a_i = `area_ratio`, hysteresis at zero)
+    Solves K q + G(q) = A_eff a_i p + J_c^T m_p g (a_i = `area_ratio`, hysteresis at zero;
+    with an `actuator`, its area ratios and strain stiffening instead)
     by Newton's method with a finite-difference Jacobian, in compiled code
     (:func:`equilibrium`, which identification's model shares).
 
@@ -406,7 +413,7 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
     """
     p = np.ascontiguousarray(np.asarray(pressures, dtype=float) * np.ones(3))
     q = np.zeros(3) if q0 is None else np.array(q0, dtype=float)
-    act = Actuator(area_ratio=tuple(area_ratio)).vector
+    act = (actuator if actuator is not None else Actuator(area_ratio=tuple(area_ratio))).vector
     pay = (payload if payload is not None else Payload.none()).vector
     if not np.all(np.isfinite(p)) or not equilibrium(arm.vector, act, pay, p, q):
         raise ValueError(f"no static equilibrium found for pressures {p.tolist()} Pa "
@@ -420,7 +427,8 @@ def _static_residual(arm, act, pay, p, q, out, pos, jc):
     """out (3,) = K q + G(q) - A_eff a_i p_i - J_c^T m_p g (the payload hanging still)."""
     gq = gravity_vector(arm, q)
     for i in range(3):
-        out[i] = arm[P_K + i] * q[i] + gq[i] - arm[P_AEFF] * act[A_AREA + i] * p[i]
+        out[i] = (arm[P_K + i] * q[i] * (1.0 + act[A_KS] * abs(q[i])) + gq[i]
+                  - arm[P_AEFF] * act[A_AREA + i] * p[i])
     if int(pay[0]) != MODE_NONE and pay[1] > 0.0:
         point_jacobian_into(arm, q, pay[2:5], pos, jc)
         m = pay[1]
@@ -466,7 +474,7 @@ def equilibrium(arm, act, pay, p, q):
 def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
     """Plant state (NX,) at rest under constant pressures p0 (3,) [Pa], payload hanging."""
     x = np.zeros(NX)
-    q = static_equilibrium(rig.arm, p0, payload, area_ratio=rig.actuator.area_ratio)
+    q = static_equilibrium(rig.arm, p0, payload, actuator=rig.actuator)
     x[0:3] = q
     x[9:12] = p0
     if payload.mode == "loose" and payload.mass > 0:
@@ -482,7 +490,8 @@ def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndar
     """
     arm = rig.arm
     q0 = np.ascontiguousarray(q0, dtype=float)
-    f = np.asarray(arm.stiffness) * q0 + arm.gravity_vector(q0)
+    f = (np.asarray(arm.stiffness) * q0 * (1.0 + rig.actuator.strain_stiffening * np.abs(q0))
+         + arm.gravity_vector(q0))
     if payload.mode != "none" and payload.mass > 0:
         pos, jc = np.empty(3), np.empty((3, 3))
         point_jacobian_into(arm.vector, q0, np.asarray(payload.offset, dtype=float), pos, jc)

@@ -169,12 +169,55 @@ def test_friction_force_in_the_plant():
     assert np.allclose(f, want, rtol=1e-9, atol=1e-9)
 
 
+def test_strain_stiffening_force_in_the_plant():
+    # the extra elastic force of a stiffening actuator: -K_i kappa l_i |l_i|, nothing else
+    rig = RigModel.preset("nominal")
+    stiff = rig.replace(actuator=Actuator(strain_stiffening=8.0))
+    x = np.zeros(NX)
+    x[0:3] = [0.03, -0.012, 0.011]
+    x[3:6] = [0.02, -0.01, 0.0]
+    x[9:12] = 1e5
+    ws = plant_workspace()
+    out = []
+    for r in (rig, stiff):
+        dx = np.zeros(NX)
+        plant_rhs(r.arm.vector, r.regulator.vector, r.actuator.vector, Payload.none().vector,
+                  x, x[9:12], np.zeros(3), dx, ws)
+        out.append(dx[3:6].copy())
+    f = rig.arm.mass_matrix(x[0:3]) @ (out[1] - out[0])
+    want = -np.asarray(rig.arm.stiffness) * 8.0 * x[0:3] * np.abs(x[0:3])
+    assert np.allclose(f, want, rtol=1e-9, atol=1e-9)
+
+
+def test_strain_stiffened_rig_settles_where_its_elastic_law_says():
+    # static signature, gravity off and equal pressures (straight arm): A p = K l (1 + kappa l)
+    # has the closed-form root below; the static solver and a long open-loop run (the plant's
+    # own RHS, settling through the regulator chain) both land on it
+    kappa, p = 6.0, 2.0e5
+    base = RigModel.preset("nominal")
+    arm = base.arm.replace(gravity=[0.0, 0.0, 0.0], hysteresis_alpha=0.0)
+    rig = base.replace(arm=arm, actuator=Actuator(strain_stiffening=kappa)).ideal()
+    k = np.asarray(arm.stiffness)
+    want = (-1.0 + np.sqrt(1.0 + 4.0 * kappa * arm.piston_area * p / k)) / (2.0 * kappa)
+    lin = arm.piston_area * p / k
+    assert np.all(want < 0.9 * lin)        # visibly stiffer than the linear model
+    q = static_equilibrium(arm, np.full(3, p), actuator=rig.actuator)
+    assert np.allclose(q, want, rtol=0, atol=1e-12)
+    t = np.arange(6000) * 1e-3
+    res = simulate_open_loop(rig, t, np.full((t.size, 3), p), initial_pressure=np.full(3, 5e3))
+    assert res.stable
+    assert np.allclose(res.q[-1], want, rtol=0, atol=1e-7)
+    # and the model's own (linear) equilibrium is not where it settles
+    assert np.all(np.abs(res.q[-1] - lin) > 1e-3)
+
+
 @pytest.mark.parametrize("table, key, value, msg", [
     ("regulator", "gain_error", [1, 2], "regulator.gain_error must be 3 finite numbers"),
     ("regulator", "hysteresis", -1.0, "regulator.hysteresis must be a number in"),
     ("regulator", "flow_max", float("nan"), "regulator.flow_max must be >= 0"),
     ("actuator", "area_ratio", [1.0, 0.0, 1.0], "actuator.area_ratio must be > 0"),
     ("actuator", "friction_coulomb", -2.0, "actuator.friction_coulomb must be a finite number >= 0"),
+    ("actuator", "strain_stiffening", -1.0, "actuator.strain_stiffening must be a finite number >= 0"),
 ])
 def test_bad_effect_values_name_the_field(tmp_path, table, key, value, msg):
     import tomli_w
