@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from .parameters import Section
 
 __all__ = ["Regulator", "Actuator", "regulator_setpoint", "regulator_static", "force_to_pressure",

@@ -34,8 +34,8 @@ import math
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from . import _series
 from .kinematics import _COSB, _SINB, _SQ3, a_matrix, n_terms, shape_scalars, solve3_scalars, z_of_q
 from .indices import P_AEFF, P_D, P_G, P_HA, P_HB, P_HG, P_IXX, P_IZZ, P_K, P_L0, P_M, P_R

@@ -23,8 +23,8 @@ import math
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from . import _series
 from .indices import P_L0, P_R
 

@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from .kinematics import point_jacobian, point_jacobian_into
 
 __all__ = ["Payload", "loose_payload_force", "MODE_NONE", "MODE_RIGID", "MODE_LOOSE"]

@@ -21,8 +21,8 @@ from typing import Any
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from collections import namedtuple
 
 from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from .parameters import P_R, Section
 
 __all__ = ["Encoder", "PressureSensor", "VelocityFilter", "Camera", "Sensing", "encoder_counts",

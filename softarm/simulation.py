@@ -31,6 +31,7 @@ import numpy as np
 from collections import namedtuple
 
 from . import __version__
+from ._jit import hot, inline, jit
 from .controllers import CompiledController, Controller
 from .controllers._kernels import FEEDFORWARD_KIND, ctrl_workspace
 from .kinematics import tip_positions
@@ -42,8 +43,6 @@ from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, command, control, 
                    make_valves, sense)
 
 __all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
-
-from ._jit import hot, inline, jit
 
 #: what one tick logs, one row per tick (see `TrackingResult` for the fields' meaning)
 Log = namedtuple("Log", ["x", "qm", "qdm", "counts", "pm", "tau", "pcmd", "pset", "sat", "cs"])

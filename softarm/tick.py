@@ -35,8 +35,8 @@ from collections import namedtuple
 
 import numba as nb
 import numpy as np
-from ._jit import hot
 
+from ._jit import hot
 from .actuation import (R_GAIN, R_HYST, R_LIN, R_OFFSET, R_REP, force_to_pressure,
                         regulator_setpoint, regulator_static, repeatability_step)
 from .controllers._kernels import controller_step

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from .._jit import hot
 
+from .._jit import hot
 from .laws import AP_KIND, PDFL_KIND, ap_step, pdfl_step
 
 __all__ = ["controller_step", "ctrl_workspace", "FEEDFORWARD_KIND"]

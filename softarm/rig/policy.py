@@ -24,8 +24,8 @@ import math
 
 import numba as nb
 import numpy as np
-from .._jit import hot
 
+from .._jit import hot
 from ..controllers import CompiledController, Controller
 from ..controllers._kernels import ctrl_workspace
 from ..plant import RigModel, load_rig, static_equilibrium
