@@ -14,6 +14,7 @@ pressures, payload position (3) and velocity (3).
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -23,8 +24,6 @@ import numba as nb
 import numpy as np
 
 from ._jit import hot
-from collections import namedtuple
-
 from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
 from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
