@@ -9,7 +9,25 @@ from ._version import __version__
 from .multisection import MultiSectionArm
 from .parameters import Arm
 
-__all__ = ["Arm", "MultiSectionArm", "__version__"]
+__all__ = ["Arm", "MultiSectionArm", "__version__", "paper", "track", "excite", "identify",
+           "validate_kinematics", "run_robustness", "calibrate", "animate_run", "serve_sim",
+           "rig_run", "load_model"]
+
+#: the Python API (`softarm.api`), one function per command, imported on first use so that
+#: ``import softarm`` stays cheap
+_API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
+        "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
+
+
+def __getattr__(name: str):
+    if name in _API:
+        from . import api
+        return getattr(api, name)
+    raise AttributeError(f"module 'softarm' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_API))
 
 
 def warmup() -> None:

@@ -81,11 +81,6 @@ def _load_rig_option(value, hint: str = "--rig"):
         raise click.BadParameter(str(exc), param_hint=hint) from None
 
 
-def _simulation_error(exc: Exception, rig: str) -> click.ClickException:
-    """A simulation refused to start (no static equilibrium, ...): say so, naming the rig."""
-    return click.ClickException(f"cannot simulate on rig {rig!r}: {exc}")
-
-
 @main.command()
 @click.option("--out", "out_dir", default="paper-out", show_default=True,
               type=click.Path(file_okay=False), help="Output directory.")
@@ -99,29 +94,27 @@ def paper(out_dir, duration, seed, jobs, rig):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
 
-    from .reports import orderings, write_study
-    from .study import paper_scenarios, run_study
-
+    from .api import paper as run_paper
     from .outputs import staged_dir
+    from .study import paper_scenarios
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
+    _load_rig_option(rig)
     t0 = time.perf_counter()
-    scenarios = paper_scenarios()
     with _progress() as bar:
-        task = bar.add_task("simulating", total=len(scenarios))
+        task = bar.add_task("simulating", total=len(paper_scenarios()))
         try:
-            results = run_study(scenarios, rig=rig_model, duration=duration, seed=seed,
-                                jobs=jobs, progress=lambda r: bar.advance(task))
+            study = run_paper(rig=rig, duration=duration, seed=seed, jobs=jobs,
+                              progress=lambda r: bar.advance(task))
         except ValueError as exc:
-            raise _simulation_error(exc, rig) from None
+            raise click.ClickException(str(exc)) from None
         task2 = bar.add_task("figures and report", total=1)
-        settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "jobs": jobs}
         with staged_dir(out_dir, "softarm paper") as stage:
-            written = write_study(results, stage, settings=settings, jobs=jobs)
+            written = study.save(stage, jobs=jobs)
         bar.advance(task2)
+    results = study.runs
     _print_summary(results)
-    for claim, holds, evidence in orderings(results):
+    for claim, holds, evidence in study.orderings():
         click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")
     click.echo(f"wrote {len(written)} files to {out_dir}/ (report: "
                f"{Path(out_dir) / written['report.html'].name}) "
@@ -169,29 +162,24 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
 
     The exit status is 1 when the run diverged (after its outputs are written).
     """
+    from .api import load_model, track as run_track
     from .outputs import staged_dir
-    from .parameters import Arm
-    from .plant import PRESETS, RigModel
-    from .reports import write_study
-    from .study import Scenario, run_study
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
-    if model in PRESETS:
-        arm = RigModel.preset(model).arm
-    else:
-        try:
-            arm = Arm.from_toml(model, base=RigModel.preset("nominal").arm)
-        except (OSError, ValueError) as exc:
-            raise click.BadParameter(str(exc), param_hint="--model") from None
-    sc = Scenario(controller.lower(), omega, payload_kg, loose=loose)
+    _load_rig_option(rig)
     try:
-        results = run_study([sc], rig=rig_model, model=arm, duration=duration, seed=seed)
+        arm = load_model(model)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--model") from None
+    try:
+        res = run_track(controller, omega=omega, payload_kg=payload_kg, loose=loose,
+                        duration=duration, seed=seed, rig=rig, model=arm)
     except ValueError as exc:
-        raise _simulation_error(exc, rig) from None
+        raise click.ClickException(str(exc)) from None
+    res.settings["model"] = model
     with staged_dir(out_dir, "softarm track") as stage:
-        written = write_study(results, stage, settings={"duration_s": duration, "seed": seed,
-                                                        "rig": rig_model.name, "model": model})
+        written = res.save(stage)
+    results = res.runs
     _print_summary(results)
     click.echo(f"wrote {len(written)} files to {out_dir}/")
     if not results[0].stable:
@@ -217,20 +205,20 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
               type=click.Path(file_okay=False))
 def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
+    from .api import run_robustness
     from .outputs import staged_dir
-    from .robustness import run_robustness
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
+    _load_rig_option(rig)
     with _progress() as bar:
         task = bar.add_task("simulating", total=2 * samples)
         try:
             res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose,
-                                 samples=samples, spread=spread, rig=rig_model,
+                                 samples=samples, spread=spread, rig=rig,
                                  duration=duration, seed=seed, jobs=jobs,
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
-            raise _simulation_error(exc, rig) from None
+            raise click.ClickException(str(exc)) from None
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
     _print_robustness(res.summary())

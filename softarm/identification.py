@@ -762,6 +762,10 @@ class IdentificationResult:
             raise KeyError(f"parameter {name!r} was not identified")
         return float(row[col].iloc[0])
 
+    def to_pandas(self) -> pd.DataFrame:
+        """The estimates table (`estimates`): one row per parameter, SI units."""
+        return self.estimates
+
     @property
     def residuals(self) -> list:
         """Measured minus simulated elongations [m], (N_e, 3) per experiment."""

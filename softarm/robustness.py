@@ -71,6 +71,10 @@ class RobustnessResult:
             saturated_ticks_median_stable=("saturated_ticks", "median"))
         return out.join(err)
 
+    def to_pandas(self):
+        """The per-(controller, sample) table: errors [mm], saturation, stability, factors."""
+        return self.table
+
     def plot(self):
         from matplotlib.figure import Figure
 

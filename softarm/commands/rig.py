@@ -18,11 +18,8 @@ __all__ = ["rig", "serve", "run", "cli"]
 
 
 def _payload(payload_kg: float, loose: bool):
-    from ..payloads import Payload
-
-    if payload_kg <= 0:
-        return Payload.none()
-    return Payload.loose(payload_kg) if loose else Payload.rigid(payload_kg)
+    from ..api import _payload as payload_of
+    return payload_of(payload_kg, loose)
 
 
 #: the rig server's watchdog range [s] (softarm.rig.server: 1 ms .. 10 s, and >= 2 tick periods)
@@ -203,21 +200,16 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
     elongation out of range, lost rig samples, a rig fault or a diverging controller; the exit
     status is 1 then.
     """
-    from ..controllers import make_controller
-    from ..parameters import Arm
-    from ..plant import RigModel, load_rig
+    from ..api import load_model, rig_run
+    from ..plant import load_rig
     from ..references import Circle
     from ..rig.base import RigError
-    from ..rig.experiment import run_experiment
 
     watchdog_s = _check_watchdog(watchdog_s, rate_hz)
     secret = _secret(secret_file)
     out_dir_option_check(out_dir, replace=False)
     try:
-        if model in ("nominal", "paper-rig"):
-            arm = RigModel.preset(model).arm
-        else:
-            arm = Arm.from_toml(model, base=RigModel.preset("nominal").arm)
+        arm = load_model(model)
     except (OSError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--model") from None
     try:
@@ -225,15 +217,14 @@ def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, 
     except (OSError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--rig-model") from None
     try:
-        path = Circle(omega=omega)
+        Circle(omega=omega)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--omega") from None
     try:
-        result = run_experiment(url, make_controller(controller, arm), path,
-                                _payload(payload_kg, loose), duration, out_dir,
-                                rig_model=sensing, rate_hz=rate_hz, ramp=ramp,
-                                watchdog_s=watchdog_s, label=label, realtime=realtime,
-                                print_fn=click.echo, cpu=cpu, secret=secret)
+        result = rig_run(url, controller, omega=omega, payload_kg=payload_kg, loose=loose,
+                         duration=duration, out=out_dir, model=arm, rig_model=sensing,
+                         rate_hz=rate_hz, ramp=ramp, watchdog_s=watchdog_s, label=label,
+                         realtime=realtime, print_fn=click.echo, cpu=cpu, secret=secret)
     except (RigError, OSError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if not result.stable:

@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import click
-import numpy as np
 
 __all__ = ["validate_kinematics"]
-
-
-def _rotation_angle_deg(r: np.ndarray) -> float:
-    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))))
 
 
 @click.command("validate-kinematics")
@@ -31,43 +25,31 @@ def validate_kinematics(log, out, rig_spec, delay):
     estimated; prints the tip error as the paper does (mean ± std mm, % of arm length) and
     writes the aligned samples, the statistics and the figure.
     """
-    from ..identification import rig_from_metadata
-    from ..logs import ExperimentLog, LogFormatError
-    from ..plant import RigModel, load_rig
-    from ..validation import from_log
+    from ..api import validate_kinematics as run_validation
+    from ..logs import LogFormatError
+    from ..plant import load_rig
 
     p = Path(log)
     if not (p.is_file() or p.with_suffix(".csv").is_file()):
         raise click.ClickException(f"log file {log} does not exist")
-    try:
-        data = ExperimentLog.read(p, require=("t", "q", "cam"))
-    except LogFormatError as exc:
-        raise click.ClickException(str(exc)) from None
     if rig_spec is not None:
         try:
-            rig = load_rig(rig_spec)
+            load_rig(rig_spec)
         except (ValueError, OSError) as exc:
             raise click.ClickException(f"--rig {rig_spec}: {exc}") from None
-    else:
-        try:
-            rig = rig_from_metadata(data.meta) or RigModel.preset("paper-rig")
-        except (ValueError, TypeError) as exc:
-            # as identify does: a bad rig in the sidecar is the log's fault, said cleanly
-            raise click.ClickException(f"{log}: the rig in the log's sidecar is not valid: "
-                                       f"{exc}; pass --rig to use another") from None
-    arm = rig.arm
     try:
-        res = from_log(data, arm.tip_position, arm_length=arm.length0, delay=delay)
-    except ValueError as exc:
-        raise click.ClickException(f"{log}: {exc}") from None
+        res = run_validation(log, rig=rig_spec, delay=delay)
+    except (LogFormatError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    rig, arm = res.rig, res.rig.arm
     stem = p.stem if p.suffix in (".csv", ".json") else p.name
     directory = Path(out) if out is not None else p.parent / f"{stem}-kinematics"
-    files = res.save(directory, plot=True)
+    files = res.save(directory)
     click.echo(f"{res.summary()}  [rig {rig.name}, arm length L0 = {1e3 * arm.length0:.0f} mm]")
     click.echo(f"  rms {1e3 * res.rms:.2f} mm, max {1e3 * res.max:.2f} mm over "
                f"{res.error.size} tracker samples ({res.n_unused} outside the log)")
     click.echo(f"  tracker latency {1e3 * res.delay:.1f} ms"
                f" ({'estimated' if res.delay_estimated else 'given'}); registration: rotation "
-               f"{_rotation_angle_deg(res.R):.2f} deg, translation "
+               f"{res.rotation_deg:.2f} deg, translation "
                f"[{', '.join(f'{1e3 * x:.1f}' for x in res.t)}] mm")
     click.echo("wrote " + ", ".join(str(f) for f in files))
