@@ -9,7 +9,7 @@ frame by frame:
 - the payload and its string when the run had one (at the logged payload position if the log
   or result has one, else hanging at rest below its attachment point, and said so);
 - the desired path (FK of the logged reference q_ref) and the tip's trail;
-- the time and the current errors (actuator |q - q_ref| and task |FK(q) - FK(q_ref)|, with the
+- the time and the current errors (actuator ``|q - q_ref|`` and task ``|FK(q) - FK(q_ref)|``, with the
   controller's model as the paper's Table II does).
 
 `arm_geometry` is the drawing's kinematics on its own (backbone, actuator and disk points of
@@ -240,7 +240,7 @@ class Scene:
         return tip_positions(self.model.vector, np.ascontiguousarray(self.q_ref))
 
     def errors(self) -> dict[str, np.ndarray] | None:
-        """Per-sample errors [m]: ``actuator`` |q - q_ref| and ``task`` |FK(q) - FK(q_ref)|
+        """Per-sample errors [m]: ``actuator`` ``|q - q_ref|`` and ``task`` ``|FK(q) - FK(q_ref)|``
         (model kinematics, as `softarm.metrics`), or None without a reference."""
         if self.q_ref is None:
             return None

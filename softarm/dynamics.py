@@ -3,9 +3,9 @@
     M(q) qdd + C(q, qd) qd + D qd + K q + G(q) + H = J(q)^T F_ext + tau
 
 Derivation used here (so a reader can check it line by line). Work in z = (u, v, s) (see
-`kinematics`); with rho = (u, v), x = |rho|^2, sigma = rho . rhod, the kinetic energy
-T = 1/2 int_0^1 (m |dP/dt|^2 + w_b^T diag(Ixx, Ixx, Izz) w_b) dxi is, by the arm's symmetry
-about its axis,
+`kinematics`); with rho = (u, v), x = ``|rho|^2``, sigma = rho . rhod, the kinetic energy
+T = 1/2 int_0^1 (m ``|dP/dt|^2`` + w_b^T diag(Ixx, Ixx, Izz) w_b) dxi is, by the arm's symmetry
+about its axis, ::
 
     2 T = a |rhod|^2 + b sigma^2 + 2 e sigma sd + c sd^2,
     M_z = [[a I2 + b rho rho^T, e rho], [e rho^T, c]],

@@ -1,7 +1,7 @@
 """Tracking-error statistics, as the paper reports them (Fig. 11 boxplot, Table II).
 
-Per sample, the L2 norm of the error in actuator space, |q - q_d| [m], and in task space,
-|FK(q) - p_d| [m]. The paper's task-space figures use the forward kinematics of the
+Per sample, the L2 norm of the error in actuator space, ``|q - q_d|`` [m], and in task space,
+``|FK(q) - p_d|`` [m]. The paper's task-space figures use the forward kinematics of the
 *encoder-measured* q ("the task space results are based on encoder measurements and forward
 kinematics since the camera is not fast enough"); the simulator also knows the true q, so both
 are reported. Statistics are over the samples after a stated transient (default: the smooth

@@ -50,7 +50,7 @@ class Limits(Section):
     elongation_min, elongation_max : float
         Range of each actuator's elongation l_i [m] (silicone strain limits, assumed).
     hysteresis_max : float
-        |h_i| beyond which the Bouc–Wen state counts as runaway [N] (beyond any realisable
+        ``|h_i|`` beyond which the Bouc–Wen state counts as runaway [N] (beyond any realisable
         actuator force, 0.5 MPa x A_eff = 130 N).
     """
 
@@ -433,7 +433,7 @@ def equilibrium(arm, act, pay, p, q):
 
     q (3,) holds the start and receives the solution (residual < 1e-10 N); the Jacobian is a
     forward difference of step 1e-7 m. Returns False if it did not converge within 50
-    iterations or left |q| < L0.
+    iterations or left ``|q| < L0``.
     """
     r = np.empty(3)
     rp = np.empty(3)
