@@ -22,8 +22,6 @@ version = release
 
 extensions = [
     "sphinx.ext.autodoc",
-    "sphinx.ext.autosummary",
-    "sphinx.ext.mathjax",
     "numpydoc",
     "myst_parser",
 ]
@@ -41,16 +39,15 @@ numpydoc_validation_checks = set()
 autodoc_default_options = {"members": True, "undoc-members": False, "show-inheritance": True}
 autodoc_member_order = "bysource"
 autodoc_typehints = "none"           # the numpydoc sections say the types, with units
-autosummary_generate = False
 # `name` in the docstrings: a Python object when it resolves, plain code otherwise
 default_role = "py:obj"
 nitpicky = False
 
-myst_enable_extensions = ["dollarmath", "colon_fence"]
+myst_enable_extensions = ["colon_fence"]
 myst_heading_anchors = 3
 
-# no network at build time (intersphinx is not loaded; MathJax is rendered in the reader's
-# browser from the CDN only when a page with maths is viewed)
+# no network, at build time or when reading: no intersphinx, no MathJax (the equations are
+# written in plain text, as in the docstrings)
 html_theme = "alabaster"
 html_title = f"softarm {release}"
 html_static_path = []

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "api-examples.md"
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "api-examples.md"
 
 
 def sections() -> dict[str, str]:
@@ -65,3 +66,14 @@ def test_example_runs(heading, tmp_path, monkeypatch, capsys):
         p = tmp_path / rel
         assert p.is_file() and p.stat().st_size > 0, f"{heading}: {rel} not written"
     assert capsys.readouterr().out.strip(), f"{heading}: the example printed nothing"
+
+
+def test_readme_examples_are_the_tested_ones():
+    """The README's "Python API" section (if it has one) shows exactly these examples."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    m = re.search(r"^## Python API.*?$(.*?)(?=^## |\Z)", text, flags=re.S | re.M)
+    if m is None:
+        pytest.skip("README.md has no '## Python API' section")
+    readme = re.findall(r"^```python\n(.*?)^```", m.group(1), flags=re.S | re.M)
+    assert readme == list(sections().values()), \
+        "README.md's Python API examples differ from docs/api-examples.md (copy them over)"
