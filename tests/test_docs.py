@@ -22,12 +22,12 @@ def test_docs_site_builds_with_warnings_as_errors(tmp_path):
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert not r.stderr.strip(), r.stderr          # -q: only warnings would be printed
-    for page in ("index", "tutorial", "api-examples", "reference", "model", "identification",
-                 "rig-protocol"):
+    for page in ("index", "tutorial", "api-examples", "reference/index", "reference/api",
+                 "reference/model", "model", "identification", "rig-protocol"):
         assert (out / f"{page}.html").is_file(), page
-    for page in out.glob("*.html"):    # readable offline: no script or style from the network
+    for page in out.rglob("*.html"):    # readable offline: no script or style from the network
         assert not re.search(r'(src|href)="https?://[^"]*\.(js|css)', page.read_text("utf-8")), page
-    ref = (out / "reference.html").read_text(encoding="utf-8")
+    ref = (out / "reference" / "api.html").read_text(encoding="utf-8")
     # numpydoc rendered the API's parameter tables, and every command's function is there
     assert 'id="softarm.api.paper"' in ref and "Parameters" in ref
     for name in ("track", "excite", "identify", "validate_kinematics", "run_robustness",
