@@ -56,3 +56,11 @@ html_theme_options = {"description": "Dynamic control of pneumatic soft robotic 
 suppress_warnings = []
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def setup(app):
+    # docs/rig-protocol.md's test vectors are ```hex blocks (tests/test_rig_protocol.py reads
+    # them by that tag); Pygments has no hex lexer: show them as plain text
+    from pygments.lexers.special import TextLexer
+
+    app.add_lexer("hex", TextLexer)
