@@ -52,6 +52,7 @@ html_theme = "alabaster"
 html_title = f"softarm {release}"
 html_static_path = []
 html_theme_options = {"description": "Dynamic control of pneumatic soft robotic arms",
+                      "page_width": "1240px", "sidebar_width": "260px",
                       "fixed_sidebar": True}
 suppress_warnings = []
 
