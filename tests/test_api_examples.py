@@ -60,12 +60,23 @@ def test_every_command_has_an_example():
 @pytest.mark.parametrize("heading", list(EXPECTED))
 def test_example_runs(heading, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
+    import pandas as pd
+    from matplotlib.figure import Figure
+
     code = sections()[heading]
-    exec(compile(code, f"{DOC.name}: {heading}", "exec"), {"__name__": "__main__"})
+    namespace = {"__name__": "__main__"}
+    exec(compile(code, f"{DOC.name}: {heading}", "exec"), namespace)
     for rel in EXPECTED[heading]:
         p = tmp_path / rel
         assert p.is_file() and p.stat().st_size > 0, f"{heading}: {rel} not written"
     assert capsys.readouterr().out.strip(), f"{heading}: the example printed nothing"
+    # the result objects' contract: a table, a figure (and save, checked above)
+    results = [v for v in namespace.values()
+               if all(callable(getattr(v, m, None)) for m in ("to_pandas", "plot", "save"))]
+    assert results or heading == "`softarm animate`", f"{heading}: no result object"
+    for res in results:
+        assert isinstance(res.to_pandas(), pd.DataFrame), type(res)
+        assert isinstance(res.plot(), Figure), type(res)
 
 
 def test_readme_examples_are_the_tested_ones():
