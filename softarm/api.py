@@ -1,19 +1,18 @@
 """The Python API: one function per ``softarm`` command, each returning a result object.
 
-=================================  =============================  ===========================
-command                            function                       returns
-=================================  =============================  ===========================
-``softarm paper``                  :func:`paper`                  :class:`StudyResult`
-``softarm track``                  :func:`track`                  :class:`TrackResult`
-``softarm excite``                 :func:`excite`                 :class:`ExcitationResult`
-``softarm identify``               :func:`identify`               ``IdentificationResult``
-``softarm validate-kinematics``    :func:`validate_kinematics`    :class:`KinematicsResult`
-``softarm robustness``             :func:`run_robustness`         ``RobustnessResult``
-``softarm calibrate``              :func:`calibrate`              ``CalibrationResult``
-``softarm animate``                :func:`animate_run`            ``AnimationInfo``
-``softarm rig serve --sim``        :func:`serve_sim`              ``RigProcess``
-``softarm run``                    :func:`rig_run`                :class:`RigRunResult`
-=================================  =============================  ===========================
+- ``softarm paper``: :func:`paper`, returning :class:`StudyResult`
+- ``softarm track``: :func:`track`, returning :class:`TrackResult`
+- ``softarm excite``: :func:`excite`, returning :class:`ExcitationResult`
+- ``softarm identify``: :func:`identify`, returning
+  :class:`~softarm.identification.IdentificationResult`
+- ``softarm validate-kinematics``: :func:`validate_kinematics`, returning :class:`KinematicsResult`
+- ``softarm robustness``: :func:`run_robustness`, returning
+  :class:`~softarm.robustness.RobustnessResult`
+- ``softarm calibrate``: :func:`calibrate`, returning
+  :class:`~softarm.calibration.CalibrationResult`
+- ``softarm animate``: :func:`animate_run`, returning :class:`~softarm.animate.AnimationInfo`
+- ``softarm rig serve --sim``: :func:`serve_sim`, returning :class:`~softarm.rig.server.RigProcess`
+- ``softarm run``: :func:`rig_run`, returning :class:`RigRunResult`
 
 Every result has ``to_pandas()`` (its main table), ``plot()`` (its main figure, a
 `matplotlib.figure.Figure`) and ``save(directory)`` (the files the command writes, figures
