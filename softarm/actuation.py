@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from ._jit import hot
 from .parameters import Section
 
 __all__ = ["Regulator", "Actuator", "regulator_setpoint", "regulator_static", "force_to_pressure",
@@ -37,8 +38,8 @@ N_REG = 19
 
 # layout of Actuator.vector
 A_AREA = 0        # 0, 1, 2: effective-area ratio of each actuator to Arm.piston_area [-]
-A_V0, A_FC, A_FV, A_VS = 3, 4, 5, 6
-N_ACT = 7
+A_V0, A_FC, A_FV, A_VS, A_KS = 3, 4, 5, 6, 7
+N_ACT = 8
 
 #: atmospheric pressure [Pa] (gauge pressures throughout; absolute only in the flow model)
 P_ATM = 101325.0
@@ -211,19 +212,25 @@ class Actuator(Section):
         Viscous friction on top of the arm's damping [N s/m]. 0 = off.
     friction_velocity : float
         Velocity scale of the Coulomb smoothing [m/s] (assumed 1 mm/s).
+    strain_stiffening : float
+        Strain stiffening of the silicone [1/m]: actuator i's elastic force is
+        ``K_i l_i (1 + strain_stiffening |l_i|)``, its tangent stiffness
+        ``K_i (1 + 2 strain_stiffening |l_i|)`` (hyperelastic rubber stiffens as it
+        stretches; the lumped model's K is the tangent at rest). 0 = off (linear, as the model).
     """
 
     section = "actuator"
     #: ranges checked on reading a rig file (chosen, generous)
     bounds = {"area_ratio": (None, 10.0, "-"), "dead_volume": (0.0, 1.0, "m^3"),
               "friction_coulomb": (0.0, 1e4, "N"), "friction_viscous": (0.0, 1e6, "N s/m"),
-              "friction_velocity": (None, 10.0, "m/s")}
+              "friction_velocity": (None, 10.0, "m/s"), "strain_stiffening": (0.0, 1e3, "1/m")}
 
     area_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     dead_volume: float = 1e-5
     friction_coulomb: float = 0.0
     friction_viscous: float = 0.0
     friction_velocity: float = 1e-3
+    strain_stiffening: float = 0.0
 
     def __post_init__(self):
         arr = _vec3("actuator.area_ratio", self.area_ratio, "-", 10.0)
@@ -231,7 +238,7 @@ class Actuator(Section):
             raise ValueError(f"actuator.area_ratio must be > 0 (got {self.area_ratio!r})")
         object.__setattr__(self, "area_ratio", arr)
         for f, unit in (("dead_volume", "m^3"), ("friction_coulomb", "N"),
-                        ("friction_viscous", "N s/m")):
+                        ("friction_viscous", "N s/m"), ("strain_stiffening", "1/m")):
             v = getattr(self, f)
             if not (_isnum(v) and v >= 0):
                 raise ValueError(f"actuator.{f} must be a finite number >= 0 [{unit}] (got {v!r})")
@@ -243,12 +250,12 @@ class Actuator(Section):
     def vector(self) -> np.ndarray:
         """float64 packing (layout ``A_*``) for the compiled kernels."""
         return np.array([*self.area_ratio, self.dead_volume, self.friction_coulomb,
-                         self.friction_viscous, self.friction_velocity])
+                         self.friction_viscous, self.friction_velocity, self.strain_stiffening])
 
     @property
     def is_nominal(self) -> bool:
         return (self.area_ratio == (1.0, 1.0, 1.0) and self.friction_coulomb == 0
-                and self.friction_viscous == 0)
+                and self.friction_viscous == 0 and self.strain_stiffening == 0)
 
     def to_dict(self) -> dict:
         d = super().to_dict()
@@ -256,7 +263,7 @@ class Actuator(Section):
         return d
 
 
-@jit
+@hot
 def _quantise(x, full, bits):
     if bits <= 0.0:
         return x
@@ -264,7 +271,7 @@ def _quantise(x, full, bits):
     return math.floor(x / full * levels + 0.5) * full / levels
 
 
-@jit
+@hot
 def regulator_setpoint(reg, p_cmd, p_set):
     """Pressure setpoints p_set (3,) [Pa] the regulators act on, for commands p_cmd (3,) [Pa].
 
@@ -280,7 +287,7 @@ def regulator_setpoint(reg, p_cmd, p_set):
         p_set[i] = min(max(ps, reg[R_PMIN]), reg[R_PMAX])
 
 
-@jit
+@hot
 def regulator_static(reg, p_set, hs, rep, out):
     """The valve's static errors: the pressure out (3,) [Pa] it regulates to for p_set (3,).
 
@@ -308,7 +315,7 @@ def regulator_static(reg, p_set, hs, rep, out):
         out[i] = min(max(p, 0.0), reg[R_PMAX])
 
 
-@jit
+@hot
 def repeatability_step(reg, dt, xi, rep):
     """Advance the repeatability error rep (3,) [Pa] by dt [s] with standard normals xi (3,).
 
@@ -324,7 +331,7 @@ def repeatability_step(reg, dt, xi, rep):
         rep[i] = a * rep[i] + b * xi[i]
 
 
-@jit
+@hot
 def force_to_pressure(tau, area, p_min, p_max, p_cmd):
     """Commanded pressures p_cmd (3,) [Pa] = tau / A_eff, clipped to [p_min, p_max].
 

@@ -173,32 +173,24 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
 
     The exit status is 1 when the run diverged (after its outputs are written).
     """
+    from .api import load_model, track as run_track
     from .outputs import staged_dir
-    from .parameters import Arm
-    from .plant import PRESETS, RigModel
-    from .reports import write_study
-    from .study import Scenario, run_study_outputs
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
-    if model in PRESETS:
-        arm = RigModel.preset(model).arm
-    else:
-        try:
-            arm = Arm.from_toml(model, base=RigModel.preset("nominal").arm)
-        except (OSError, ValueError) as exc:
-            raise click.BadParameter(str(exc), param_hint="--model") from None
-    sc = Scenario(controller.lower(), omega, payload_kg, loose=loose)
-    settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "model": model}
+    _load_rig_option(rig)
     try:
-        with staged_dir(out_dir, "softarm track") as stage:
-            outs = run_study_outputs([sc], stage, rig=rig_model, model=arm, duration=duration,
-                                     seed=seed, log_format=log_format)
-            results = outs.results
-            written = write_study(results, stage, settings=settings, save_runs=False,
-                                  figures=outs.figures, viewer_groups=outs.viewer_groups)
+        arm = load_model(model)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--model") from None
+    try:
+        res = run_track(controller, omega=omega, payload_kg=payload_kg, loose=loose,
+                        duration=duration, seed=seed, rig=rig, model=arm)
     except ValueError as exc:
-        raise _simulation_error(exc, rig) from None
+        raise click.ClickException(str(exc)) from None
+    res.settings["model"] = model
+    with staged_dir(out_dir, "softarm track") as stage:
+        written = res.save(stage, log_format=log_format)
+    results = res.runs
     _print_summary(results)
     click.echo(f"wrote {len(written)} files to {out_dir}/")
     if not results[0].stable:
@@ -224,20 +216,20 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
               type=click.Path(file_okay=False))
 def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
+    from .api import run_robustness
     from .outputs import staged_dir
-    from .robustness import run_robustness
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
+    _load_rig_option(rig)
     with _progress() as bar:
         task = bar.add_task("simulating", total=2 * samples)
         try:
             res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose,
-                                 samples=samples, spread=spread, rig=rig_model,
+                                 samples=samples, spread=spread, rig=rig,
                                  duration=duration, seed=seed, jobs=jobs,
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
-            raise _simulation_error(exc, rig) from None
+            raise click.ClickException(str(exc)) from None
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
     _print_robustness(res.summary())
