@@ -28,9 +28,9 @@ def sections() -> dict[str, str]:
 #: what each example must leave in its folder
 EXPECTED = {
     "`softarm paper`": ["paper-out/report.html", "paper-out/boxplot.png", "paper-out/table.csv",
-                        "paper-out/runs/AP-L5-3.csv"],
+                        "paper-out/runs/AP-L5-3.parquet"],
     "`softarm track`": ["track-out/report.html", "track-out/fig-L5-3.png",
-                        "track-out/runs/AP-L5-3.csv"],
+                        "track-out/runs/AP-L5-3.parquet"],
     "`softarm excite`": ["chirp.csv", "chirp.json", "chirp.png"],
     "`softarm identify`": ["chirp-identification/identified.toml",
                            "chirp-identification/identification.png"],
