@@ -15,35 +15,26 @@ __all__ = ["Arm", "MultiSectionArm", "__version__", "paper", "track", "excite", 
 #: ``import softarm`` stays cheap
 _API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
         "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
+#: the model classes, likewise imported on first use (PEP 562): ``import softarm`` and
+#: ``softarm --help`` load neither numba nor the model until something needs them
+_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection"}
 
 
 def __getattr__(name: str):
     if name in _API:
         from . import api
         return getattr(api, name)
-    raise AttributeError(f"module 'softarm' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_API))
-
-# Imported on first use (PEP 562): `import softarm` and `softarm --help` load neither numba nor
-# the model until a command needs them.
-_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection"}
-
-
-def __getattr__(name: str):
     if name in _LAZY:
         import importlib
 
         value = getattr(importlib.import_module(_LAZY[name], __name__), name)
         globals()[name] = value
         return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    raise AttributeError(f"module 'softarm' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+    return sorted(set(globals()) | set(_API) | set(_LAZY))
 
 
 def warmup() -> None:

@@ -71,10 +71,11 @@ def test_track_logs_in_either_format_hold_the_simulated_values_bit_for_bit(tmp_p
         for c in direct.data.columns:
             a, b = direct.data[c].to_numpy(), log.data[c].to_numpy()
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (fmt, c)
-        # the metadata round-trips too (but for the creation and wall times of the two runs)
+        # the metadata round-trips too (but for the creation, wall and CPU times of the runs)
         def meta(m):
             return {**{k: v for k, v in m.items() if k != "created"},
-                    "extra": {k: v for k, v in m["extra"].items() if k != "wall_time_s"}}
+                    "extra": {k: v for k, v in m["extra"].items()
+                              if k not in ("wall_time_s", "cpu_time_s")}}
         assert meta(log.meta) == meta(logs["csv"].meta)
         assert log.meta["extra"]["controller"]["name"] == "AP"
     assert np.isfinite(logs["parquet"].q).all()
