@@ -646,9 +646,12 @@ def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path) -> None:
     table = table.replace_schema_metadata(
         {PARQUET_META_KEY: json.dumps(meta, default=_json_default)})
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd", compression_level=_PARQUET_ZSTD_LEVEL,
-                   use_dictionary=dictionary or False, use_byte_stream_split=split or False)
-    os.replace(tmp, path)
+    try:
+        pq.write_table(table, tmp, compression="zstd", compression_level=_PARQUET_ZSTD_LEVEL,
+                       use_dictionary=dictionary or False, use_byte_stream_split=split or False)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)   # a failed write leaves no half file behind
 
 
 def _json_default(obj: Any) -> Any:
