@@ -8,6 +8,7 @@ numba cache, warm = populated cache).
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -220,6 +221,10 @@ def bench_paper(quick: bool = False) -> dict:
     import resource
 
     with tempfile.TemporaryDirectory() as out:
+        # a short run first, so that the numba cache is warm whatever ran before
+        subprocess.run([sys.executable, "-m", "softarm.cli", "paper", "--out", out + "/warm",
+                        "--duration", "1"], check=True, capture_output=True)
+        shutil.rmtree(out + "/warm")
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         args = [sys.executable, "-m", "softarm.cli", "paper", "--out", out]
