@@ -40,7 +40,7 @@ UNITS = {
     "import_warm_s": "s, import + compile, warm numba cache",
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
     "closed_loop_tick_us": "µs CPU per 1 kHz tick of that run (median), compiled loop",
-    "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations",
+    "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations (CPU)",
     "plant_step_us": "µs CPU per plant RK4 step (twin, loose 0.5 kg payload), compiled loop",
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
     "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
@@ -162,9 +162,12 @@ def bench_closed_loop(quick: bool = False) -> dict:
     simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 0.1})
     metas = [simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), **kw).meta
              for _ in range(3 if quick else 7)]
+    if any(m["status"] != "completed" for m in metas):
+        raise RuntimeError(f"the benchmark run did not complete: {metas[0]['status']}")
     wall = float(np.median([m["wall_time_s"] for m in metas]))
-    # CPU time of the compiled loop alone (set-up and result arrays not counted)
-    tick = float(np.median([m["cpu_time_s"] for m in metas])) / round(duration / 1e-3) * 1e6
+    # CPU time of the compiled loop (its scratch allocation aside, no set-up or result arrays)
+    ticks = round(duration / metas[0]["dt"])
+    tick = float(np.median([m["cpu_time_s"] for m in metas])) / ticks * 1e6
 
     class _Py(PythonController):
         # the same AP law through the Python path: a Python call per tick
@@ -180,11 +183,22 @@ def bench_closed_loop(quick: bool = False) -> dict:
 
     simulate(_Py(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 0.05})   # compile
     py = simulate(_Py(), "paper-rig", Circle(omega=3.0), **{**kw, "duration": 2.0})
-    fd = bench_dynamics(quick)["forward_dynamics_us"]
+    fd = _forward_dynamics_cpu_us(quick)
     return {"closed_loop_rtf": duration / wall, "closed_loop_tick_us": tick,
             "closed_loop_tick_floor_ratio": tick / (4.0 * fd),
             "plant_step_us": _plant_step_us(quick),
             "closed_loop_python_rtf": 2.0 / py.meta["wall_time_s"]}
+
+
+def _forward_dynamics_cpu_us(quick: bool) -> float:
+    """CPU µs per compiled forward-dynamics evaluation (the tick's floor is 4 of them)."""
+    p = Arm.paper().vector
+    q, qd = np.array([0.01, 0.02, 0.03]), np.array([0.1, -0.2, 0.05])
+    tau, h, f, qdd = np.array([10.0, 12.0, 14.0]), np.array([0.1, 0.2, 0.3]), np.zeros(3), np.empty(3)
+    _fd_loop(p, q, qd, tau, h, f, 10, qdd)
+    n = 20_000 if quick else 200_000
+    _, cpu = _median_times(lambda: _fd_loop(p, q, qd, tau, h, f, n, qdd), 5 if quick else 9)
+    return cpu / n * 1e6
 
 
 @nb.njit(cache=True)
@@ -234,7 +248,7 @@ def bench_paper(quick: bool = False) -> dict:
         wall = time.perf_counter() - t0
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
-    # the CLI and its worker processes (reaped children are counted by RUSAGE_CHILDREN)
+    # the CLI process and any processes it started (reaped children: RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {"paper_warm_s": wall, "paper_warm_cpu_s": cpu, "paper_output_mb": size / 1e6}
 

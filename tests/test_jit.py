@@ -11,6 +11,9 @@ import pytest
 
 from softarm import _jit
 from softarm.controllers._kernels import controller_step
+from softarm.controllers.laws import ap_step, pdfl_step
+from softarm.identification import _run
+from softarm.multisection_dynamics import forward_dynamics as ms_forward_dynamics
 from softarm.dynamics import forward_dynamics
 from softarm.payloads import loose_payload_force
 from softarm.plant import plant_rhs, rk4_step
@@ -27,7 +30,7 @@ def test_hot_is_in_effect_on_the_tick_kernels():
     # the installed numba honours the option (else `hot` would silently be `jit`)
     assert _jit.hot is not _jit.jit
     for kernel in (_closed_loop, rk4_step, plant_rhs, forward_dynamics, loose_payload_force,
-                   controller_step, _step):
+                   controller_step, _step, ap_step, pdfl_step, _run, ms_forward_dynamics):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
 
 
@@ -37,6 +40,57 @@ def test_a_hot_kernel_cannot_allocate():
         _allocates(3)
 
 
+def _dispatchers():
+    """Every numba dispatcher defined in a softarm module: (module name, name, dispatcher)."""
+    import importlib
+    import pkgutil
+
+    import softarm
+    out = []
+    for info in pkgutil.walk_packages(softarm.__path__, "softarm."):
+        if info.name.startswith(("softarm.viewer", "softarm.commands", "softarm.cli")):
+            continue
+        mod = importlib.import_module(info.name)
+        for name, obj in vars(mod).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher) and obj.__module__ == info.name:
+                out.append((info.name, name, obj))
+    return out
+
+
+def _is_hot(d):
+    return d.targetoptions.get("_nrt") is False
+
+
+def test_every_callee_of_a_hot_kernel_is_hot_or_inlined():
+    # numba compiles a callee with its caller's flags the first time; a plain (NRT) kernel
+    # called from a hot one would either fail to compile there or, compiled first with NRT,
+    # leak every array it returns. So a hot kernel calls only hot or inlined kernels, and an
+    # inlined one called from a hot kernel follows the same rule (it becomes the caller).
+    kernels = _dispatchers()
+    hot = [(m, n, d) for m, n, d in kernels if _is_hot(d)]
+    assert len(hot) > 40
+    bad = []
+    seen = set()
+
+    def visit(owner, d):
+        if id(d) in seen:
+            return
+        seen.add(id(d))
+        g = d.py_func.__globals__
+        for name in d.py_func.__code__.co_names:
+            callee = g.get(name)
+            if not isinstance(callee, numba.core.registry.CPUDispatcher):
+                continue
+            if callee.targetoptions.get("inline") == "always":
+                visit(owner, callee)
+            elif not _is_hot(callee):
+                bad.append(f"{owner} calls {callee.__module__}.{name} (not hot)")
+
+    for m, n, d in hot:
+        visit(f"{m}.{n}", d)
+    assert not bad, bad
+
+
 def test_the_closed_loop_allocates_nothing():
     # NRT's allocation counters (enabled at start-up by NUMBA_NRT_STATS) across the compiled
     # loop of a 2 s AP run with a loose payload on the twin: no allocation, no free
@@ -44,7 +98,7 @@ def test_the_closed_loop_allocates_nothing():
         import numpy as np
         from numba.core.runtime import rtsys
         import softarm.simulation as S
-        from softarm.controllers import AdaptivePassivity
+        from softarm.controllers import PDFL, AdaptivePassivity
         from softarm.payloads import Payload
         from softarm.references import Circle
         seen = {}
@@ -58,15 +112,20 @@ def test_the_closed_loop_allocates_nothing():
             seen["ticks"] = out[1]
             return out
         S._closed_loop = spy
-        r = S.simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0),
-                       payload=Payload.loose(0.5), duration=2.0)
-        assert r.stable
-        print(seen["alloc"], seen["free"], seen["ticks"])
+        counts = []
+        for ctrl, pay in ((AdaptivePassivity(), Payload.loose(0.5)),
+                          (PDFL(), Payload.rigid(0.2)), (AdaptivePassivity(), Payload.none())):
+            r = S.simulate(ctrl, "paper-rig", Circle(omega=3.0), payload=pay, duration=2.0)
+            assert r.stable
+            counts.append((seen["alloc"], seen["free"], seen["ticks"]))
+        print(" ".join(f"{a} {f} {t}" for a, f, t in counts))
     """)
     env = {**os.environ, "NUMBA_NRT_STATS": "1"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    alloc, free, ticks = map(int, out.stdout.split())
-    assert ticks == 2000
-    assert (alloc, free) == (0, 0)
+    vals = list(map(int, out.stdout.split()))
+    assert len(vals) == 9
+    for alloc, free, ticks in zip(vals[0::3], vals[1::3], vals[2::3]):
+        assert ticks == 2000
+        assert (alloc, free) == (0, 0)
