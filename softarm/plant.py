@@ -410,6 +410,9 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
     ValueError
         If it does not converge (no equilibrium within the arm's length), naming the pressures.
     """
+    if actuator is not None and tuple(area_ratio) != (1.0, 1.0, 1.0):
+        raise ValueError("static_equilibrium: give area_ratio or actuator (whose area_ratio is "
+                         "used), not both")
     p = np.ascontiguousarray(np.asarray(pressures, dtype=float) * np.ones(3))
     q = np.zeros(3) if q0 is None else np.array(q0, dtype=float)
     act = (actuator if actuator is not None else Actuator(area_ratio=tuple(area_ratio))).vector
@@ -423,7 +426,8 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
 
 @jit
 def _static_residual(arm, act, pay, p, q, out, pos, jc):
-    """out (3,) = K q + G(q) - A_eff a_i p_i - J_c^T m_p g (the payload hanging still)."""
+    """out (3,) = K q (1 + kappa |q|) + G(q) - A_eff a_i p_i - J_c^T m_p g (the payload hanging
+    still; kappa = the actuators' strain stiffening, 0 = linear)."""
     gq = gravity_vector(arm, q)
     for i in range(3):
         out[i] = (arm[P_K + i] * q[i] * (1.0 + act[A_KS] * abs(q[i])) + gq[i]
@@ -484,7 +488,8 @@ def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
 def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndarray]:
     """Plant state (NX,) at rest at elongations q0 (3,) and the pressures (3,) [Pa] holding it.
 
-    The pressures balance K q0 + G(q0) - J_c^T m_p g (payload hanging still); they are not
+    The pressures balance K q0 (1 + kappa |q0|) + G(q0) - J_c^T m_p g (payload hanging still,
+    kappa the actuators' strain stiffening); they are not
     clipped, so a pose the regulators cannot hold is visible in the returned pressures.
     """
     arm = rig.arm

@@ -211,6 +211,21 @@ def test_strain_stiffened_rig_settles_where_its_elastic_law_says():
     assert np.all(np.abs(res.q[-1] - lin) > 1e-3)
 
 
+def test_rest_state_of_a_strain_stiffened_rig_is_at_rest():
+    # rest_state's holding pressures include the stiffening: the plant starts with zero
+    # acceleration (without it they would be short by K kappa q |q|)
+    from softarm.plant import rest_state
+    base = RigModel.preset("nominal")
+    rig = base.replace(actuator=Actuator(strain_stiffening=6.0)).ideal()
+    x, p0 = rest_state(rig, Payload.none(), [0.04, 0.02, 0.03])
+    dx = np.zeros(NX)
+    plant_rhs(rig.arm.vector, rig.regulator.vector, rig.actuator.vector, Payload.none().vector,
+              x, p0, np.zeros(3), dx, plant_workspace())
+    assert np.max(np.abs(dx[3:6])) < 1e-9
+    x_lin, p_lin = rest_state(base.ideal(), Payload.none(), [0.04, 0.02, 0.03])
+    assert np.all(p0 > p_lin + 1e3)
+
+
 @pytest.mark.parametrize("table, key, value, msg", [
     ("regulator", "gain_error", [1, 2], "regulator.gain_error must be 3 finite numbers"),
     ("regulator", "hysteresis", -1.0, "regulator.hysteresis must be a number in"),
