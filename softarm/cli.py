@@ -11,6 +11,7 @@ import click
 from ._version import __version__
 from .commands._options import (DURATION, DURATION_HELP, MAX_DURATION_S, OMEGA, PAYLOAD, SEED,
                                 SPREAD, TRANSIENT_S, out_dir_option_check)
+from .commands.sweep import SCHEDULER_OPTION
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -215,7 +216,9 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
 @click.option("--rig", "rig", default="paper-rig", show_default=True)
 @click.option("--out", "out_dir", default="robustness-out", show_default=True,
               type=click.Path(file_okay=False))
-def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
+@SCHEDULER_OPTION
+def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir,
+               scheduler):
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
     from .outputs import staged_dir
     from .robustness import run_robustness
@@ -227,15 +230,17 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
         try:
             res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose,
                                  samples=samples, spread=spread, rig=rig_model,
-                                 duration=duration, seed=seed, jobs=jobs,
+                                 duration=duration, seed=seed, jobs=jobs, scheduler=scheduler,
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
+        except (ConnectionError, OSError, TimeoutError) as exc:
+            raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
     _print_robustness(res.summary())
-    click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.json, "
-               "robustness.png")
+    click.echo(f"wrote {out_dir}/robustness.csv, robustness.parquet, robustness-summary.csv, "
+               "robustness.json, robustness.png")
 
 
 def _print_robustness(summary) -> None:
@@ -270,9 +275,10 @@ def _register_commands() -> None:
     from .commands.excite import excite
     from .commands.identify import identify
     from .commands.rig import rig, run
+    from .commands.sweep import sweep
     from .commands.validate import validate_kinematics
 
-    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate):
+    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate, sweep):
         main.add_command(cmd)
 
 

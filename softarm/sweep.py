@@ -45,21 +45,19 @@ import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 __all__ = ["Engine", "SweepSpec", "SweepSpecError", "Axis", "load_spec", "run_sweep",
            "SweepResult", "run_seed", "bootstrap_summary", "sweep_runs_per_s",
-           "METRIC_COLUMNS", "SCHEDULER_HELP"]
+           "METRIC_COLUMNS"]
 
 #: metric columns of a sweep table, in order (mm unless the name says otherwise)
 METRIC_COLUMNS = ("mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
                   "mean_task_true_mm", "mean_actuator_mm", "saturated_ticks", "stable", "why",
                   "time_s")
 
-SCHEDULER_HELP = ("Dask scheduler address (tcp://HOST:PORT) of a running cluster; default: an "
-                  "embedded local cluster, one worker process per core (--workers).")
 
 #: a task that runs longer than this many run-seconds of simulation is split (chosen: keeps
 #: a killed worker's loss and the progress bar's steps small)
