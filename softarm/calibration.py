@@ -20,7 +20,7 @@ Pieces, each usable alone:
 - `calibrate(observed, ...) -> CalibrationResult`: scipy's differential evolution over the
   free parameters (seeded, bounded, candidates evaluated in forked worker processes), every
   evaluation recorded; `CalibrationResult.save(dir)` writes ``calibrated.toml``,
-  ``calibration.csv``, ``evaluations.csv``, ``convergence.png``, ``calibration.json`` and
+  ``calibration.csv``, ``evaluations.csv`` (and ``.parquet``), ``convergence.png``, ``calibration.json`` and
   ``report.html``.
 
 Every value this fits is a *fit to the observed table*, not a measurement; the written rig
@@ -34,7 +34,6 @@ import dataclasses
 import difflib
 import fnmatch
 import math
-import multiprocessing as mp
 import os
 import re
 import time
@@ -613,11 +612,10 @@ class _Problem:
         return study_loss(self.observed, cells, self.fitted), cells
 
 
-_PROBLEM: _Problem | None = None
-
-
-def _worker_eval(x):
-    return _PROBLEM.evaluate(x)
+def _evaluate_batch(problem: _Problem, xs) -> list[tuple[float, dict]]:
+    """One sweep-engine task: the study evaluations of the candidates xs (a process-side loop
+    over compiled closed-loop runs)."""
+    return [problem.evaluate(np.asarray(x, dtype=float)) for x in xs]
 
 
 class _Recorder:
@@ -628,8 +626,8 @@ class _Recorder:
     the budget: once it is spent, further candidates get +inf without being simulated.
     """
 
-    def __init__(self, problem: _Problem, pool, budget: int, progress):
-        self.problem, self.pool, self.budget, self.progress = problem, pool, budget, progress
+    def __init__(self, problem: _Problem, engine, budget: int, progress):
+        self.problem, self.engine, self.budget, self.progress = problem, engine, budget, progress
         self.records: list[dict] = []
         self._cache: dict[tuple, float] = {}
 
@@ -646,8 +644,10 @@ class _Recorder:
                 todo.append(x)
         todo = todo[:max(0, self.budget - self.spent)]
         if todo:
-            results = (self.pool.map(_worker_eval, todo) if self.pool is not None
-                       else map(self.problem.evaluate, todo))
+            # one task per candidate (12 runs or fewer); the engine returns them in order
+            results = ([r for b in self.engine.map(_evaluate_batch, self.problem,
+                                                   [[x.tolist()] for x in todo]) for r in b]
+                       if self.engine is not None else map(self.problem.evaluate, todo))
             for x, (loss, cells) in zip(todo, results):
                 self._cache[tuple(x.tolist())] = loss
                 self.records.append({"x": x.tolist(), "loss": loss, "cells": cells})
@@ -837,8 +837,11 @@ class CalibrationResult:
         df = self.to_pandas()
         df.drop(columns=["ratio"]).to_csv(d / "calibration.csv", index=False)
         written["calibration.csv"] = d / "calibration.csv"
-        self.history().to_csv(d / "evaluations.csv", index=False)
+        hist = self.history()
+        hist.to_csv(d / "evaluations.csv", index=False)
         written["evaluations.csv"] = d / "evaluations.csv"
+        hist.to_parquet(d / "evaluations.parquet", index=False)
+        written["evaluations.parquet"] = d / "evaluations.parquet"
         import io
         import base64
         buf = io.BytesIO()
@@ -1026,7 +1029,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
               free: str | Sequence[str] | None = None, hold_out: str | Sequence[str] | None = None,
               duration: float = DEFAULT_DURATION, jobs: int = 1, seed: int = 0,
               budget: int = DEFAULT_BUDGET, model: Arm | None = None,
-              polish: bool = False,
+              polish: bool = False, scheduler: str | None = None,
               progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
     """Fit the free rig parameters so that the simulated study reproduces `observed`.
 
@@ -1046,7 +1049,8 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     duration : float
         Simulated seconds per run [s] (as `softarm paper --duration`).
     jobs : int
-        Worker processes evaluating candidates (forked after compiling in this process).
+        Worker processes of the local Dask cluster evaluating candidates (1: this process);
+        see `softarm.sweep.Engine`.
     seed : int
         Seeds the optimiser and, as in `softarm paper --seed`, the runs (seed + paper index).
     budget : int
@@ -1055,6 +1059,9 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         The controllers' model (default the ``nominal`` arm, as `softarm paper`).
     polish : bool
         Spend up to a quarter of the budget on a bounded Nelder–Mead from the best point.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler: the candidates are evaluated on its
+        workers (one task per candidate). The result does not depend on where they ran.
     progress : callable, optional
         ``progress(evaluations_done, budget)``.
 
@@ -1064,7 +1071,8 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     """
     from scipy.optimize import differential_evolution, minimize
 
-    global _PROBLEM
+    from .sweep import Engine
+
     obs = _as_observed(observed)
     base = load_rig(rig)
     params = resolve_free(free, base)
@@ -1096,15 +1104,18 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     n_profile = 2 * len(params) if budget >= 20 * len(params) else 0
     de_budget = budget - n_profile - ((budget - n_profile) // 4 if polish else 0)
     popsize, maxiter = _de_sizes(len(params), max(1, de_budget - 1))
-    pool = None
+    engine = None
     jobs = max(1, min(int(jobs), os.cpu_count() or 1))
     rec = _Recorder(problem, None, budget, progress)
-    rec.run([x0])            # compiles (or loads the numba cache) before forking
+    rec.run([x0])            # here: the start point (and compile errors) before any cluster
     try:
-        if jobs > 1:
-            _PROBLEM = problem
-            pool = mp.get_context("fork").Pool(jobs)
-            rec.pool = pool
+        if jobs > 1 or scheduler is not None:
+            engine = Engine(scheduler, jobs if scheduler is None else None)
+            if engine.kind == "process":
+                engine = None
+            else:
+                engine.__enter__()
+                rec.engine = engine
         rec.budget = min(budget, 1 + de_budget)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # +inf beyond the budget
@@ -1134,11 +1145,12 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
             for (j, side, _), loss in zip(pts, losses):
                 prof[params[j].name][side] = loss - bl
             profile = list(prof.values())
+        engine_info = ({"kind": engine.kind, "workers": engine.n_workers(),
+                        "scheduler": engine.scheduler} if engine is not None else
+                       {"kind": "process", "workers": 1, "scheduler": "process"})
     finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-        _PROBLEM = None
+        if engine is not None:
+            engine.close()
     ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0 + (ch1.ru_utime + ch1.ru_stime - ch0.ru_utime - ch0.ru_stime)
@@ -1154,8 +1166,9 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     import scipy
     from ._version import __version__
     settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
-                "jobs": jobs, "hold_out": patterns, "polish": polish,
+                "jobs": jobs, "engine": engine_info, "hold_out": patterns, "polish": polish,
                 "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
+                # cpu_s: this process and the local workers it reaped; not a remote cluster's
                 "wall_s": wall, "cpu_s": cpu,
                 "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                 "versions": {"softarm": __version__, "numpy": np.__version__,

@@ -10,6 +10,7 @@ import math
 import click
 
 from ._options import SEED
+from .sweep import SCHEDULER_OPTION
 from ..calibration import DEFAULT_BASE, DEFAULT_BUDGET, DEFAULT_DURATION, DEFAULT_FREE
 
 __all__ = ["calibrate"]
@@ -35,20 +36,21 @@ __all__ = ["calibrate"]
 @click.option("--duration", default=DEFAULT_DURATION, show_default=True,
               type=click.FloatRange(min=0.5), help="Simulated seconds per run.")
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
-              help="Worker processes.")
+              help="Worker processes of the local Dask cluster (1: in this process).")
 @click.option("--seed", default=0, show_default=True, type=SEED,
               help="Seeds the optimiser and the runs (as softarm paper --seed).")
 @click.option("--budget", default=DEFAULT_BUDGET, show_default=True,
               type=click.IntRange(min=2), help="Maximum number of study evaluations.")
 @click.option("--polish/--no-polish", default=False, show_default=True,
               help="Spend a quarter of the budget on a local bounded Nelder-Mead.")
+@SCHEDULER_OPTION
 def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, seed, budget,
-              polish):
+              polish, scheduler):
     """Fit bounded rig-mismatch parameters so that the simulated study reproduces OBSERVED.csv.
 
     OBSERVED.csv has the columns of `softarm paper`'s table.csv: label (AP-L5-3 ...),
     mean_task_mm (empty where unstable) and stable (yes/no), any subset of the 12 runs.
-    Writes calibrated.toml (a rig file for --rig), calibration.csv, evaluations.csv,
+    Writes calibrated.toml (a rig file for --rig), calibration.csv, evaluations.csv (and .parquet),
     convergence.png, calibration.json and report.html.
     """
     from rich.console import Console
@@ -80,11 +82,13 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
             res = cal.calibrate(obs, rig=base, free=[p.name if p.bounds_source == "registry"
                                                      else _with_bounds(p) for p in params],
                                 hold_out=hold_out, duration=duration, jobs=jobs, seed=seed,
-                                budget=budget, polish=polish,
+                                budget=budget, polish=polish, scheduler=scheduler,
                                 progress=lambda done, total: bar.update(task, completed=done))
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
+    except (ConnectionError, OSError, TimeoutError) as exc:
+        raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
     written = res.save(out_dir)
     print_result(res, console)
     console.print(escape(f"wrote {len(written)} files to {out_dir}/ (rig: "
