@@ -840,8 +840,10 @@ class CalibrationResult:
         hist = self.history()
         hist.to_csv(d / "evaluations.csv", index=False)
         written["evaluations.csv"] = d / "evaluations.csv"
-        hist.to_parquet(d / "evaluations.parquet", index=False)
-        written["evaluations.parquet"] = d / "evaluations.parquet"
+        from .sweep import _have
+        if _have("pyarrow"):              # the [sweep] extra
+            hist.to_parquet(d / "evaluations.parquet", index=False)
+            written["evaluations.parquet"] = d / "evaluations.parquet"
         import io
         import base64
         buf = io.BytesIO()

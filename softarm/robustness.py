@@ -112,7 +112,9 @@ class RobustnessResult:
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.table.to_csv(d / "robustness.csv", index=False)
-        self.table.to_parquet(d / "robustness.parquet", index=False)
+        from .sweep import _have
+        if _have("pyarrow"):              # the [sweep] extra
+            self.table.to_parquet(d / "robustness.parquet", index=False)
         self.summary().to_csv(d / "robustness-summary.csv")
         (d / "robustness.json").write_text(json.dumps(
             {"scenario": self.scenario, "spread": self.spread, "seed": self.seed,

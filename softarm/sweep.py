@@ -65,6 +65,12 @@ _MAX_BATCH_RUN_SECONDS = 200.0
 
 
 # =========================================================================== engine
+def _have(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
 class Engine:
     """Where batches of runs are computed: a local cluster, a remote one, or this process.
 
@@ -78,11 +84,15 @@ class Engine:
     workers : int, optional
         Worker processes of the local cluster (default: one per core). Ignored for a remote
         scheduler.
+    timeout : float
+        Seconds to wait for a remote scheduler to answer.
 
     Use as a context manager; `map` runs a function over batches.
     """
 
-    def __init__(self, scheduler: str | None = None, workers: int | None = None):
+    def __init__(self, scheduler: str | None = None, workers: int | None = None, *,
+                 timeout: float = 20.0):
+        self.timeout = float(timeout)
         if workers is not None and int(workers) < 1:
             raise ValueError(f"workers must be >= 1 (got {workers!r})")
         self.workers = int(workers) if workers is not None else (os.cpu_count() or 1)
@@ -94,6 +104,15 @@ class Engine:
                                  f"or 'process' (got {scheduler!r})")
         if scheduler is None:
             scheduler = "process" if self.workers == 1 else "local"
+            if scheduler == "local" and not _have("distributed"):
+                # the extra is not installed: still correct, one core
+                warnings.warn("dask[distributed] is not installed: running in this process "
+                              "(pip install 'softarm[sweep]' for a local cluster)",
+                              RuntimeWarning, stacklevel=2)
+                scheduler = "process"
+        elif scheduler != "process" and not _have("distributed"):
+            raise ImportError(f"scheduler {scheduler!r} needs dask[distributed]: "
+                              "pip install 'softarm[sweep]'")
         self.scheduler = scheduler
         self._client = None
         self._cluster = None
@@ -119,7 +138,7 @@ class Engine:
             self._client = Client(self._cluster)
         else:
             try:
-                self._client = Client(self.scheduler, timeout="20s")
+                self._client = Client(self.scheduler, timeout=f"{self.timeout}s")
             except (OSError, TimeoutError) as exc:
                 raise ConnectionError(f"cannot reach the Dask scheduler at {self.scheduler}: "
                                       f"{exc} (is `dask scheduler` running there?)") from None
@@ -140,7 +159,7 @@ class Engine:
         """Workers currently connected (1 for this process)."""
         if self._client is None:
             return 1
-        return len(self._client.scheduler_info(n_workers=-1)["workers"])
+        return len(self._client.nthreads())
 
     def map(self, func: Callable, context: Any, batches: Sequence, *,
             on_result: Callable[[int, Any], None] | None = None) -> list:
@@ -823,7 +842,7 @@ class SweepResult:
     out: Path | None
     sidecar: dict
 
-    def summary(self, n_resamples: int = 2000):
+    def summary(self, n_resamples: int = 1000):
         """`bootstrap_summary` by controller (overall) and by each axis."""
         return bootstrap_summary(self.table, self.spec, seed=self.spec.seed,
                                  n_resamples=n_resamples)
@@ -926,6 +945,9 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
 
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec)
+    if out is not None and not _have("pyarrow"):
+        raise ImportError("a sweep's table is written as Parquet, which needs pyarrow: "
+                          "pip install 'softarm[sweep]'")
     t0 = time.perf_counter()
     runs = spec.runs()
     n = len(runs)
@@ -1024,7 +1046,7 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
         summ["overall"].to_csv(out / "summary.csv", index=False)
         summ["by_axis"].to_csv(out / "summary-by-axis.csv", index=False)
         if figures:
-            sidecar["figures"] = [p.name for p in write_figures(result, out)]
+            sidecar["figures"] = [p.name for p in write_figures(result, out, summ["by_axis"])]
         sidecar_path.write_text(json.dumps(sidecar, indent=2, default=str))
     return result
 
@@ -1089,7 +1111,7 @@ def _group_stats(g, rng, n_resamples, confidence) -> dict:
 
 
 def bootstrap_summary(table, spec: SweepSpec | None = None, *, seed: int = 0,
-                      n_resamples: int = 2000, confidence: float = 0.95) -> dict:
+                      n_resamples: int = 1000, confidence: float = 0.95) -> dict:
     """Stability and error statistics with percentile-bootstrap confidence intervals.
 
     Errors (``median_task_mm``, ``mean_task_mm``) are over the stable runs only (an unstable
@@ -1138,13 +1160,16 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")
 
 
-def write_figures(result: SweepResult, out: Path) -> list[Path]:
+def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
     """Error and stability against each axis (``error-vs-AXIS.png``), and a 2-D map of the
-    first two numeric axes (``map-A-B.png``: median error and stable fraction per cell)."""
+    first two numeric axes (``map-A-B.png``: median error and stable fraction per cell).
+
+    `by_axis` is `bootstrap_summary`'s ``"by_axis"`` table (computed if not given)."""
     from matplotlib.figure import Figure
 
     spec, table = result.spec, result.table
-    by_axis = result.summary(n_resamples=500)["by_axis"]
+    if by_axis is None:
+        by_axis = result.summary()["by_axis"]
     written = []
     for a in spec.axes:
         if a.key == "controller":
