@@ -134,7 +134,11 @@ class Engine:
             # thread per process keeps one run per core
             self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                          processes=True, dashboard_address=None,
-                                         silence_logs=logging.ERROR)
+                                         silence_logs=logging.ERROR,
+                                         # no dashboard; its bare HTTP server (health
+                                         # checks) on a free loopback port, not :8787
+                                         scheduler_kwargs={"dashboard_address":
+                                                           "127.0.0.1:0"})
             self._client = Client(self._cluster)
         else:
             try:
