@@ -1246,21 +1246,33 @@ def _short(v) -> str:
 
 
 # =========================================================================== benchmark
+def _process_cpu() -> float:
+    return time.process_time()
+
+
 def sweep_runs_per_s(runs: int | None = None, duration: float = 10.0, *,
                      workers: int | None = None, scheduler: str | None = None,
                      quick: bool = False) -> dict:
     """Throughput of the engine against one core, for ``softarm bench``.
 
     Runs `runs` closed-loop runs of `duration` s (AP, loose 0.5 kg payload, 3 rad/s, each its
-    own seed) on the engine (cluster start-up and warm-up excluded), and the same kind of run
-    in this process one after another.
+    own seed) on the engine (cluster start-up and a warm-up batch per worker excluded), and
+    the same kind of run in this process one after another.
+
+    On a shared machine the wall-clock ratio depends on what else runs, so the CPU time is
+    measured too: of the workers (every thread: runs, communication, heartbeats) and of this
+    process (client and, for a local cluster, the scheduler). ``sweep_cpu_efficiency`` = CPU
+    per run in this process / CPU per run on the engine (1 = no overhead); on an idle machine
+    the engine's throughput is about ``workers * sweep_cpu_efficiency`` times one core's.
 
     Returns
     -------
     dict
         ``sweep_runs_per_s`` (runs per wall second on the engine), ``closed_loop_runs_per_s``
         (one core, this process, median of repeats), ``sweep_speedup`` (their ratio),
-        ``sweep_workers``.
+        ``sweep_workers``, ``sweep_cpu_s_per_run`` (workers + this process),
+        ``sweep_client_cpu_s_per_run`` (this process alone), ``closed_loop_cpu_s_per_run`` and
+        ``sweep_cpu_efficiency``.
     """
     from .plant import RigModel, load_rig
     from .study import Scenario, run_scenario
@@ -1271,12 +1283,14 @@ def sweep_runs_per_s(runs: int | None = None, duration: float = 10.0, *,
     model = RigModel.preset("nominal").arm
     sc = Scenario("ap", 3.0, 0.5, loose=True)
     run_scenario(sc, base, model, 0.5, 0)
-    walls = []
+    walls, cpus = [], []
     for i in range(3 if quick else 5):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_scenario(sc, base, model, duration, i).metrics()
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     single = 1.0 / float(np.median(walls))
+    single_cpu = float(np.median(cpus))
     with Engine(scheduler, workers) as eng:
         w = eng.n_workers()
         n = runs if runs is not None else max(4 * w, 8 if quick else 40)
@@ -1287,9 +1301,21 @@ def sweep_runs_per_s(runs: int | None = None, duration: float = 10.0, *,
         eng.map(_sweep_batch, {**ctx, "duration": 0.5}, [[(i, i, ())] for i in range(w)])
         items = [(i, run_seed(0, i), ()) for i in range(n)]
         bs = max(1, math.ceil(n / (4 * w)))
+
+        def worker_cpu() -> float:
+            if eng._client is None:
+                return 0.0
+            return float(sum(eng._client.run(_process_cpu).values()))
+
+        wc0, c0 = worker_cpu(), time.process_time()
         t0 = time.perf_counter()
         eng.map(_sweep_batch, ctx, [items[i:i + bs] for i in range(0, n, bs)])
         wall = time.perf_counter() - t0
+        client_cpu = time.process_time() - c0
+        cpu = client_cpu + worker_cpu() - wc0
     rate = n / wall
     return {"sweep_runs_per_s": rate, "closed_loop_runs_per_s": single,
-            "sweep_speedup": rate / single, "sweep_workers": w}
+            "sweep_speedup": rate / single, "sweep_workers": w,
+            "sweep_cpu_s_per_run": cpu / n, "closed_loop_cpu_s_per_run": single_cpu,
+            "sweep_cpu_efficiency": single_cpu / (cpu / n),
+            "sweep_client_cpu_s_per_run": client_cpu / n}
