@@ -419,6 +419,13 @@ class SweepSpec:
         rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         for key, raw in rand_t.items():
             axes.append(_random_axis(key, raw, f"{source} [random] {key}", base, samples, rng))
+        rig_axes = [a for a in axes if a.target[0] == "rig"]
+        for i, a in enumerate(rig_axes):
+            for b in rig_axes[:i]:
+                if a.target[1:3] == b.target[1:3] and (
+                        a.target[3] is None or b.target[3] is None or a.target[3] == b.target[3]):
+                    raise SweepSpecError(f"{source}: {b.key!r} and {a.key!r} both set the same "
+                                         "rig value; keep one")
         controllers = {fixed["controller"]}
         for a in axes:
             if a.key == "controller":

@@ -151,6 +151,19 @@ def test_cli_bad_spec_is_a_usage_error_not_a_traceback(tmp_path):
     assert r.exit_code == 2 and "tcp://HOST:PORT" in r.output
 
 
+def test_the_docs_spec_parses_and_a_clash_is_refused():
+    import re
+    import tomllib
+
+    text = (ROOT / "docs" / "sweeps.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    spec = SweepSpec.from_dict(tomllib.loads(block), "docs")
+    assert spec.n_runs == 4 * 3 * 3 * 10 == len(spec.runs())
+    with pytest.raises(SweepSpecError, match="both set the same rig value"):
+        SweepSpec.from_dict({"grid": {"rig.stiffness": [500.0],
+                                      "rig.stiffness[0]": {"factor": [1.1]}}})
+
+
 def test_example_spec_loads():
     spec = load_spec(ROOT / "examples" / "sweep-payload-speed.toml")
     assert spec.n_runs == len(spec.runs()) == 4 * 3 * 2 * 10
