@@ -1202,7 +1202,7 @@ def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
             if not a.numeric:
                 for axx in (ax1, ax2):
                     axx.set_xticks(x, g["level"].tolist())
-        label = a.column + (" (factor on the base value)" if a.factor else "")
+        label = _axis_label(a)
         ax1.set_xlabel(label)
         ax2.set_xlabel(label)
         ax1.set_ylabel("median mean task error, stable runs [mm]")
@@ -1220,30 +1220,43 @@ def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
         a, b = num[0], num[1]
         la, _ = _levels(table[a.column], 8)
         lb, _ = _levels(table[b.column], 8)
-        ok = table.assign(err=table["mean_task_mm"].where(table["stable"]))
-        g = ok.groupby([la, lb], observed=False)
-        err = g["err"].median().unstack()
-        stab = g["stable"].mean().unstack()
-        fig = Figure(figsize=(10, 4.2), layout="constrained")
-        ax1, ax2 = fig.subplots(1, 2)
-        for axx, data, title, cmap in ((ax1, err, "median error, stable runs [mm]", "viridis"),
-                                       (ax2, stab, "stable fraction", "RdYlGn")):
-            im = axx.imshow(data.to_numpy(dtype=float).T, origin="lower", aspect="auto",
-                            cmap=cmap, **({"vmin": 0, "vmax": 1} if cmap == "RdYlGn" else {}))
-            axx.set_xticks(range(len(data.index)), [_short(v) for v in data.index],
-                           rotation=45, fontsize=7)
-            axx.set_yticks(range(len(data.columns)), [_short(v) for v in data.columns],
-                           fontsize=7)
-            axx.set_xlabel(a.column)
-            axx.set_ylabel(b.column)
-            axx.set_title(title, fontsize=9)
-            fig.colorbar(im, ax=axx)
-        fig.suptitle(f"{spec.name}: {a.column} x {b.column} (all controllers pooled)",
+        ok = table.assign(err=table["mean_task_mm"].where(table["stable"]), _a=la, _b=lb)
+        ctrls = sorted(ok["controller"].unique())
+        fig = Figure(figsize=(10, 0.6 + 3.6 * len(ctrls)), layout="constrained")
+        axs = np.atleast_2d(fig.subplots(len(ctrls), 2))
+        for row, ctrl in zip(axs, ctrls):
+            g = ok[ok.controller == ctrl].groupby(["_a", "_b"], observed=False)
+            err, stab = g["err"].median().unstack(), g["stable"].mean().unstack()
+            for axx, data, title, cmap in (
+                    (row[0], err, "median error, stable runs [mm]", "viridis"),
+                    (row[1], stab, "stable fraction", "RdYlGn")):
+                im = axx.imshow(data.to_numpy(dtype=float).T, origin="lower", aspect="auto",
+                                cmap=cmap,
+                                **({"vmin": 0, "vmax": 1} if cmap == "RdYlGn" else {}))
+                axx.set_xticks(range(len(data.index)), [_short(v) for v in data.index],
+                               rotation=45, fontsize=7)
+                axx.set_yticks(range(len(data.columns)), [_short(v) for v in data.columns],
+                               fontsize=7)
+                axx.set_xlabel(_axis_label(a))
+                axx.set_ylabel(_axis_label(b))
+                axx.set_title(f"{ctrl.upper()}: {title}", fontsize=9)
+                fig.colorbar(im, ax=axx)
+        fig.suptitle(f"{spec.name}: {a.column} x {b.column} (blank: no stable run)",
                      fontsize=9)
         path = out / f"map-{_safe(a.column)}-{_safe(b.column)}.png"
         fig.savefig(path, dpi=100)
         written.append(path)
     return written
+
+
+_UNITS = {"omega": "rad/s", "payload": "kg"}
+
+
+def _axis_label(a: Axis) -> str:
+    if a.factor:
+        return f"{a.key} (factor on the base value)"
+    unit = _UNITS.get(a.key)
+    return f"{a.key} [{unit}]" if unit else a.key
 
 
 def _short(v) -> str:
