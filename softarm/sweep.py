@@ -1014,6 +1014,8 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
     counter = {"done": n_done}
     if progress:
         progress(n_done, n)
+    if not items and own:
+        engine = Engine("process")       # nothing left to run: no cluster to start
     try:
         if own:
             engine.__enter__()

@@ -43,7 +43,7 @@ def engine_error(exc: Exception, scheduler: str | None) -> click.ClickException:
 @SCHEDULER_OPTION
 @click.option("--workers", default=None, type=click.IntRange(min=1),
               help="Worker processes of the local cluster [default: one per core]; 1 runs "
-                   "in this process.")
+                   "in this process; ignored with --scheduler.")
 @click.option("--resume", is_flag=True,
               help="Keep the runs already in --out (same spec) and run only the others.")
 @click.option("--no-figures", is_flag=True, help="Skip the figures.")
