@@ -966,6 +966,8 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
     done = None
     sidecar_path = out / "sweep.json" if out is not None else None
     if out is not None:
+        if out.exists() and not out.is_dir():
+            raise FileExistsError(f"{out} exists and is not a folder")
         if sidecar_path.is_file():
             try:
                 old = json.loads(sidecar_path.read_text(encoding="utf-8"))

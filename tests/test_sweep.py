@@ -164,6 +164,30 @@ def test_the_docs_spec_parses_and_a_clash_is_refused():
                                       "rig.stiffness[0]": {"factor": [1.1]}}})
 
 
+def test_cli_runs_resumes_and_refuses_to_overwrite(tmp_path):
+    import json
+    import tomli_w
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(tomli_w.dumps({"sweep": {"duration": 3.5},
+                                   "grid": {"omega": [1.0, 3.0]}}))
+    out = tmp_path / "o"
+    args = ["sweep", str(spec), "--out", str(out), "--workers", "1", "--no-figures"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert "runs.parquet (2 runs, 0 kept from before)" in text and "median" in text
+    assert len(pd.read_parquet(out / "runs.parquet")) == 2
+    assert json.loads((out / "sweep.json").read_text())["status"] == "complete"
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 2 and "--resume" in r.output, r.output
+    r = CliRunner().invoke(main, [*args, "--resume"])
+    assert r.exit_code == 0 and "2 kept from before" in " ".join(r.output.split()), r.output
+    (tmp_path / "file").write_text("x")
+    r = CliRunner().invoke(main, ["sweep", str(spec), "--out", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "is a file" in r.output, r.output
+
+
 def test_example_spec_loads():
     spec = load_spec(ROOT / "examples" / "sweep-payload-speed.toml")
     assert spec.n_runs == len(spec.runs()) == 4 * 3 * 2 * 10

@@ -66,6 +66,8 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
     except SweepSpecError as exc:
         raise click.BadParameter(str(exc), param_hint="SPEC.toml") from None
     console = Console()
+    if not console.is_terminal:
+        console = Console(width=120)   # logs and pipes: keep the table's columns whole
     console.print(escape(f"{spec.name}: {spec.n_runs} runs of {spec.duration:g} s "
                          f"({', '.join(a.column for a in spec.axes) or 'no axes'})"))
     try:
@@ -97,5 +99,5 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
     console.print(escape(
         f"wrote {out_dir}/runs.parquet ({len(res.table)} runs, {side['resumed_runs']} kept from "
         f"before), sweep.json, summary.csv, summary-by-axis.csv and "
-        f"{len(side.get('figures', []))} figures in {side['wall_s']:.1f} s on "
+        f"{len(side.get('figures', []))} figures; the runs took {side['wall_s']:.1f} s on "
         f"{eng['workers']} worker(s) ({eng['scheduler']})"))
