@@ -222,6 +222,7 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
     from .outputs import staged_dir
     from .robustness import run_robustness
+    from .sweep import EngineError
 
     out_dir_option_check(out_dir)
     rig_model = _load_rig_option(rig)
@@ -234,7 +235,7 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
-        except (ConnectionError, OSError, TimeoutError) as exc:
+        except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
             raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)

@@ -49,7 +49,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-__all__ = ["Engine", "SweepSpec", "SweepSpecError", "Axis", "load_spec", "run_sweep",
+__all__ = ["Engine", "EngineError", "SweepSpec", "SweepSpecError", "Axis", "load_spec", "run_sweep",
            "SweepResult", "run_seed", "bootstrap_summary", "sweep_runs_per_s",
            "METRIC_COLUMNS"]
 
@@ -65,6 +65,10 @@ _MAX_BATCH_RUN_SECONDS = 200.0
 
 
 # =========================================================================== engine
+class EngineError(RuntimeError):
+    """The cluster cannot run the batches (workers without softarm, a failed batch)."""
+
+
 def _have(module: str) -> bool:
     import importlib.util
 
@@ -146,7 +150,27 @@ class Engine:
             except (OSError, TimeoutError) as exc:
                 raise ConnectionError(f"cannot reach the Dask scheduler at {self.scheduler}: "
                                       f"{exc} (is `dask scheduler` running there?)") from None
+            self._check_workers()
         return self
+
+    def _check_workers(self) -> None:
+        """Every connected worker runs this softarm version (else the tables could differ)."""
+        from ._version import __version__
+
+        def probe():     # local: pickled by value, so it runs where softarm is missing too
+            try:
+                import softarm._version as v
+                return v.__version__
+            except Exception as exc:           # noqa: BLE001 - reported, not raised
+                return f"missing ({type(exc).__name__})"
+
+        bad = {w: v for w, v in self._client.run(probe).items() if v != __version__}
+        if bad:
+            self.close()
+            w, v = next(iter(bad.items()))
+            raise EngineError(f"{len(bad)} worker(s) of {self.scheduler} do not run softarm "
+                              f"{__version__} (e.g. {w}: softarm {v}); install the same "
+                              "version, with the [sweep] extra, on every worker")
 
     def __exit__(self, *exc) -> None:
         self.close()
@@ -210,7 +234,12 @@ class Engine:
         try:
             for f in as_completed(list(futures)):
                 i = futures[f]
-                out[i] = f.result()
+                try:
+                    out[i] = f.result()
+                except ImportError as exc:
+                    raise EngineError(f"a worker cannot import softarm ({exc}); install the "
+                                      "same softarm, with the [sweep] extra, on every "
+                                      "worker") from None
                 f.release()
                 if on_result:
                     on_result(i, out[i])

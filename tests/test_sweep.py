@@ -370,3 +370,12 @@ def test_calibrate_on_the_engine_matches_in_process(cluster):
     assert [r["x"] for r in a.evaluations] == [r["x"] for r in b.evaluations]
     assert [r["loss"] for r in a.evaluations] == [r["loss"] for r in b.evaluations]
     assert len(a.evaluations) == 5
+
+
+def test_workers_of_another_softarm_version_are_refused(cluster, monkeypatch):
+    import softarm._version
+    from softarm.sweep import EngineError
+
+    monkeypatch.setattr(softarm._version, "__version__", "0.0.0-other")
+    with pytest.raises(EngineError, match="do not run softarm 0.0.0-other"):
+        Engine(cluster).__enter__()

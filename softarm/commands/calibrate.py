@@ -57,6 +57,7 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
     from rich.markup import escape
 
     from .. import calibration as cal
+    from ..sweep import EngineError
     from ..cli import _check_duration, _load_rig_option, _progress
 
     if paper == bool(observed):
@@ -87,7 +88,7 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
-    except (ConnectionError, OSError, TimeoutError) as exc:
+    except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
         raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
     written = res.save(out_dir)
     print_result(res, console)

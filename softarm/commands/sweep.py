@@ -59,7 +59,7 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
     from rich.table import Table
 
     from ..cli import _progress
-    from ..sweep import SweepSpecError, load_spec, run_sweep
+    from ..sweep import EngineError, SweepSpecError, load_spec, run_sweep
 
     try:
         spec = load_spec(spec_path)
@@ -78,7 +78,7 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
                             progress=lambda d, t: bar.update(task, completed=d))
     except (FileExistsError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--out") from None
-    except (ConnectionError, OSError, TimeoutError) as exc:
+    except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
         raise engine_error(exc, scheduler) from None
     overall = res.summary(n_resamples=1000)["overall"]
     t = Table(title=escape("mean task-space L2 error after the transient [mm], stable runs; "
