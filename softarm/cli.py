@@ -212,7 +212,8 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
               help="Relative half-width of the uniform parameter factors (0 .. 0.9).")
 @click.option("--duration", default=10.0, show_default=True, type=DURATION, help=DURATION_HELP)
 @click.option("--seed", default=0, show_default=True, type=SEED, help="Random seed.")
-@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
+              help="Worker processes of the local Dask cluster (1: in this process).")
 @click.option("--rig", "rig", default="paper-rig", show_default=True)
 @click.option("--out", "out_dir", default="robustness-out", show_default=True,
               type=click.Path(file_okay=False))
