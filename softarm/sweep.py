@@ -51,7 +51,7 @@ import numpy as np
 
 __all__ = ["Engine", "EngineError", "SweepSpec", "SweepSpecError", "Axis", "load_spec", "run_sweep",
            "SweepResult", "run_seed", "bootstrap_summary", "sweep_runs_per_s",
-           "METRIC_COLUMNS"]
+           "METRIC_COLUMNS", "run_row", "write_figures"]
 
 #: metric columns of a sweep table, in order (mm unless the name says otherwise)
 METRIC_COLUMNS = ("mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
