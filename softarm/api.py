@@ -726,7 +726,8 @@ def validate_kinematics(log, *, rig=None, delay: float | None = None) -> Kinemat
 def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool = True,
                    samples: int = 20, spread: float = 0.1, duration: float = 10.0,
                    seed: int = 0, jobs: int = 1, rig="paper-rig", model=None,
-                   controllers=("ap", "pdfl"), progress: Callable[[], None] | None = None):
+                   controllers=("ap", "pdfl"), progress: Callable[[], None] | None = None,
+                   scheduler: str | None = None):
     """Monte-Carlo robustness (``softarm robustness``): every controller on many sampled rigs.
 
     Each sample scales the rig's stiffness, damping, mass, inertia, piston area and regulator
@@ -750,7 +751,7 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
     seed : int
         Seeds the rig draws (and the runs: rig i uses ``seed + i``).
     jobs : int
-        Worker processes.
+        Worker processes of the local Dask cluster (1 = in this process).
     rig : str, Path or RigModel
         The base rig.
     model : str, Path or Arm, optional
@@ -759,6 +760,8 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
         Controllers to compare.
     progress : callable, optional
         Called with no argument after each run.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler to run on (see docs/sweeps.md).
 
     Returns
     -------
@@ -780,7 +783,8 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
     try:
         return _run(omega=omega, payload_kg=payload_kg, loose=bool(loose), samples=int(samples),
                     spread=spread, rig=rig_model, model=arm, duration=duration, seed=seed,
-                    jobs=jobs, controllers=tuple(controllers), progress=progress)
+                    jobs=jobs, controllers=tuple(controllers), progress=progress,
+                    scheduler=scheduler)
     except ValueError as exc:
         raise ValueError(f"cannot simulate on rig {_rig_text(rig)!r}: {exc}") from None
 

@@ -51,6 +51,14 @@ UNITS = {
     "identify_60s_nfev": "model simulations (function evaluations) of that fit",
     "identify_60s_njev": "Jacobian evaluations of that fit",
     "simulate_60s_s": "s, one model simulation of the 60 s log",
+    "sweep_runs_per_s": "runs per wall s on the local Dask cluster (10 s runs, AP, 3 rad/s)",
+    "closed_loop_runs_per_s": "runs per wall s of the same runs in one process (one core)",
+    "sweep_speedup": "sweep_runs_per_s over closed_loop_runs_per_s",
+    "sweep_workers": "worker processes of the local cluster",
+    "sweep_cpu_s_per_run": "s CPU per run on the engine (workers)",
+    "sweep_client_cpu_s_per_run": "s CPU per run of the client process",
+    "closed_loop_cpu_s_per_run": "s CPU per run in one process",
+    "sweep_cpu_efficiency": "closed_loop_cpu_s_per_run over sweep_cpu_s_per_run",
 }
 
 
@@ -251,6 +259,13 @@ def bench_paper(quick: bool = False) -> dict:
     # the CLI process and any processes it started (reaped children: RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {"paper_warm_s": wall, "paper_warm_cpu_s": cpu, "paper_output_mb": size / 1e6}
+
+
+@benchmark("sweep", "the sweep engine on a local Dask cluster (one worker per core): 10 s runs "
+           "at 3 rad/s, AP, loose 0.5 kg, against one core's closed-loop rate")
+def bench_sweep(quick: bool = False) -> dict:
+    from .sweep import sweep_runs_per_s
+    return sweep_runs_per_s(quick=quick)
 
 
 @benchmark("identification", "identify m, K, D, Bouc-Wen from 60 s of 1 kHz chirp data")

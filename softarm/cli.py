@@ -11,6 +11,7 @@ import click
 from ._version import __version__
 from .commands._options import (DURATION, DURATION_HELP, MAX_DURATION_S, OMEGA, PAYLOAD, SEED,
                                 SPREAD, TRANSIENT_S, out_dir_option_check)
+from .commands.sweep import SCHEDULER_OPTION
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -210,14 +211,18 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
               help="Relative half-width of the uniform parameter factors (0 .. 0.9).")
 @click.option("--duration", default=10.0, show_default=True, type=DURATION, help=DURATION_HELP)
 @click.option("--seed", default=0, show_default=True, type=SEED, help="Random seed.")
-@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
+              help="Worker processes of the local Dask cluster (1: in this process).")
 @click.option("--rig", "rig", default="paper-rig", show_default=True)
 @click.option("--out", "out_dir", default="robustness-out", show_default=True,
               type=click.Path(file_okay=False))
-def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir):
+@SCHEDULER_OPTION
+def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, rig, out_dir,
+               scheduler):
     """Monte-Carlo robustness: AP and PDFL on many rigs drawn around a preset."""
     from .api import run_robustness
     from .outputs import staged_dir
+    from .sweep import EngineError
 
     out_dir_option_check(out_dir)
     _load_rig_option(rig)
@@ -226,15 +231,18 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
         try:
             res = run_robustness(omega=omega, payload_kg=payload_kg, loose=loose,
                                  samples=samples, spread=spread, rig=rig,
-                                 duration=duration, seed=seed, jobs=jobs,
+                                 duration=duration, seed=seed, jobs=jobs, scheduler=scheduler,
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
+        except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
+            raise click.ClickException(
+                f"sweep engine ({scheduler or 'local cluster'}): {exc}") from None
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
     _print_robustness(res.summary())
-    click.echo(f"wrote {out_dir}/robustness.csv, robustness-summary.csv, robustness.json, "
-               "robustness.png")
+    click.echo(f"wrote {out_dir}/robustness.csv, robustness.parquet, robustness-summary.csv, "
+               "robustness.json, robustness.png")
 
 
 def _print_robustness(summary) -> None:
@@ -269,9 +277,10 @@ def _register_commands() -> None:
     from .commands.excite import excite
     from .commands.identify import identify
     from .commands.rig import rig, run
+    from .commands.sweep import sweep
     from .commands.validate import validate_kinematics
 
-    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate):
+    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate, sweep):
         main.add_command(cmd)
 
 
