@@ -148,24 +148,30 @@ def test_area_ratio_scales_each_actuators_force():
     assert np.max(np.abs(r)) < 1e-9
 
 
-def test_friction_force_in_the_plant():
-    rig = RigModel.preset("nominal")
-    fric = rig.replace(actuator=Actuator(friction_coulomb=2.0, friction_viscous=5.0,
-                                         friction_velocity=1e-3))
+def _extra_force(rig, other, q, qd):
+    """The generalised force [N] that `other`'s actuator table adds to `rig`'s plant at
+    (q, qd): M (qdd_other - qdd_rig), from the plant's own RHS."""
     x = np.zeros(NX)
-    x[0:3] = [0.01, 0.012, 0.011]
-    x[3:6] = [0.02, -0.01, 0.0]
+    x[0:3] = q
+    x[3:6] = qd
     x[9:12] = 1e5
     ws = plant_workspace()
     out = []
-    for r in (rig, fric):
+    for r in (rig, other):
         dx = np.zeros(NX)
         plant_rhs(r.arm.vector, r.regulator.vector, r.actuator.vector, Payload.none().vector,
                   x, x[9:12], np.zeros(3), dx, ws)
         out.append(dx[3:6].copy())
-    m = rig.arm.mass_matrix(x[0:3])
-    f = m @ (out[1] - out[0])
-    want = -(2.0 * np.tanh(x[3:6] / 1e-3) + 5.0 * x[3:6])
+    return rig.arm.mass_matrix(x[0:3]) @ (out[1] - out[0])
+
+
+def test_friction_force_in_the_plant():
+    rig = RigModel.preset("nominal")
+    fric = rig.replace(actuator=Actuator(friction_coulomb=2.0, friction_viscous=5.0,
+                                         friction_velocity=1e-3))
+    qd = np.array([0.02, -0.01, 0.0])
+    f = _extra_force(rig, fric, [0.01, 0.012, 0.011], qd)
+    want = -(2.0 * np.tanh(qd / 1e-3) + 5.0 * qd)
     assert np.allclose(f, want, rtol=1e-9, atol=1e-9)
 
 
@@ -173,19 +179,9 @@ def test_strain_stiffening_force_in_the_plant():
     # the extra elastic force of a stiffening actuator: -K_i kappa l_i |l_i|, nothing else
     rig = RigModel.preset("nominal")
     stiff = rig.replace(actuator=Actuator(strain_stiffening=8.0))
-    x = np.zeros(NX)
-    x[0:3] = [0.03, -0.012, 0.011]
-    x[3:6] = [0.02, -0.01, 0.0]
-    x[9:12] = 1e5
-    ws = plant_workspace()
-    out = []
-    for r in (rig, stiff):
-        dx = np.zeros(NX)
-        plant_rhs(r.arm.vector, r.regulator.vector, r.actuator.vector, Payload.none().vector,
-                  x, x[9:12], np.zeros(3), dx, ws)
-        out.append(dx[3:6].copy())
-    f = rig.arm.mass_matrix(x[0:3]) @ (out[1] - out[0])
-    want = -np.asarray(rig.arm.stiffness) * 8.0 * x[0:3] * np.abs(x[0:3])
+    q = np.array([0.03, -0.012, 0.011])
+    f = _extra_force(rig, stiff, q, [0.02, -0.01, 0.0])
+    want = -np.asarray(rig.arm.stiffness) * 8.0 * q * np.abs(q)
     assert np.allclose(f, want, rtol=1e-9, atol=1e-9)
 
 
