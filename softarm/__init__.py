@@ -8,13 +8,13 @@ to run the same controllers on real hardware.
 from ._version import __version__
 
 __all__ = ["Arm", "MultiSectionArm", "__version__", "paper", "track", "excite", "identify",
-           "validate_kinematics", "run_robustness", "calibrate", "animate_run", "serve_sim",
-           "rig_run", "load_model"]
+           "validate_kinematics", "run_robustness", "run_sweep", "calibrate", "animate_run",
+           "serve_sim", "rig_run", "load_model"]
 
 #: the Python API (`softarm.api`), one function per command, imported on first use so that
 #: ``import softarm`` stays cheap
 _API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
-        "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
+        "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
 #: the model classes, likewise imported on first use (PEP 562): ``import softarm`` and
 #: ``softarm --help`` load neither numba nor the model until something needs them
 _LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection"}

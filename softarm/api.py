@@ -789,6 +789,41 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
         raise ValueError(f"cannot simulate on rig {_rig_text(rig)!r}: {exc}") from None
 
 
+# --------------------------------------------------------------------------- sweeps
+def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | None = None,
+              resume: bool = False, figures: bool = True, progress=None):
+    """A sweep on the Dask engine (``softarm sweep``; see `softarm.sweep.run_sweep` and
+    ``docs/sweeps.md``).
+
+    Parameters
+    ----------
+    spec : str, Path, dict or SweepSpec
+        A spec file (TOML), the same content as a dict, or a `SweepSpec`.
+    out : str or Path, optional
+        Output folder (None: nothing written until ``.save(dir)``).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler (default: a local cluster).
+    workers : int, optional
+        Worker processes of the local cluster (default one per core; 1 = in this process).
+    resume, figures, progress
+        As `softarm.sweep.run_sweep`.
+
+    Returns
+    -------
+    SweepResult
+        ``to_pandas()`` (one row per run), ``summary()`` (bootstrap CIs), ``plot()``,
+        ``save(dir)``.
+    """
+    from .sweep import SweepSpec, run_sweep as _run
+
+    if isinstance(spec, dict):
+        spec = SweepSpec.from_dict(spec, source="spec (dict)")
+    if workers is not None:
+        workers = _check_jobs(workers)
+    return _run(spec, out, scheduler=scheduler, workers=workers, resume=bool(resume),
+                figures=bool(figures), progress=progress)
+
+
 # --------------------------------------------------------------------------- calibration
 def calibrate(observed="paper", **options):
     """Fit a digital twin of a rig to an observed Table II (``softarm calibrate``).

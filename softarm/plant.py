@@ -488,8 +488,8 @@ def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
 def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndarray]:
     """Plant state (NX,) at rest at elongations q0 (3,) and the pressures (3,) [Pa] holding it.
 
-    The pressures balance K q0 (1 + kappa |q0|) + G(q0) - J_c^T m_p g (payload hanging still,
-    kappa the actuators' strain stiffening); they are not
+    The pressures balance ``K q0 (1 + kappa |q0|) + G(q0) - J_c^T m_p g`` (payload hanging
+    still, kappa the actuators' strain stiffening); they are not
     clipped, so a pose the regulators cannot hold is visible in the returned pressures.
     """
     arm = rig.arm

@@ -49,9 +49,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-__all__ = ["Engine", "EngineError", "SweepSpec", "SweepSpecError", "Axis", "load_spec", "run_sweep",
-           "SweepResult", "run_seed", "bootstrap_summary", "sweep_runs_per_s",
-           "METRIC_COLUMNS", "run_row", "write_figures"]
+__all__ = ["Engine", "EngineError", "SweepSpec", "SweepSpecError", "Axis", "load_spec",
+           "run_sweep", "SweepResult", "run_seed", "bootstrap_summary", "sweep_runs_per_s",
+           "METRIC_COLUMNS", "run_row", "write_figures", "sweep_figures"]
 
 #: metric columns of a sweep table, in order (mm unless the name says otherwise)
 METRIC_COLUMNS = ("mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
@@ -887,6 +887,25 @@ class SweepResult:
         return bootstrap_summary(self.table, self.spec, seed=self.spec.seed,
                                  n_resamples=n_resamples)
 
+    def to_pandas(self):
+        """The table: one row per run (a copy)."""
+        return self.table.copy()
+
+    def plot(self):
+        """Error and stability against the first swept axis (a matplotlib Figure; all the
+        figures: `sweep_figures`)."""
+        figs = sweep_figures(self)
+        if not figs:
+            raise ValueError("this sweep has no axis other than the controller to plot against")
+        return figs[0][1]
+
+    def save(self, directory) -> Path:
+        """Write the sweep's files (as `run_sweep` with `out`) into directory; returns it."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        _write_outputs(self, d)
+        return d
+
 
 def _batch_size(spec: SweepSpec, n: int, workers: int) -> int:
     if spec.batch_size:
@@ -1082,17 +1101,24 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
                    batch_size=bs, stable_runs=int(table["stable"].sum()))
     result = SweepResult(table=table, spec=spec, out=out, sidecar=sidecar)
     if out is not None:
+        # the whole table on disk before its parts are removed (a crash loses nothing)
         _write_parquet(table, out / "runs.parquet")
         for p in (out / "parts").glob("*.parquet"):
             p.unlink()
         (out / "parts").rmdir()
-        summ = result.summary()
-        summ["overall"].to_csv(out / "summary.csv", index=False)
-        summ["by_axis"].to_csv(out / "summary-by-axis.csv", index=False)
-        if figures:
-            sidecar["figures"] = [p.name for p in write_figures(result, out, summ["by_axis"])]
-        sidecar_path.write_text(json.dumps(sidecar, indent=2, default=str))
+        _write_outputs(result, out, figures)
     return result
+
+
+def _write_outputs(result: SweepResult, out: Path, figures: bool = True) -> None:
+    """runs.parquet, summary.csv, summary-by-axis.csv, the figures and sweep.json in out."""
+    _write_parquet(result.table, out / "runs.parquet")
+    summ = result.summary()
+    summ["overall"].to_csv(out / "summary.csv", index=False)
+    summ["by_axis"].to_csv(out / "summary-by-axis.csv", index=False)
+    if figures:
+        result.sidecar["figures"] = [p.name for p in write_figures(result, out, summ["by_axis"])]
+    (out / "sweep.json").write_text(json.dumps(result.sidecar, indent=2, default=str))
 
 
 def _typed(df):
@@ -1209,6 +1235,16 @@ def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
     first two numeric axes (``map-A-B.png``: median error and stable fraction per cell).
 
     `by_axis` is `bootstrap_summary`'s ``"by_axis"`` table (computed if not given)."""
+    written = []
+    for name, fig in sweep_figures(result, by_axis):
+        path = Path(out) / name
+        fig.savefig(path, dpi=100)
+        written.append(path)
+    return written
+
+
+def sweep_figures(result: SweepResult, by_axis=None) -> list:
+    """The figures of `write_figures` as (file name, matplotlib Figure) pairs."""
     from matplotlib.figure import Figure
 
     spec, table = result.spec, result.table
@@ -1245,9 +1281,7 @@ def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
             axx.grid(alpha=0.3)
             axx.legend(fontsize=8)
         fig.suptitle(f"{spec.name}: {len(table)} runs; bars: 95 % bootstrap CI", fontsize=9)
-        path = out / f"error-vs-{_safe(a.column)}.png"
-        fig.savefig(path, dpi=100)
-        written.append(path)
+        written.append((f"error-vs-{_safe(a.column)}.png", fig))
     num = [a for a in spec.axes if a.numeric]
     if len(num) >= 2:
         a, b = num[0], num[1]
@@ -1276,9 +1310,7 @@ def write_figures(result: SweepResult, out: Path, by_axis=None) -> list[Path]:
                 fig.colorbar(im, ax=axx)
         fig.suptitle(f"{spec.name}: {a.column} x {b.column} (blank: no stable run)",
                      fontsize=9)
-        path = out / f"map-{_safe(a.column)}-{_safe(b.column)}.png"
-        fig.savefig(path, dpi=100)
-        written.append(path)
+        written.append((f"map-{_safe(a.column)}-{_safe(b.column)}.png", fig))
     return written
 
 

@@ -37,6 +37,8 @@ EXPECTED = {
     "`softarm validate-kinematics`": ["chirp-kinematics/kinematic_validation.json",
                                       "chirp-kinematics/kinematic_validation.png"],
     "`softarm robustness`": ["robustness-out/robustness.csv", "robustness-out/robustness.png"],
+    "`softarm sweep`": ["sweep-out/runs.parquet", "sweep-out/sweep.json",
+                        "sweep-out/error-vs-omega.png"],
     "`softarm calibrate`": ["calib-out/calibrated.toml", "calib-out/report.html"],
     "`softarm animate`": ["pdfl.gif"],
     "`softarm rig serve --sim` and `softarm run`": ["rig-out/timing.json",
