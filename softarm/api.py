@@ -224,8 +224,21 @@ class StudyResult:
                            save_runs=save_runs, log_format=log_format)
 
 
+class _OneRun:
+    """`stable` and `message` of a result that wraps one simulated run (``self.run``)."""
+
+    @property
+    def stable(self) -> bool:
+        """False if the run diverged (its log is kept up to there)."""
+        return self.run.stable
+
+    @property
+    def message(self) -> str:
+        return self.run.message
+
+
 @dataclass(eq=False)
-class TrackResult(StudyResult):
+class TrackResult(_OneRun, StudyResult):
     """One tracking run (`track`): a one-run study whose table is the run's ticks.
 
     ``save`` writes what ``softarm track`` writes (the study's files for one run);
@@ -241,15 +254,6 @@ class TrackResult(StudyResult):
     @property
     def label(self) -> str:
         return self.run.label
-
-    @property
-    def stable(self) -> bool:
-        """False if the run diverged (its log is kept up to there)."""
-        return self.run.stable
-
-    @property
-    def message(self) -> str:
-        return self.run.message
 
     def metrics(self) -> dict:
         """The run's error statistics (`softarm.metrics.tracking_metrics`; errors in mm)."""
@@ -371,7 +375,7 @@ def track(controller: str = "ap", *, omega: float = 1.0, payload_kg: float = 0.0
 
 # --------------------------------------------------------------------------- excitation
 @dataclass(eq=False)
-class ExcitationResult:
+class ExcitationResult(_OneRun):
     """An excitation experiment on the simulated rig (`excite`): its log, ready to identify.
 
     Attributes
@@ -392,14 +396,6 @@ class ExcitationResult:
     programme: Any
     rig: Any
 
-    @property
-    def stable(self) -> bool:
-        """False if the simulated rig diverged (the log stops there)."""
-        return self.run.stable
-
-    @property
-    def message(self) -> str:
-        return self.run.message
 
     @property
     def camera_frames(self) -> int:
