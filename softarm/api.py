@@ -539,7 +539,7 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
         if available < 1:
             raise ValueError(
                 f"no harmonic of 1/duration = {1 / duration:g} Hz lies in {f0:g}-{f1:g} Hz; "
-                "lengthen --duration or widen --f0/--f1")
+                "lengthen duration (--duration) or widen f0/f1 (--f0/--f1)")
         params["n_tones"] = min(20, available)
     prog = Programme(kind=kind, actuators="all" if actuator == "all" else int(actuator),
                      offset=offset_kpa * 1e3, amplitude=amplitude_kpa * 1e3,
@@ -547,7 +547,7 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
                      duration=duration, sample_rate=rate, seed=seed, params=params)
     t, p = prog.sample()
     if t.size < 2:
-        raise ValueError(f"--duration {duration:g} s at --rate {rate:g} Hz gives "
+        raise ValueError(f"duration {duration:g} s at rate {rate:g} Hz gives "
                          f"{t.size} sample(s); need at least 2")
     try:
         res = simulate_open_loop(rig_model, t, p, seed=seed)
@@ -813,7 +813,7 @@ def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | No
     from .sweep import SweepSpec, run_sweep as _run
 
     if isinstance(spec, dict):
-        spec = SweepSpec.from_dict(spec, source="spec (dict)")
+        spec = SweepSpec.from_dict(spec, source="spec")
     if workers is not None:
         workers = _check_jobs(workers)
     return _run(spec, out, scheduler=scheduler, workers=workers, resume=bool(resume),

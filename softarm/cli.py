@@ -235,6 +235,9 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
+        except ImportError as exc:
+            raise click.ClickException(f"the sweep engine needs the [sweep] extra "
+                                       f"(pip install 'softarm[sweep]'): {exc}") from None
         except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
             raise click.ClickException(
                 f"sweep engine ({scheduler or 'local cluster'}): {exc}") from None

@@ -40,6 +40,7 @@ import json
 import math
 import os
 import re
+import shutil
 import time
 import uuid
 import warnings
@@ -240,6 +241,9 @@ class Engine:
                     raise EngineError(f"a worker cannot import softarm ({exc}); install the "
                                       "same softarm, with the [sweep] extra, on every "
                                       "worker") from None
+                except Exception as exc:   # noqa: BLE001 - any failure of a batch, named
+                    raise EngineError(f"batch {i} failed on a worker: {type(exc).__name__}: "
+                                      f"{exc}") from None
                 f.release()
                 if on_result:
                     on_result(i, out[i])
@@ -550,6 +554,17 @@ class SweepSpec:
         return hashlib.sha256(json.dumps(self.data, sort_keys=True).encode()).hexdigest()
 
 
+def _inputs_digest(spec: "SweepSpec") -> str:
+    """SHA-256 of the loaded base rig and model (a rig file edited between an interrupted
+    sweep and its resume must not go unnoticed: the spec holds only its name)."""
+    from .plant import RigModel, load_rig
+
+    rig = load_rig(spec.rig).to_dict()
+    model = RigModel.preset(spec.model).arm.to_dict()
+    blob = json.dumps({"rig": rig, "model": model}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def _hint(key: str, known) -> str:
     close = difflib.get_close_matches(str(key), sorted(known), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
@@ -656,6 +671,11 @@ def _grid_axis(key: str, raw, where: str, base) -> Axis:
         values = (raw,)
     if len(set(map(repr, values))) != len(values):
         raise SweepSpecError(f"{where}: a value is listed twice ({list(values)})")
+    if key in _SCENARIO_KEYS:
+        norm = [_scenario_value(key, v, where) for v in values]
+        if len(set(map(repr, norm))) != len(norm):
+            raise SweepSpecError(f"{where}: a value is listed twice ({list(values)} is "
+                                 f"{norm})")
     out = []
     for v in values:
         if key in _SCENARIO_KEYS:
@@ -957,8 +977,21 @@ def _read_done(out: Path):
 
 def _write_parquet(df, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    df.to_parquet(tmp, index=False)
-    os.replace(tmp, path)           # atomic: a part is complete or absent
+    try:
+        df.to_parquet(tmp, index=False)
+        os.replace(tmp, path)       # atomic: a part is complete or absent
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_json(obj, path: Path) -> None:
+    """sweep.json atomically (a crash leaves the old file or the new one, never half)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, default=str))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
@@ -1017,17 +1050,26 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
         if out.exists() and not out.is_dir():
             raise FileExistsError(f"{out} exists and is not a folder")
         if sidecar_path.is_file():
-            try:
-                old = json.loads(sidecar_path.read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                old = {}
             if not resume:
                 raise FileExistsError(f"{out} already holds a sweep ({sidecar_path.name}); "
                                       "resume it (--resume) or choose another --out")
+            try:
+                old = json.loads(sidecar_path.read_text(encoding="utf-8"))
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"cannot resume {out}: {sidecar_path.name} is unreadable "
+                                 f"({exc}); its finished parts are in {out / 'parts'}") from None
             if old.get("spec_sha256") != spec.digest():
                 raise ValueError(f"cannot resume {out}: it holds a different sweep (its spec "
                                  f"{old.get('spec_source', '?')} differs from {spec.source}); "
                                  "choose another --out")
+            for what, now in (("rig and model", _inputs_digest(spec)),
+                              ("softarm version", _versions().get("softarm"))):
+                key = "inputs_sha256" if what == "rig and model" else None
+                was = old.get(key) if key else old.get("versions", {}).get("softarm")
+                if was is not None and was != now:
+                    raise ValueError(f"cannot resume {out}: the {what} changed since it "
+                                     f"started ({was} -> {now}); the table would mix both; "
+                                     "choose another --out")
             done = _read_done(out)
         elif out.exists() and any(out.iterdir()):
             raise FileExistsError(f"{out} exists, is not empty and holds no sweep; choose a new "
@@ -1037,6 +1079,7 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
     n_done = 0 if done is None else len(done)
     sidecar = {"kind": "softarm sweep", "name": spec.name, "spec": spec.data,
                "spec_source": spec.source, "spec_sha256": spec.digest(),
+               "inputs_sha256": _inputs_digest(spec) if out is not None else None,
                "seeds": {"sweep_seed": spec.seed,
                          "run_seed": "SeedSequence([sweep_seed, run]).generate_state(1)[0]; "
                                      "column seed",
@@ -1045,7 +1088,7 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
     if out is not None:
         from .outputs import MARKER
         (out / MARKER).write_text("softarm sweep\n")
-        sidecar_path.write_text(json.dumps(sidecar, indent=2, default=str))
+        _write_json(sidecar, sidecar_path)
 
     base = load_rig(spec.rig)
     model = RigModel.preset(spec.model).arm
@@ -1103,9 +1146,7 @@ def run_sweep(spec: SweepSpec | str | Path, out: str | Path | None = None, *,
     if out is not None:
         # the whole table on disk before its parts are removed (a crash loses nothing)
         _write_parquet(table, out / "runs.parquet")
-        for p in (out / "parts").glob("*.parquet"):
-            p.unlink()
-        (out / "parts").rmdir()
+        shutil.rmtree(out / "parts")     # parts and any temp file a killed write left
         _write_outputs(result, out, figures)
     return result
 
@@ -1118,7 +1159,7 @@ def _write_outputs(result: SweepResult, out: Path, figures: bool = True) -> None
     summ["by_axis"].to_csv(out / "summary-by-axis.csv", index=False)
     if figures:
         result.sidecar["figures"] = [p.name for p in write_figures(result, out, summ["by_axis"])]
-    (out / "sweep.json").write_text(json.dumps(result.sidecar, indent=2, default=str))
+    _write_json(result.sidecar, out / "sweep.json")
 
 
 def _typed(df):

@@ -31,7 +31,7 @@ def test_docs_site_builds_with_warnings_as_errors(tmp_path):
     # numpydoc rendered the API's parameter tables, and every command's function is there
     assert 'id="softarm.api.paper"' in ref and "Parameters" in ref
     for name in ("track", "excite", "identify", "validate_kinematics", "run_robustness",
-                 "calibrate", "animate_run", "serve_sim", "rig_run"):
+                 "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model"):
         assert f'id="softarm.api.{name}"' in ref, name
 
 

@@ -311,6 +311,52 @@ def test_resume_after_an_interrupted_sweep_gives_the_same_table(reference, tmp_p
         run_sweep(_spec(seed=8), out, workers=1, resume=True)
 
 
+def test_resume_survives_a_write_killed_midway_and_refuses_a_changed_rig(reference, tmp_path):
+    # a part whose write was killed leaves parts/X.parquet.tmp: the resume still completes
+    # and leaves no parts/ behind; a damaged sweep.json is named, not taken for another sweep;
+    # a rig file edited between the stop and the resume is refused (the table would mix rigs)
+    import json
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(done, total):
+        if done >= 6:
+            raise Stop
+
+    out = tmp_path / "r"
+    with pytest.raises(Stop):
+        run_sweep(_spec(), out, workers=1, progress=interrupt, figures=False)
+    (out / "parts" / "runs-99.parquet.tmp").write_bytes(b"PAR1 half a file")
+    res = run_sweep(_spec(), out, workers=1, resume=True, figures=False)
+    pd.testing.assert_frame_equal(res.table, reference, check_exact=True)
+    assert not (out / "parts").exists()
+    assert json.loads((out / "sweep.json").read_text())["status"] == "complete"
+
+    bad = tmp_path / "bad"
+    with pytest.raises(Stop):
+        run_sweep(_spec(), bad, workers=1, progress=interrupt, figures=False)
+    (bad / "sweep.json").write_text('{"kind": "softarm sw')
+    with pytest.raises(ValueError, match="sweep.json is unreadable"):
+        run_sweep(_spec(), bad, workers=1, resume=True, figures=False)
+
+    rig = tmp_path / "my-rig.toml"
+    rig.write_text('base = "paper-rig"\nmass = 1.3\n')
+    moved = tmp_path / "moved"
+    with pytest.raises(Stop):
+        run_sweep(_spec(rig=str(rig)), moved, workers=1, progress=interrupt, figures=False)
+    rig.write_text('base = "paper-rig"\nmass = 1.4\n')
+    with pytest.raises(ValueError, match="rig and model changed"):
+        run_sweep(_spec(rig=str(rig)), moved, workers=1, resume=True, figures=False)
+
+
+def test_grid_values_equal_after_normalising_are_refused():
+    d = {k: dict(v) for k, v in SPEC.items()}
+    d["grid"] = {**d.get("grid", {}), "controller": ["ap", "AP"]}
+    with pytest.raises(SweepSpecError, match="listed twice"):
+        SweepSpec.from_dict(d)
+
+
 def test_a_killed_worker_loses_nothing(reference):
     addr, procs = _start_cluster(2)
     try:

@@ -88,6 +88,9 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
+    except ImportError as exc:
+        raise click.ClickException(f"the sweep engine needs the [sweep] extra "
+                                   f"(pip install 'softarm[sweep]'): {exc}") from None
     except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
         raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
     written = res.save(out_dir)

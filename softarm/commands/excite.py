@@ -66,9 +66,9 @@ def excite(signal, actuator, offset, amplitude, f0, f1, duration, rate, rig_spec
                              camera=camera, options=dict(click.get_current_context().params))
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
-    csv_path, json_path = res.log.write(out)
+    written = [p for p in res.log.write(out) if p is not None]
     what = f"{signal} on actuator{'s 1-3' if actuator == 'all' else ' ' + actuator}"
-    click.echo(f"wrote {csv_path} and {json_path}: {len(res.run.t)} samples at {rate:g} Hz, "
+    click.echo(f"wrote {' and '.join(map(str, written))}: {len(res.run.t)} samples at {rate:g} Hz, "
                f"{what}, {offset:g} ± {amplitude:g} kPa, rig {res.rig.name}, seed {seed}"
                + (f", {res.camera_frames} tracker frames" if camera else ""))
     if not res.stable:

@@ -78,7 +78,14 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
                             progress=lambda d, t: bar.update(task, completed=d))
     except (FileExistsError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--out") from None
-    except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
+    except ImportError as exc:
+        raise click.ClickException(f"the sweep engine needs the [sweep] extra "
+                                   f"(pip install 'softarm[sweep]'): {exc}") from None
+    except OSError as exc:
+        if getattr(exc, "filename", None):      # a file or folder, not the network
+            raise click.ClickException(f"{exc.filename}: {exc.strerror or exc}") from None
+        raise engine_error(exc, scheduler) from None
+    except (ConnectionError, TimeoutError, EngineError) as exc:
         raise engine_error(exc, scheduler) from None
     overall = res.summary(n_resamples=1000)["overall"]
     t = Table(title=escape("mean task-space L2 error after the transient [mm], stable runs; "
