@@ -40,7 +40,7 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
-           "calibrate", "animate_run", "serve_sim", "rig_run", "load_model", "StudyResult",
+           "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model", "StudyResult",
            "TrackResult", "ExcitationResult", "KinematicsResult", "RigRunResult",
            "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES", "SIGNALS"]
 

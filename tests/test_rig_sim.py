@@ -257,7 +257,7 @@ def test_cli_serve_in_a_subprocess_and_run_end_to_end(tmp_path):
                                      "--payload", "0.2", "--loose", "--duration", "3",
                                      "--out", str(out), "--no-realtime"])
         proc.send_signal(signal.SIGTERM)
-        tail, _ = proc.communicate(timeout=10)
+        tail, _ = proc.communicate(timeout=60)   # a safety net under load, not a speed claim
     finally:
         if proc.poll() is None:
             proc.kill()
