@@ -10,7 +10,7 @@ import click
 
 from ._version import __version__
 from .commands._options import (DURATION, DURATION_HELP, MAX_DURATION_S, OMEGA, PAYLOAD, SEED,
-                                SPREAD, TRANSIENT_S, out_dir_option_check)
+                                SPREAD, TRANSIENT_S, engine_error, out_dir_option_check)
 from .commands.sweep import SCHEDULER_OPTION
 
 
@@ -235,12 +235,8 @@ def robustness(omega, payload_kg, loose, samples, spread, duration, seed, jobs, 
                                  progress=lambda: bar.advance(task))
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
-        except ImportError as exc:
-            raise click.ClickException(f"the sweep engine needs the [sweep] extra "
-                                       f"(pip install 'softarm[sweep]'): {exc}") from None
-        except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
-            raise click.ClickException(
-                f"sweep engine ({scheduler or 'local cluster'}): {exc}") from None
+        except (ImportError, ConnectionError, OSError, TimeoutError, EngineError) as exc:
+            raise engine_error(exc, scheduler) from None
     with staged_dir(out_dir, "softarm robustness") as stage:
         res.save(stage)
     _print_robustness(res.summary())

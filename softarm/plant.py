@@ -396,13 +396,12 @@ def rk4_step(arm, reg, act, pay, x, p_set, f_tip, dt, ws):
 
 
 def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
-                       q0=None, area_ratio=(1.0, 1.0, 1.0),
-                       actuator: Actuator | None = None) -> np.ndarray:
+                       q0=None, actuator: Actuator | None = None) -> np.ndarray:
     """Elongations q (3,) [m] at rest under constant pressures (3,) [Pa] (and a payload).
 
-    Solves K q + G(q) = A_eff a_i p + J_c^T m_p g (a_i = `area_ratio`, hysteresis at zero;
-    with an `actuator`, its area ratios and strain stiffening instead)
-    by Newton's method with a finite-difference Jacobian, in compiled code
+    Solves ``K q (1 + kappa |q|) + G(q) = A_eff a_i p + J_c^T m_p g`` with the area ratios
+    a_i and strain stiffening kappa of `actuator` (default the model's: a_i = 1, kappa = 0)
+    and the hysteresis at zero, by Newton's method with a finite-difference Jacobian, in compiled code
     (:func:`equilibrium`, which identification's model shares).
 
     Raises
@@ -410,12 +409,9 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
     ValueError
         If it does not converge (no equilibrium within the arm's length), naming the pressures.
     """
-    if actuator is not None and tuple(area_ratio) != (1.0, 1.0, 1.0):
-        raise ValueError("static_equilibrium: give area_ratio or actuator (whose area_ratio is "
-                         "used), not both")
     p = np.ascontiguousarray(np.asarray(pressures, dtype=float) * np.ones(3))
     q = np.zeros(3) if q0 is None else np.array(q0, dtype=float)
-    act = (actuator if actuator is not None else Actuator(area_ratio=tuple(area_ratio))).vector
+    act = (actuator if actuator is not None else Actuator()).vector
     pay = (payload if payload is not None else Payload.none()).vector
     if not np.all(np.isfinite(p)) or not equilibrium(arm.vector, act, pay, p, q):
         raise ValueError(f"no static equilibrium found for pressures {p.tolist()} Pa "

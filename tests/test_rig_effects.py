@@ -140,7 +140,7 @@ def test_area_ratio_scales_each_actuators_force():
     arm = RigModel.preset("nominal").arm
     p = np.full(3, 1e5)
     q1 = static_equilibrium(arm, p)
-    q2 = static_equilibrium(arm, p, area_ratio=(1.1, 1.0, 0.9))
+    q2 = static_equilibrium(arm, p, actuator=Actuator(area_ratio=(1.1, 1.0, 0.9)))
     # more force, more elongation; the straight pose is broken the right way
     assert q2[0] > q1[0] > q2[2]
     k = np.asarray(arm.stiffness)

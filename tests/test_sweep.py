@@ -285,17 +285,23 @@ def test_outputs_sidecar_summary_and_figures(cluster, tmp_path):
         run_sweep(_spec(), tmp_path / "o", scheduler=cluster)
 
 
-def test_resume_after_an_interrupted_sweep_gives_the_same_table(reference, tmp_path):
-    class Stop(Exception):
-        pass
+class _Stop(Exception):
+    pass
 
+
+def _interrupted(spec, out):
+    """Run `spec` into `out` and stop it after 6 runs (3 batches of 2), as a Ctrl-C would."""
     def interrupt(done, total):
         if done >= 6:
-            raise Stop
+            raise _Stop
 
+    with pytest.raises(_Stop):
+        run_sweep(spec, out, workers=1, progress=interrupt, figures=False)
+
+
+def test_resume_after_an_interrupted_sweep_gives_the_same_table(reference, tmp_path):
     out = tmp_path / "r"
-    with pytest.raises(Stop):
-        run_sweep(_spec(), out, workers=1, progress=interrupt, figures=False)
+    _interrupted(_spec(), out)
     parts = list((out / "parts").glob("*.parquet"))
     assert len(parts) == 3                       # 3 batches of 2 finished before the stop
     seen = []
@@ -317,16 +323,8 @@ def test_resume_survives_a_write_killed_midway_and_refuses_a_changed_rig(referen
     # a rig file edited between the stop and the resume is refused (the table would mix rigs)
     import json
 
-    class Stop(Exception):
-        pass
-
-    def interrupt(done, total):
-        if done >= 6:
-            raise Stop
-
     out = tmp_path / "r"
-    with pytest.raises(Stop):
-        run_sweep(_spec(), out, workers=1, progress=interrupt, figures=False)
+    _interrupted(_spec(), out)
     (out / "parts" / "runs-99.parquet.tmp").write_bytes(b"PAR1 half a file")
     res = run_sweep(_spec(), out, workers=1, resume=True, figures=False)
     pd.testing.assert_frame_equal(res.table, reference, check_exact=True)
@@ -334,8 +332,7 @@ def test_resume_survives_a_write_killed_midway_and_refuses_a_changed_rig(referen
     assert json.loads((out / "sweep.json").read_text())["status"] == "complete"
 
     bad = tmp_path / "bad"
-    with pytest.raises(Stop):
-        run_sweep(_spec(), bad, workers=1, progress=interrupt, figures=False)
+    _interrupted(_spec(), bad)
     (bad / "sweep.json").write_text('{"kind": "softarm sw')
     with pytest.raises(ValueError, match="sweep.json is unreadable"):
         run_sweep(_spec(), bad, workers=1, resume=True, figures=False)
@@ -343,11 +340,19 @@ def test_resume_survives_a_write_killed_midway_and_refuses_a_changed_rig(referen
     rig = tmp_path / "my-rig.toml"
     rig.write_text('base = "paper-rig"\nmass = 1.3\n')
     moved = tmp_path / "moved"
-    with pytest.raises(Stop):
-        run_sweep(_spec(rig=str(rig)), moved, workers=1, progress=interrupt, figures=False)
+    _interrupted(_spec(rig=str(rig)), moved)
     rig.write_text('base = "paper-rig"\nmass = 1.4\n')
     with pytest.raises(ValueError, match="rig and model changed"):
         run_sweep(_spec(rig=str(rig)), moved, workers=1, resume=True, figures=False)
+
+
+def test_engine_errors_name_the_extra_or_the_cluster():
+    from softarm.commands._options import engine_error
+    from softarm.sweep import EngineError
+    msg = engine_error(ImportError("No module named 'distributed'"), None).message
+    assert "[sweep] extra" in msg and "pip install" in msg
+    msg = engine_error(EngineError("batch 3 failed"), "tcp://10.0.0.5:8786").message
+    assert "tcp://10.0.0.5:8786" in msg and "batch 3 failed" in msg
 
 
 def test_grid_values_equal_after_normalising_are_refused():

@@ -137,3 +137,12 @@ def out_dir_option_check(path, hint: str = "--out", *, replace: bool = True) -> 
         check_out_dir(path, replace=replace)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint=hint) from None
+
+
+def engine_error(exc: Exception, scheduler: "str | None") -> click.ClickException:
+    """A sweep-engine failure as a one-line error: the [sweep] extra missing, or a cluster
+    that cannot be reached or started, or a batch that failed (`softarm.sweep.EngineError`)."""
+    if isinstance(exc, ImportError):
+        return click.ClickException("the sweep engine needs the [sweep] extra "
+                                    f"(pip install 'softarm[sweep]'): {exc}")
+    return click.ClickException(f"sweep engine ({scheduler or 'the local cluster'}): {exc}")

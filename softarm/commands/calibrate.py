@@ -9,7 +9,7 @@ import math
 
 import click
 
-from ._options import SEED
+from ._options import SEED, engine_error
 from .sweep import SCHEDULER_OPTION
 from ..calibration import DEFAULT_BASE, DEFAULT_BUDGET, DEFAULT_DURATION, DEFAULT_FREE
 
@@ -88,11 +88,8 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
-    except ImportError as exc:
-        raise click.ClickException(f"the sweep engine needs the [sweep] extra "
-                                   f"(pip install 'softarm[sweep]'): {exc}") from None
-    except (ConnectionError, OSError, TimeoutError, EngineError) as exc:
-        raise click.ClickException(f"sweep engine ({scheduler or 'local cluster'}): {exc}")
+    except (ImportError, ConnectionError, OSError, TimeoutError, EngineError) as exc:
+        raise engine_error(exc, scheduler) from None
     written = res.save(out_dir)
     print_result(res, console)
     console.print(escape(f"wrote {len(written)} files to {out_dir}/ (rig: "

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import click
 
+from ._options import engine_error
+
 __all__ = ["sweep", "SCHEDULER_OPTION", "engine_error"]
 
 
@@ -28,12 +30,6 @@ def SCHEDULER_OPTION(fn):
                         callback=_check_scheduler,
                         help="Dask scheduler address (tcp://HOST:PORT) of a running cluster "
                              "(see docs/sweeps.md); default: an embedded local cluster.")(fn)
-
-
-def engine_error(exc: Exception, scheduler: str | None) -> click.ClickException:
-    """A cluster that cannot be reached or started, as a one-line error."""
-    where = scheduler or "the local cluster"
-    return click.ClickException(f"sweep engine ({where}): {exc}")
 
 
 @click.command("sweep")
@@ -78,14 +74,11 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
                             progress=lambda d, t: bar.update(task, completed=d))
     except (FileExistsError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--out") from None
-    except ImportError as exc:
-        raise click.ClickException(f"the sweep engine needs the [sweep] extra "
-                                   f"(pip install 'softarm[sweep]'): {exc}") from None
     except OSError as exc:
         if getattr(exc, "filename", None):      # a file or folder, not the network
             raise click.ClickException(f"{exc.filename}: {exc.strerror or exc}") from None
         raise engine_error(exc, scheduler) from None
-    except (ConnectionError, TimeoutError, EngineError) as exc:
+    except (ImportError, ConnectionError, TimeoutError, EngineError) as exc:
         raise engine_error(exc, scheduler) from None
     overall = res.summary(n_resamples=1000)["overall"]
     t = Table(title=escape("mean task-space L2 error after the transient [mm], stable runs; "
