@@ -463,8 +463,7 @@ def _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, ref, inputs,
     """The closed loop with a Python controller: the same compiled tick stages, one Python
     call per tick for the control law."""
     n = ref.q.shape[0]
-    est, sig = _buffers()
-    ws = plant_workspace()
+    est, sig, ws, _ = _loop_work()
     dt = cfg[0]
     for k in range(n):
         _tick_begin(sens, alpha, x, inputs.noise[k], k, est, sig, log)
