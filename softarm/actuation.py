@@ -26,7 +26,7 @@ from .parameters import Section
 
 __all__ = ["Regulator", "Actuator", "regulator_setpoint", "regulator_static", "force_to_pressure",
            "R_VMAX", "R_PFULL", "R_PMIN", "R_PMAX", "R_DAC", "R_SET", "R_TD", "R_TAU", "R_GAIN",
-           "R_OFFSET", "R_LIN", "R_HYST", "R_REP", "R_REPT", "R_FLOW", "N_REG",
+           "R_OFFSET", "R_LIN", "R_HYST", "R_REP", "R_REPT", "R_FLOW", "R_EXH", "R_CRIT", "N_REG",
            "A_AREA", "A_V0", "A_FC", "A_FV", "A_VS", "N_ACT", "P_ATM"]
 
 # layout of Regulator.vector: the ideal chain first, then the static and dynamic errors
@@ -34,7 +34,8 @@ R_VMAX, R_PFULL, R_PMIN, R_PMAX, R_DAC, R_SET, R_TD, R_TAU = range(8)
 R_GAIN = 8        # 8, 9, 10: per-valve gain error [% FS at full-scale input]
 R_OFFSET = 11     # 11, 12, 13: per-valve offset [% FS]
 R_LIN, R_HYST, R_REP, R_REPT, R_FLOW = 14, 15, 16, 17, 18
-N_REG = 19
+R_EXH, R_CRIT = 19, 20   # exhaust sonic conductance, critical pressure ratio
+N_REG = 21
 
 # layout of Actuator.vector
 A_AREA = 0        # 0, 1, 2: effective-area ratio of each actuator to Arm.piston_area [-]
@@ -92,6 +93,18 @@ class Regulator(Section):
         ``V dP/dt = P_atm Q - P A_eff dl/dt``). 0 = off (pure lag, the pressure held against
         volume changes). It needs a lag: with ``time_constant = 0`` (the ideal regulator sets
         the pressure directly) it has no effect.
+    exhaust_conductance : float
+        Sonic conductance C of the valve's exhaust (relief) path [m^3/(s Pa) ANR] (ISO 6358).
+        > 0 limits the flow out of the chamber to what that orifice passes from the chamber's
+        absolute pressure P1 = p + P_atm into the atmosphere:
+        ``Q_ex = C P1`` while choked (``P_atm / P1 <= critical_ratio``), else
+        ``C P1 sqrt(1 - ((P_atm/P1 - b) / (1 - b))^2)``, which falls to 0 as p -> 0 gauge. A
+        chamber near atmospheric pressure therefore vents slowly, however far the setpoint
+        drops, while filling from the supply is not affected. Needs a lag (``time_constant >
+        0``); it also turns on the volume-aware pressure model. 0 = off (assumed value class:
+        1e-9-1e-8, i.e. 0.1-1 dm^3/(s bar), for a small regulator's relief port).
+    critical_ratio : float
+        ISO 6358 critical pressure ratio b of the exhaust path [-] (assumed 0.3; 0 < b < 1).
     """
 
     section = "regulator"
@@ -101,7 +114,9 @@ class Regulator(Section):
               "dac_bits": (0, 32, "bits"), "setpoint_bits": (0, 32, "bits"),
               "dead_time": (0.0, 10.0, "s"), "time_constant": (0.0, 10.0, "s"),
               "gain_error": (-50.0, 50.0, "% FS"), "offset": (-50.0, 50.0, "% FS"),
-              "repeatability_time": (None, 1e4, "s"), "flow_max": (0.0, 1.0, "m^3/s ANR")}
+              "repeatability_time": (None, 1e4, "s"), "flow_max": (0.0, 1.0, "m^3/s ANR"),
+              "exhaust_conductance": (0.0, 1e-4, "m^3/(s Pa) ANR"),
+              "critical_ratio": (0.0, 1.0, "-")}
 
     v_max: float = 5.0
     p_full_scale: float = 0.5e6
@@ -118,6 +133,8 @@ class Regulator(Section):
     repeatability: float = 0.0
     repeatability_time: float = 0.5
     flow_max: float = 0.0
+    exhaust_conductance: float = 0.0
+    critical_ratio: float = 0.3
 
     def __post_init__(self):
         for f in ("gain_error", "offset"):
@@ -132,6 +149,12 @@ class Regulator(Section):
                              f"(got {self.repeatability_time!r})")
         if not (_isnum(self.flow_max) and self.flow_max >= 0):
             raise ValueError(f"regulator.flow_max must be >= 0 [m^3/s ANR] (got {self.flow_max!r})")
+        if not (_isnum(self.exhaust_conductance) and 0 <= self.exhaust_conductance <= 1e-4):
+            raise ValueError("regulator.exhaust_conductance must be in [0, 1e-4] [m^3/(s Pa) ANR] "
+                             f"(got {self.exhaust_conductance!r})")
+        if not (_isnum(self.critical_ratio) and 0 < self.critical_ratio < 1):
+            raise ValueError("regulator.critical_ratio must be a number in (0, 1) [-] "
+                             f"(got {self.critical_ratio!r})")
         for f in ("v_max", "p_full_scale", "p_max", "p_min"):
             if not _isnum(getattr(self, f)):
                 raise ValueError(f"regulator.{f} must be a finite number (got {getattr(self, f)!r})")
@@ -161,7 +184,7 @@ class Regulator(Section):
                          float(self.dac_bits), float(self.setpoint_bits), self.dead_time,
                          self.time_constant, *self.gain_error, *self.offset, self.linearity,
                          self.hysteresis, self.repeatability, self.repeatability_time,
-                         self.flow_max])
+                         self.flow_max, self.exhaust_conductance, self.critical_ratio])
 
     @property
     def has_static_errors(self) -> bool:

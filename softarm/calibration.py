@@ -330,6 +330,10 @@ REGISTRY: dict[str, Bound] = {
         1e-4, 3.3e-3, "value", "m^3/s ANR",
         "SMC ITV1000-series datasheet class: 200 L/min ANR = 3.3e-3 m^3/s at most; long or "
         "narrow tubing restricts it (lower part assumed)"),
+    "regulator.exhaust_conductance": Bound(
+        0.0, 1e-8, "value", "m^3/(s Pa) ANR",
+        "assumed: ISO 6358 sonic conductance of a small regulator's relief path, 0-1 "
+        "dm^3/(s bar); 0 = venting limited only by flow_max"),
     "actuator.area_ratio": Bound(
         0.8, 1.35, "scale", "-",
         "assumed: force per pressure of a fibre-reinforced pair relative to the model's "

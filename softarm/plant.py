@@ -24,7 +24,7 @@ import numba as nb
 import numpy as np
 
 from ._jit import hot
-from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_FLOW, R_TAU, Actuator, Regulator
+from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_CRIT, R_EXH, R_FLOW, R_TAU, Actuator, Regulator
 from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
 from .parameters import (MAX_TOML_BYTES, P_AEFF, P_G, P_K, P_L0, Arm, Section, parse_toml,
@@ -345,31 +345,51 @@ def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
     hysteresis_rate_into(arm, qd, h, hd)
     tp = reg[R_TAU]
     qmax = reg[R_FLOW]
+    cex = reg[R_EXH]
     for i in range(3):
         dx[i] = qd[i]
         dx[3 + i] = qdd[i]
         dx[6 + i] = hd[i]
         if tp <= 0.0:
             dx[9 + i] = 0.0
-        elif qmax > 0.0:
-            dx[9 + i] = _pressure_rate(arm, act, i, qmax, tp, q[i], qd[i], p[i], p_set[i])
+        elif qmax > 0.0 or cex > 0.0:
+            dx[9 + i] = _pressure_rate(arm, act, i, qmax, cex, reg[R_CRIT], tp, q[i], qd[i],
+                                       p[i], p_set[i])
         else:
             dx[9 + i] = (p_set[i] - p[i]) / tp
 
 
 @hot
-def _pressure_rate(arm, act, i, qmax, tp, l, ld, p, ps):
-    """dp/dt [Pa/s] of chamber i with the valve's flow limit and the chamber's volume change.
+def _pressure_rate(arm, act, i, qmax, cex, b, tp, l, ld, p, ps):
+    """dp/dt [Pa/s] of chamber i with the valve's flow limits and the chamber's volume change.
 
     Isothermal filling: V dP/dt = P_atm Q - P A_i dl/dt with V = V_dead + A_i (L0 + l). The
     valve's flow Q = V (p_set - p) / (P_atm tau_p), i.e. the pure lag while the volume is
-    constant, is limited smoothly to +-qmax [m^3/s ANR].
+    constant, is limited smoothly (s tanh(Q/s)) to +qmax [m^3/s ANR] filling and, venting, to
+    the smaller of qmax and the exhaust orifice's ISO 6358 flow C P1 psi(P_atm/P1) (cex = C
+    [m^3/(s Pa) ANR], b the critical ratio). The limit switches at Q = 0, where both branches
+    equal Q to first order, so the rate stays continuous with a continuous slope. qmax = 0 is
+    no fill limit; cex = 0 no exhaust limit beyond qmax.
     """
     a = arm[P_AEFF] * act[A_AREA + i]
     v = act[A_V0] + a * (arm[P_L0] + l)
-    smax = P_ATM * qmax
     w = v * (ps - p) / tp
-    w = smax * math.tanh(w / smax)
+    s = P_ATM * qmax if qmax > 0.0 else math.inf
+    if w < 0.0 and cex > 0.0:
+        p1 = p + P_ATM
+        r = P_ATM / p1
+        if r >= 1.0:
+            psi = 0.0
+        elif r <= b:
+            psi = 1.0
+        else:
+            z = (r - b) / (1.0 - b)
+            psi = math.sqrt(1.0 - z * z)
+        s = min(s, P_ATM * cex * p1 * psi)
+    if s <= 0.0:
+        w = 0.0
+    elif s < math.inf:
+        w = s * math.tanh(w / s)
     return (w - (p + P_ATM) * a * ld) / v
 
 

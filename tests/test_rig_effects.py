@@ -1,4 +1,4 @@
-"""The optional rig effects of the digital twin (regulator static errors and flow limit,
+"""The optional rig effects of the digital twin (regulator static errors, flow and exhaust limits,
 per-actuator area, friction): off by default and then exactly the old behaviour; on, each
 shows its documented static or dynamic signature."""
 
@@ -136,6 +136,64 @@ def test_flow_model_pressure_drops_as_the_chamber_grows():
     assert dx[10] == 0.0 and dx[11] == pytest.approx(-dx[9], rel=1e-12)
 
 
+def _iso6358(c, b, p):
+    """Independent statement of the ISO 6358 exhaust flow [m^3/s ANR] from gauge p [Pa]."""
+    p1 = p + P_ATM
+    r = P_ATM / p1
+    return c * p1 * (1.0 if r <= b else math.sqrt(max(0.0, 1.0 - ((r - b) / (1 - b)) ** 2)))
+
+
+def _rate(rig, p, p_set, qd=0.0):
+    x = np.zeros(NX)
+    x[9:12] = p
+    x[3:6] = qd
+    dx = np.zeros(NX)
+    plant_rhs(rig.arm.vector, rig.regulator.vector, rig.actuator.vector, Payload.none().vector,
+              x, np.full(3, p_set, dtype=float), np.zeros(3), dx, plant_workspace())
+    return dx[9:12]
+
+
+@pytest.mark.parametrize("p", [2e3, 2e4, 8e4, 3e5])
+def test_exhaust_conductance_limits_venting_by_the_iso6358_flow(p):
+    c, b, tp = 1e-9, 0.3, 0.02
+    rig = _rig(exhaust_conductance=c, critical_ratio=b, time_constant=tp)
+    v = rig.actuator.dead_volume + rig.arm.piston_area * rig.arm.length0
+    demand = v * (0.0 - p) / tp                      # what the pure lag would vent [Pa m^3/s]
+    cap = P_ATM * _iso6358(c, b, p)
+    expected = -cap * math.tanh(-demand / cap) / v   # smooth saturation at the orifice's flow
+    assert _rate(rig, p, 0.0)[0] == pytest.approx(expected, rel=1e-12)
+    # a deep vent is orifice-limited: far slower than the lag alone near atmospheric pressure
+    lag = _rate(_rig(time_constant=tp), p, 0.0)[0]
+    if p <= 2e4:
+        assert abs(expected) < 0.6 * abs(lag)
+    # filling is not the exhaust's business: the same rate as without it
+    assert _rate(rig, p, p + 5e4)[0] == _rate(_rig(time_constant=tp), p, p + 5e4)[0]
+
+
+def test_exhaust_vents_slower_near_atmosphere_and_stays_continuous():
+    rig = _rig(exhaust_conductance=5e-10, time_constant=0.01, dead_time=0.0)
+    t = np.arange(1500) * 1e-3
+    pc = np.zeros((t.size, 3))
+    pc[:] = [5e3, 5e3, 3e5]
+    res = simulate_open_loop(rig, t, pc, seed=0, initial_pressure=np.full(3, 3e5))
+    free = simulate_open_loop(_rig(time_constant=0.01, dead_time=0.0), t, pc, seed=0,
+                              initial_pressure=np.full(3, 3e5))
+    assert np.all(np.isfinite(res.p))
+    # the lag alone is down to the setpoint in 0.1 s; through the orifice it is still venting
+    assert free.p[100, 0] < 6e3 < 2e4 < res.p[100, 0]
+    fall = -np.diff(res.p[:, 0])
+    assert np.all(fall > -1e-6)                      # monotone vent, no overshoot
+    # its rate falls with the chamber pressure (subsonic flow as P1 -> P_atm)
+    assert fall[800] < fall[200] < fall[20]
+
+
+def test_exhaust_off_is_bit_for_bit_the_flow_limited_model():
+    rig = _rig(flow_max=3.3e-3)
+    explicit = _rig(flow_max=3.3e-3, exhaust_conductance=0.0, critical_ratio=0.5)
+    for p, ps in ((1e5, 2e4), (2e4, 3e5), (4e5, 4e5)):
+        assert np.array_equal(_rate(rig, p, ps, qd=0.03), _rate(explicit, p, ps, qd=0.03))
+
+
 def test_area_ratio_scales_each_actuators_force():
     arm = RigModel.preset("nominal").arm
     p = np.full(3, 1e5)
@@ -226,6 +284,8 @@ def test_rest_state_of_a_strain_stiffened_rig_is_at_rest():
     ("regulator", "gain_error", [1, 2], "regulator.gain_error must be 3 finite numbers"),
     ("regulator", "hysteresis", -1.0, "regulator.hysteresis must be a number in"),
     ("regulator", "flow_max", float("nan"), "regulator.flow_max must be >= 0"),
+    ("regulator", "exhaust_conductance", -1e-9, "regulator.exhaust_conductance must be in"),
+    ("regulator", "critical_ratio", 1.0, "regulator.critical_ratio must be a number in"),
     ("actuator", "area_ratio", [1.0, 0.0, 1.0], "actuator.area_ratio must be > 0"),
     ("actuator", "friction_coulomb", -2.0, "actuator.friction_coulomb must be a finite number >= 0"),
     ("actuator", "strain_stiffening", -1.0, "actuator.strain_stiffening must be a finite number >= 0"),
