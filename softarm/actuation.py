@@ -39,8 +39,8 @@ N_REG = 21
 
 # layout of Actuator.vector
 A_AREA = 0        # 0, 1, 2: effective-area ratio of each actuator to Arm.piston_area [-]
-A_V0, A_FC, A_FV, A_VS, A_KS = 3, 4, 5, 6, 7
-N_ACT = 8
+A_V0, A_FC, A_FV, A_VS, A_KS, A_KB = 3, 4, 5, 6, 7, 8
+N_ACT = 9
 
 #: atmospheric pressure [Pa] (gauge pressures throughout; absolute only in the flow model)
 P_ATM = 101325.0
@@ -240,13 +240,20 @@ class Actuator(Section):
         ``K_i l_i (1 + strain_stiffening |l_i|)``, its tangent stiffness
         ``K_i (1 + 2 strain_stiffening |l_i|)`` (hyperelastic rubber stiffens as it
         stretches; the lumped model's K is the tangent at rest). 0 = off (linear, as the model).
+    bending_stiffness : float
+        Stiffness k_b [N/m] of the structure that couples the actuators (sleeve, end plates,
+        string guides) against *bending* only: actuator i feels ``-k_b (l_i - mean(l))``, so
+        an equal elongation of all three (axial) meets only K while a differential one
+        (bending) meets K + k_b. The lumped PCC model gives both modes the same per-actuator
+        K. 0 = off (assumed; fitted values are labelled so).
     """
 
     section = "actuator"
     #: ranges checked on reading a rig file (chosen, generous)
     bounds = {"area_ratio": (None, 10.0, "-"), "dead_volume": (0.0, 1.0, "m^3"),
               "friction_coulomb": (0.0, 1e4, "N"), "friction_viscous": (0.0, 1e6, "N s/m"),
-              "friction_velocity": (None, 10.0, "m/s"), "strain_stiffening": (0.0, 1e3, "1/m")}
+              "friction_velocity": (None, 10.0, "m/s"), "strain_stiffening": (0.0, 1e3, "1/m"),
+              "bending_stiffness": (-1e6, 1e6, "N/m")}
 
     area_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     dead_volume: float = 1e-5
@@ -254,6 +261,7 @@ class Actuator(Section):
     friction_viscous: float = 0.0
     friction_velocity: float = 1e-3
     strain_stiffening: float = 0.0
+    bending_stiffness: float = 0.0
 
     def __post_init__(self):
         arr = _vec3("actuator.area_ratio", self.area_ratio, "-", 10.0)
@@ -265,6 +273,9 @@ class Actuator(Section):
             v = getattr(self, f)
             if not (_isnum(v) and v >= 0):
                 raise ValueError(f"actuator.{f} must be a finite number >= 0 [{unit}] (got {v!r})")
+        if not _isnum(self.bending_stiffness):
+            raise ValueError("actuator.bending_stiffness must be a finite number [N/m] "
+                             f"(got {self.bending_stiffness!r})")
         if not (_isnum(self.friction_velocity) and self.friction_velocity > 0):
             raise ValueError("actuator.friction_velocity must be > 0 [m/s] "
                              f"(got {self.friction_velocity!r})")
@@ -273,12 +284,14 @@ class Actuator(Section):
     def vector(self) -> np.ndarray:
         """float64 packing (layout ``A_*``) for the compiled kernels."""
         return np.array([*self.area_ratio, self.dead_volume, self.friction_coulomb,
-                         self.friction_viscous, self.friction_velocity, self.strain_stiffening])
+                         self.friction_viscous, self.friction_velocity, self.strain_stiffening,
+                         self.bending_stiffness])
 
     @property
     def is_nominal(self) -> bool:
         return (self.area_ratio == (1.0, 1.0, 1.0) and self.friction_coulomb == 0
-                and self.friction_viscous == 0 and self.strain_stiffening == 0)
+                and self.friction_viscous == 0 and self.strain_stiffening == 0
+                and self.bending_stiffness == 0)
 
     def to_dict(self) -> dict:
         d = super().to_dict()

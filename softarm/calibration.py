@@ -345,6 +345,10 @@ REGISTRY: dict[str, Bound] = {
         0.0, 40.0, "value", "N s/m", "assumed: up to ~30 % of the identified damping"),
     "actuator.dead_volume": Bound(
         2e-6, 5e-5, "value", "m^3", "assumed: 0.2-4 m of 4 mm tubing and fittings"),
+    "actuator.bending_stiffness": Bound(
+        -250.0, 250.0, "value", "N/m", "assumed: the bending mode's stiffness departs from the "
+        "lumped per-actuator K (identified from one actuator's chirp, a mixed mode) by up to "
+        "+-half of K (~540 N/m), either way"),
     "actuator.strain_stiffening": Bound(
         0.0, 10.0, "value", "1/m", "assumed: silicone stiffening with stretch; 10 /m doubles "
         "the tangent stiffness at 5 cm of elongation"),

@@ -24,7 +24,7 @@ import numba as nb
 import numpy as np
 
 from ._jit import hot
-from .actuation import A_AREA, A_FC, A_FV, A_KS, A_V0, A_VS, P_ATM, R_CRIT, R_EXH, R_FLOW, R_TAU, Actuator, Regulator
+from .actuation import A_AREA, A_FC, A_FV, A_KB, A_KS, A_V0, A_VS, P_ATM, R_CRIT, R_EXH, R_FLOW, R_TAU, Actuator, Regulator
 from .dynamics import forward_dynamics, gravity_vector, hysteresis_rate_into, mass_gravity_into
 from .kinematics import point_jacobian_into, solve3
 from .parameters import (MAX_TOML_BYTES, P_AEFF, P_G, P_K, P_L0, Arm, Section, parse_toml,
@@ -326,6 +326,12 @@ def plant_rhs(arm, reg, act, pay, x, p_set, f_tip, dx, ws):
         # strain stiffening: the elastic force beyond the model's linear K_i l_i
         for i in range(3):
             tau[i] -= arm[P_K + i] * ks * q[i] * abs(q[i])
+    kb = act[A_KB]
+    if kb != 0.0:
+        # bending-only coupling of the actuators (sleeve, plates): resists l_i - mean(l)
+        qm = (q[0] + q[1] + q[2]) / 3.0
+        for i in range(3):
+            tau[i] -= kb * (q[i] - qm)
     mode = int(pay[0])
     for i in range(12, NX):
         dx[i] = 0.0
@@ -419,8 +425,9 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
                        q0=None, actuator: Actuator | None = None) -> np.ndarray:
     """Elongations q (3,) [m] at rest under constant pressures (3,) [Pa] (and a payload).
 
-    Solves ``K q (1 + kappa |q|) + G(q) = A_eff a_i p + J_c^T m_p g`` with the area ratios
-    a_i and strain stiffening kappa of `actuator` (default the model's: a_i = 1, kappa = 0)
+    Solves ``K q (1 + kappa |q|) + k_b (q - mean q) + G(q) = A_eff a_i p + J_c^T m_p g`` with
+    the area ratios a_i, strain stiffening kappa and bending stiffness k_b of `actuator`
+    (default the model's: a_i = 1, kappa = 0, k_b = 0)
     and the hysteresis at zero, by Newton's method with a finite-difference Jacobian, in compiled code
     (:func:`equilibrium`, which identification's model shares).
 
@@ -442,12 +449,14 @@ def static_equilibrium(arm: Arm, pressures, payload: Payload | None = None,
 
 @jit
 def _static_residual(arm, act, pay, p, q, out, pos, jc):
-    """out (3,) = K q (1 + kappa |q|) + G(q) - A_eff a_i p_i - J_c^T m_p g (the payload hanging
-    still; kappa = the actuators' strain stiffening, 0 = linear)."""
+    """out (3,) = K q (1 + kappa |q|) + k_b (q - mean q) + G(q) - A_eff a_i p_i - J_c^T m_p g
+    (the payload hanging still; kappa = the actuators' strain stiffening, 0 = linear; k_b the
+    bending-only stiffness, 0 = off)."""
     gq = gravity_vector(arm, q)
+    qm = (q[0] + q[1] + q[2]) / 3.0
     for i in range(3):
         out[i] = (arm[P_K + i] * q[i] * (1.0 + act[A_KS] * abs(q[i])) + gq[i]
-                  - arm[P_AEFF] * act[A_AREA + i] * p[i])
+                  + act[A_KB] * (q[i] - qm) - arm[P_AEFF] * act[A_AREA + i] * p[i])
     if int(pay[0]) != MODE_NONE and pay[1] > 0.0:
         point_jacobian_into(arm, q, pay[2:5], pos, jc)
         m = pay[1]
@@ -504,14 +513,15 @@ def initial_state(rig: RigModel, payload: Payload, p0) -> np.ndarray:
 def rest_state(rig: RigModel, payload: Payload, q0) -> tuple[np.ndarray, np.ndarray]:
     """Plant state (NX,) at rest at elongations q0 (3,) and the pressures (3,) [Pa] holding it.
 
-    The pressures balance ``K q0 (1 + kappa |q0|) + G(q0) - J_c^T m_p g`` (payload hanging
-    still, kappa the actuators' strain stiffening); they are not
+    The pressures balance ``K q0 (1 + kappa |q0|) + k_b (q0 - mean q0) + G(q0) - J_c^T m_p g``
+    (payload hanging still, kappa the actuators' strain stiffening, k_b their bending-only
+    stiffness); they are not
     clipped, so a pose the regulators cannot hold is visible in the returned pressures.
     """
     arm = rig.arm
     q0 = np.ascontiguousarray(q0, dtype=float)
     f = (np.asarray(arm.stiffness) * q0 * (1.0 + rig.actuator.strain_stiffening * np.abs(q0))
-         + arm.gravity_vector(q0))
+         + rig.actuator.bending_stiffness * (q0 - q0.mean()) + arm.gravity_vector(q0))
     if payload.mode != "none" and payload.mass > 0:
         pos, jc = np.empty(3), np.empty((3, 3))
         point_jacobian_into(arm.vector, q0, np.asarray(payload.offset, dtype=float), pos, jc)

@@ -280,6 +280,60 @@ def test_rest_state_of_a_strain_stiffened_rig_is_at_rest():
     assert np.all(p0 > p_lin + 1e3)
 
 
+@pytest.mark.parametrize("kb", [-150.0, 400.0])
+def test_bending_stiffness_force_is_conservative_and_bending_only(kb):
+    # the extra force is -k_b (l_i - mean l): the gradient of V = k_b/2 sum (l_i - mean l)^2,
+    # zero for an axial (equal) elongation
+    rig = RigModel.preset("nominal")
+    bent = rig.replace(actuator=Actuator(bending_stiffness=kb))
+    q = np.array([0.03, -0.012, 0.011])
+    f = _extra_force(rig, bent, q, [0.02, -0.01, 0.0])
+
+    def energy(x):
+        return 0.5 * kb * np.sum((x - x.mean()) ** 2)
+    grad = np.array([(energy(q + 1e-6 * e) - energy(q - 1e-6 * e)) / 2e-6 for e in np.eye(3)])
+    assert np.allclose(f, -grad, rtol=1e-8, atol=1e-9)
+    assert np.allclose(_extra_force(rig, bent, np.full(3, 0.02), np.zeros(3)), 0.0, atol=1e-12)
+
+
+def test_bending_stiffness_static_signature():
+    # gravity off, hysteresis off: an equal pressure rise extends the arm as the model says; a
+    # differential one bends it by K/(K + k_b) of the model's differential elongation
+    kb = 250.0
+    base = RigModel.preset("nominal")
+    arm = base.arm.replace(gravity=[0.0, 0.0, 0.0], hysteresis_alpha=0.0,
+                           stiffness=[540.0, 540.0, 540.0])
+    act = Actuator(bending_stiffness=kb)
+    p_axial = np.full(3, 1.5e5)
+    assert np.allclose(static_equilibrium(arm, p_axial, actuator=act),
+                       static_equilibrium(arm, p_axial), rtol=0, atol=1e-12)
+    p_diff = np.array([2.0e5, 1.0e5, 1.2e5])
+    q_lin = static_equilibrium(arm, p_diff)
+    q_b = static_equilibrium(arm, p_diff, actuator=act)
+    assert np.isclose(q_b.mean(), q_lin.mean(), rtol=1e-10)
+    assert np.allclose(q_b - q_b.mean(), (q_lin - q_lin.mean()) * 540.0 / (540.0 + kb),
+                       rtol=1e-9, atol=1e-12)
+    # the plant's own dynamics settle there too (regulator chain, RK4)
+    rig = base.replace(arm=arm, actuator=act).ideal()
+    t = np.arange(6000) * 1e-3
+    res = simulate_open_loop(rig, t, np.tile(p_diff, (t.size, 1)),
+                             initial_pressure=np.full(3, 5e3))
+    assert res.stable and np.allclose(res.q[-1], q_b, rtol=0, atol=1e-7)
+
+
+def test_rest_state_holds_a_bent_pose_against_bending_stiffness():
+    from softarm.plant import rest_state
+    base = RigModel.preset("nominal")
+    rig = base.replace(actuator=Actuator(bending_stiffness=-120.0)).ideal()
+    x, p0 = rest_state(rig, Payload.loose(0.2), [0.04, 0.02, 0.03])
+    dx = np.zeros(NX)
+    plant_rhs(rig.arm.vector, rig.regulator.vector, rig.actuator.vector,
+              Payload.loose(0.2).vector, x, p0, np.zeros(3), dx, plant_workspace())
+    assert np.max(np.abs(dx[3:6])) < 1e-9
+    x0, p_lin = rest_state(base.ideal(), Payload.loose(0.2), [0.04, 0.02, 0.03])
+    assert not np.allclose(p0, p_lin, rtol=1e-3)
+
+
 @pytest.mark.parametrize("table, key, value, msg", [
     ("regulator", "gain_error", [1, 2], "regulator.gain_error must be 3 finite numbers"),
     ("regulator", "hysteresis", -1.0, "regulator.hysteresis must be a number in"),
@@ -289,6 +343,7 @@ def test_rest_state_of_a_strain_stiffened_rig_is_at_rest():
     ("actuator", "area_ratio", [1.0, 0.0, 1.0], "actuator.area_ratio must be > 0"),
     ("actuator", "friction_coulomb", -2.0, "actuator.friction_coulomb must be a finite number >= 0"),
     ("actuator", "strain_stiffening", -1.0, "actuator.strain_stiffening must be a finite number >= 0"),
+    ("actuator", "bending_stiffness", "x", "actuator.bending_stiffness"),
 ])
 def test_bad_effect_values_name_the_field(tmp_path, table, key, value, msg):
     import tomli_w
