@@ -587,6 +587,11 @@ def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=N
 
 
 # =========================================================================== evaluation
+#: seed offset between the repeats of a cell (`--seeds`, the seed check): far from the paper
+#: indices 0-11, so a repeat never reuses another cell's noise
+SEED_STRIDE = 1000
+
+
 @dataclass(frozen=True)
 class _Problem:
     """What one evaluation needs (picklable; a module global in the forked workers)."""
@@ -599,9 +604,12 @@ class _Problem:
     free: tuple[FreeParameter, ...]
     duration: float
     seed: int
+    seeds: int = 1
 
-    def simulate(self, x, labels=None) -> dict[str, tuple]:
-        """``{label: (mean_task_mm or None, stable, message)}`` of the rig at x."""
+    def simulate(self, x, labels=None, seed_offset: int = 0) -> dict[str, tuple]:
+        """``{label: (mean_task_mm or None, stable, message)}`` of the rig at x.
+
+        seed_offset shifts every run's seed (0: the numbers of `softarm paper --seed S`)."""
         rig = apply_free(self.base, self.free, x)
         scen = {s.label: (i, s) for i, s in enumerate(paper_scenarios())}
         out = {}
@@ -609,7 +617,7 @@ class _Problem:
             i, sc = scen[lab]
             # seed + paper index, as run_study gives `softarm paper --seed`: the calibrated
             # rig reproduces these numbers in the full study
-            r = run_scenario(sc, rig, self.model, self.duration, self.seed + i)
+            r = run_scenario(sc, rig, self.model, self.duration, self.seed + seed_offset + i)
             with warnings.catch_warnings():
                 # a run that diverged inside the transient has NaN statistics: a verdict
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -619,8 +627,35 @@ class _Problem:
         return out
 
     def evaluate(self, x) -> tuple[float, dict]:
+        """Loss at x and the cells of the first seed. With ``seeds > 1`` the loss is the mean
+        of `study_loss` over the runs at seed offsets 0, SEED_STRIDE, ...: a verdict that only
+        some noise realisations give costs its share of the penalty."""
         cells = self.simulate(x)
-        return study_loss(self.observed, cells, self.fitted), cells
+        loss = study_loss(self.observed, cells, self.fitted)
+        for k in range(1, self.seeds):
+            more = self.simulate(x, self.fitted, seed_offset=SEED_STRIDE * k)
+            loss += study_loss(self.observed, more, self.fitted)
+        return loss / self.seeds, cells
+
+
+def _seed_batch(problem: _Problem, items) -> list[dict]:
+    """One engine task: `problem.simulate(x, seed_offset=o)` for (x, o) in items."""
+    return [problem.simulate(np.asarray(x, dtype=float), seed_offset=int(o)) for x, o in items]
+
+
+def seed_check(evaluations: Sequence[dict], observed: ObservedTable) -> dict:
+    """Per cell, over the runs at several seeds of the best point: how often it was stable and
+    the range of its error. ``{label: {"seeds": n, "stable": k, "min_mm", "max_mm",
+    "robust": the stability verdict is the same at every seed}}``."""
+    out = {}
+    for lab in evaluations[0]:
+        runs = [ev[lab] for ev in evaluations]
+        mms = [r[0] for r in runs if r[1]]
+        k = sum(1 for r in runs if r[1])
+        out[lab] = {"seeds": len(runs), "stable": k,
+                    "min_mm": min(mms) if mms else None, "max_mm": max(mms) if mms else None,
+                    "robust": k in (0, len(runs))}
+    return out
 
 
 def _evaluate_batch(problem: _Problem, xs) -> list[tuple[float, dict]]:
@@ -709,6 +744,9 @@ class CalibrationResult:
         a verdict (see `identifiability`).
     settings : dict
         Duration, seed, budget, jobs, hold-out pattern, timings, versions.
+    seed_check : dict
+        `seed_check` of the best point over its own seed and ``check_seeds`` more: per cell
+        the number of stable runs, the error range and whether the verdict is robust.
     """
 
     rig: RigModel
@@ -724,6 +762,12 @@ class CalibrationResult:
     evaluations: list
     identifiability: list
     settings: dict = field(default_factory=dict)
+    seed_check: dict = field(default_factory=dict)
+
+    @property
+    def fragile_cells(self) -> list[str]:
+        """Cells whose stability verdict changes with the noise seed (`seed_check`)."""
+        return [lab for lab, c in self.seed_check.items() if not c["robust"]]
 
     # ------------------------------------------------------------ tables
     def to_pandas(self):
@@ -884,6 +928,7 @@ class CalibrationResult:
             "cells": {k: {"simulated_mm": v[0], "stable": v[1], "status": v[2]}
                       for k, v in self.cells.items()},
             "identifiability": self.identifiability,
+            "seed_check": self.seed_check,
         }
 
     def html(self, png_b64: str | None = None) -> str:
@@ -895,6 +940,32 @@ table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:3px 8px;te
 td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
 {self.html_section(png_b64)}
 </body></html>"""
+
+    def seed_summary(self) -> str:
+        """One sentence on how the best point's cells depend on the noise seed."""
+        if not self.seed_check:
+            return "no seed check (check_seeds = 0)"
+        n = next(iter(self.seed_check.values()))["seeds"]
+        frag = self.fragile_cells
+        if not frag:
+            return f"every stability verdict is the same at all {n} seeds checked"
+        return ("NOT ROBUST: the stability verdict changes with the noise seed for "
+                + ", ".join(f"{lab} (stable at {self.seed_check[lab]['stable']} of {n} seeds)"
+                            for lab in frag)
+                + "; refit with seeds > 1 before trusting it")
+
+    def _seed_html(self) -> str:
+        import html as _h
+        if not self.seed_check:
+            return ""
+        rows = "".join(
+            f"<tr><td>{_h.escape(lab)}</td><td>{c['stable']} of {c['seeds']}</td>"
+            f"<td>{_mm(c['min_mm'])} – {_mm(c['max_mm'])}</td></tr>"
+            for lab, c in self.seed_check.items())
+        n = next(iter(self.seed_check.values()))["seeds"]
+        return (f"<h3>Seed check</h3><p>The best point's cells at {n} noise seeds: "
+                f"{_h.escape(self.seed_summary())}.</p><table><tr><th>data ID</th>"
+                f"<th>stable</th><th>error range over the stable seeds [mm]</th></tr>{rows}</table>")
 
     def html_section(self, png_b64: str | None = None) -> str:
         """The calibration as an HTML fragment (h2 + tables + embedded convergence PNG), to
@@ -948,6 +1019,7 @@ verdict disagrees: {self.loss:.4g}.</p>
 <th>near-best spread / bounds</th><th>profile: loss change at ∓{PROFILE_STEP:g} of the bounds</th>
 <th>pinned down</th><th>bounds source</th></tr>{prow}</table>
 <p>{esc(_ident_note())}</p>
+{self._seed_html()}
 <h3>Convergence</h3><img src="data:image/png;base64,{png_b64}">
 </section>"""
 
@@ -1043,7 +1115,8 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
               duration: float = DEFAULT_DURATION, jobs: int = 1, seed: int = 0,
               budget: int = DEFAULT_BUDGET, model: Arm | None = None,
               polish: bool = False, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
+              progress: Callable[[int, int], None] | None = None, seeds: int = 1,
+              check_seeds: int = 3) -> CalibrationResult:
     """Fit the free rig parameters so that the simulated study reproduces `observed`.
 
     Parameters
@@ -1077,6 +1150,15 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         workers (one task per candidate). The result does not depend on where they ran.
     progress : callable, optional
         ``progress(evaluations_done, budget)``.
+    seeds : int
+        Noise realisations per fitted cell in every evaluation (default 1). The loss is the
+        mean over them, so a stability verdict that depends on the noise is not rewarded;
+        each evaluation costs `seeds` times as much. The reported cells are those of the
+        first (the `softarm paper --seed S` numbers).
+    check_seeds : int
+        After the search, simulate every cell of the best point at this many further seeds
+        (offsets of `SEED_STRIDE`) and report how robust each verdict and error is
+        (`CalibrationResult.seed_check`); 0 = no check.
 
     Returns
     -------
@@ -1092,6 +1174,9 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     if duration <= 3.0:
         raise ValueError(f"duration must exceed the 3 s transient the statistics leave out "
                          f"(got {duration:g} s)")
+    for name, v, lo in (("seeds", seeds, 1), ("check_seeds", check_seeds, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 100:
+            raise ValueError(f"{name} must be an integer in [{lo}, 100] (got {v!r})")
     budget = int(budget)
     if budget < 2:
         raise ValueError(f"budget must be >= 2 study evaluations (got {budget})")
@@ -1106,7 +1191,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         raise ValueError(f"hold-out {patterns} leaves no cell to fit")
     model = model if model is not None else RigModel.preset("nominal").arm
     problem = _Problem(obs, tuple(fitted), tuple(held), base, model, tuple(params),
-                       float(duration), int(seed))
+                       float(duration), int(seed), int(seeds))
     bounds = [(p.lower, p.upper) for p in params]
     x0 = np.array([p.start for p in params])
     import resource
@@ -1158,6 +1243,14 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
             for (j, side, _), loss in zip(pts, losses):
                 prof[params[j].name][side] = loss - bl
             profile = list(prof.values())
+        checks = {}
+        if check_seeds:
+            best_i = int(np.argmin([r["loss"] for r in rec.records]))
+            bx = rec.records[best_i]["x"]
+            items = [[bx, SEED_STRIDE * k] for k in range(1, check_seeds + 1)]
+            runs = ([r for b in engine.map(_seed_batch, problem, [[it] for it in items])
+                     for r in b] if engine is not None else _seed_batch(problem, items))
+            checks = seed_check([rec.records[best_i]["cells"]] + runs, obs)
         engine_info = ({"kind": engine.kind, "workers": engine.n_workers(),
                         "scheduler": engine.scheduler} if engine is not None else
                        {"kind": "process", "workers": 1, "scheduler": "process"})
@@ -1181,6 +1274,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
                 "jobs": jobs, "engine": engine_info, "hold_out": patterns, "polish": polish,
                 "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
+                "seeds": int(seeds), "check_seeds": int(check_seeds),
                 # cpu_s: this process and the local workers it reaped; not a remote cluster's
                 "wall_s": wall, "cpu_s": cpu,
                 "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -1192,7 +1286,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                              held_out=held, evaluations=rec.records,
                              identifiability=identifiability(params, rec.records[:n_search],
                                                              profile),
-                             settings=settings)
+                             settings=settings, seed_check=checks)
 
 
 def _simplex(x, bounds, frac: float = 0.1) -> np.ndarray:

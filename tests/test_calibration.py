@@ -1,6 +1,7 @@
 """`softarm calibrate`: observed-table errors, the loss, free-parameter names, and a small
 calibration with known truth (recovered values, held-out predictions, calibrated.toml)."""
 
+import dataclasses
 import json
 import math
 
@@ -213,6 +214,44 @@ def test_calibrated_toml_loads_back_and_reproduces_the_numbers(synthetic, tmp_pa
                          0).simulate([])
     for lab in FIT + HELD:
         assert again[lab][0] == res.cells[lab][0], lab
+
+
+def test_seed_check_reports_the_verdicts_over_the_seeds(synthetic, tmp_path):
+    _, _, res = synthetic
+    # default: the best point's cells at its own seed and 3 more
+    assert set(res.seed_check) == set(FIT + HELD)
+    for lab, c in res.seed_check.items():
+        assert c["seeds"] == 4 and c["stable"] == 4 and c["robust"], lab
+        assert c["min_mm"] <= res.cells[lab][0] <= c["max_mm"]
+    assert res.fragile_cells == [] and "same at all 4 seeds" in res.seed_summary()
+    meta = json.loads(res.save(tmp_path)["calibration.json"].read_text())
+    assert meta["seed_check"]["AP-F-1"]["seeds"] == 4 and meta["settings"]["check_seeds"] == 3
+    assert "Seed check" in (tmp_path / "report.html").read_text()
+
+
+def test_seed_check_flags_a_verdict_that_depends_on_the_noise():
+    a = {"PDFL-L5-3": (None, False, "unstable"), "AP-F-1": (5.0, True, "completed")}
+    b = {"PDFL-L5-3": (60.0, True, "completed"), "AP-F-1": (5.5, True, "completed")}
+    chk = cal.seed_check([a, b, a], cal.paper_observed())
+    assert chk["PDFL-L5-3"] == {"seeds": 3, "stable": 1, "min_mm": 60.0, "max_mm": 60.0,
+                                "robust": False}
+    assert chk["AP-F-1"]["robust"] and chk["AP-F-1"]["min_mm"] == 5.0
+
+
+def test_loss_over_several_seeds_is_the_mean_of_the_per_seed_losses():
+    base = RigModel.preset("paper-rig")              # noisy sensors and valves
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5, "PDFL-F-1": 3.0})
+    one = cal._Problem(obs, ("AP-F-1", "PDFL-F-1"), (), base,
+                       RigModel.preset("nominal").arm, (), 4.0, 0)
+    two = dataclasses.replace(one, seeds=2)
+    l2, cells = two.evaluate([])
+    l0 = cal.study_loss(obs, one.simulate([]))
+    l1 = cal.study_loss(obs, one.simulate([], seed_offset=cal.SEED_STRIDE))
+    assert l0 != l1                                   # the noise moves the cells
+    assert l2 == pytest.approx((l0 + l1) / 2, rel=1e-14)
+    assert cells == one.simulate([])                  # reported: the first seed's cells
+    with pytest.raises(ValueError, match="seeds must be an integer"):
+        cal.calibrate(obs, rig=base, free=["stiffness"], budget=2, duration=4.0, seeds=0)
 
 
 # ---------------------------------------------------------------- command line

@@ -43,9 +43,15 @@ __all__ = ["calibrate"]
               type=click.IntRange(min=2), help="Maximum number of study evaluations.")
 @click.option("--polish/--no-polish", default=False, show_default=True,
               help="Spend a quarter of the budget on a local bounded Nelder-Mead.")
+@click.option("--seeds", default=1, show_default=True, type=click.IntRange(1, 100),
+              help="Noise realisations per cell in each evaluation; the loss is their mean "
+                   "(a verdict only some seeds give is not rewarded). Costs N times as much.")
+@click.option("--check-seeds", default=3, show_default=True, type=click.IntRange(0, 100),
+              help="After the fit, rerun the best point's cells at N more seeds and report "
+                   "which verdicts depend on the seed (0 = no check).")
 @SCHEDULER_OPTION
 def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, seed, budget,
-              polish, scheduler):
+              polish, seeds, check_seeds, scheduler):
     """Fit bounded rig-mismatch parameters so that the simulated study reproduces OBSERVED.csv.
 
     OBSERVED.csv has the columns of `softarm paper`'s table.csv: label (AP-L5-3 ...),
@@ -84,6 +90,7 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
                                                      else _with_bounds(p) for p in params],
                                 hold_out=hold_out, duration=duration, jobs=jobs, seed=seed,
                                 budget=budget, polish=polish, scheduler=scheduler,
+                                seeds=seeds, check_seeds=check_seeds,
                                 progress=lambda done, total: bar.update(task, completed=done))
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:
@@ -143,3 +150,6 @@ def print_result(res, console) -> None:
     if loose:
         console.print(escape("not pinned down by these cells (other values fit about as "
                              f"well): {', '.join(loose)}"))
+    if res.seed_check:
+        console.print(escape(f"seed check: {res.seed_summary()}"),
+                      style="bold red" if res.fragile_cells else None)
