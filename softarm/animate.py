@@ -274,7 +274,7 @@ def _opt(a):
 
 def _rig_of(meta: Mapping[str, Any]):
     """The rig a log (or a result's meta) describes; paper-rig when it says nothing usable."""
-    from .identification import rig_from_metadata
+    from .rig_description import rig_from_metadata
     from .plant import PRESETS, RigModel
 
     rig = None

@@ -39,17 +39,13 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .limits import MAX_DURATION_S, MAX_EXCITE_SAMPLES, TRANSIENT_S
+
 __all__ = ["paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
            "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model", "StudyResult",
            "TrackResult", "ExcitationResult", "KinematicsResult", "RigRunResult",
            "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES", "SIGNALS"]
 
-#: start-up ramp + settling excluded from the error statistics [s]
-TRANSIENT_S = 3.0
-#: longest simulated run [s] (chosen: the 1 kHz run log is held in memory, ~50 MB per 100 s)
-MAX_DURATION_S = 600.0
-#: most samples an excitation log may have (chosen: ~2 GB of simulator arrays at 1e7)
-MAX_EXCITE_SAMPLES = 2_000_000
 #: excitation signals: the command's name -> `softarm.excitation.Programme` kind
 SIGNALS = {"chirp": "chirp", "multisine": "multisine", "steps": "step_train"}
 
@@ -685,7 +681,7 @@ def validate_kinematics(log, *, rig=None, delay: float | None = None) -> Kinemat
     FileNotFoundError
         If the log file does not exist.
     """
-    from .identification import rig_from_metadata
+    from .rig_description import rig_from_metadata
     from .logs import ExperimentLog
     from .plant import RigModel, load_rig
     from .validation import from_log

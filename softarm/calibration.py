@@ -46,6 +46,8 @@ import numpy as np
 
 from .parameters import Arm
 from .plant import RigModel, load_rig
+from .rig_description import field_value as _field_value, known_names as _known_names
+from .rig_description import rig_tables as _tables
 from .study import Scenario, paper_scenarios, run_scenario
 
 __all__ = ["ObservedCell", "ObservedTable", "ObservedTableError", "read_observed",
@@ -410,23 +412,6 @@ class FreeParameter:
     def describe(self) -> str:
         what = "factor on the base value" if self.bound.kind == "scale" else self.unit
         return f"{self.name} in [{self.lower:g}, {self.upper:g}] ({what})"
-
-
-def _tables(rig: RigModel) -> dict[str, object]:
-    return {f.name: getattr(rig, f.name) for f in dataclasses.fields(rig)
-            if f.name not in ("arm", "name")}
-
-
-def _field_value(rig: RigModel, table: str, name: str):
-    obj = rig.arm if table == "arm" else _tables(rig)[table]
-    return getattr(obj, name)
-
-
-def _known_names(rig: RigModel) -> list[str]:
-    names = list(Arm.field_names())
-    for t, obj in _tables(rig).items():
-        names += [f"{t}.{f.name}" for f in dataclasses.fields(obj) if f.init]
-    return names
 
 
 def resolve_free(names: str | Sequence[str] | None, rig: RigModel | str = DEFAULT_BASE

@@ -9,8 +9,9 @@ from pathlib import Path
 import click
 
 from ._version import __version__
-from .commands._options import (DURATION, DURATION_HELP, MAX_DURATION_S, OMEGA, PAYLOAD, SEED,
-                                SPREAD, TRANSIENT_S, engine_error, out_dir_option_check)
+from .commands._options import (DURATION, DURATION_HELP, OMEGA, PAYLOAD, SEED, SPREAD,
+                                engine_error, out_dir_option_check)
+from .commands._options import load_rig_option as _load_rig_option, progress as _progress
 from .commands.sweep import SCHEDULER_OPTION
 
 
@@ -51,35 +52,6 @@ def bench(as_json: bool, quick: bool, only: tuple[str, ...]) -> None:
         text = f"{value:.4g}" if isinstance(value, float) else str(value)
         table.add_row(escape(key), escape(text), escape(b.UNITS.get(key, "")))
     console.print(table)
-
-
-def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), transient=False)
-
-
-#: start-up ramp + settling excluded from the statistics [s]
-_TRANSIENT = TRANSIENT_S
-
-
-def _check_duration(duration: float) -> None:
-    """For commands that take ``--duration`` as a plain float: the `DURATION` range."""
-    import math
-
-    if not (math.isfinite(duration) and _TRANSIENT < duration <= MAX_DURATION_S):
-        raise click.BadParameter(
-            f"must exceed the {_TRANSIENT:g} s transient (2 s start-up ramp + 1 s settling) that "
-            f"the error statistics leave out, and be at most {MAX_DURATION_S:g} s "
-            f"(got {duration:g})", param_hint="--duration")
-
-
-def _load_rig_option(value, hint: str = "--rig"):
-    from .plant import load_rig
-    try:
-        return load_rig(value)
-    except (OSError, ValueError) as exc:
-        raise click.BadParameter(str(exc), param_hint=hint) from None
 
 
 def _log_format_option(f):

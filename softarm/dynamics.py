@@ -293,8 +293,9 @@ def coefficients_g(p, u, v, s, gx, gy, gz):
 
 
 @hot
-def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
-    """C_z(z, zd) zd in closed form, from Lagrange's equations of
+def _velocity_product_z(u, v, ud, vd, sd, k):
+    """C_z(z, zd) zd in closed form (k = the coefficients b, e, a_x, b_x, e_x, c_x, a_s, b_s,
+    e_s of `coefficients_g`), from Lagrange's equations of
     2T = a |rhod|^2 + b sigma^2 + 2 e sigma sd + c sd^2:
 
         h_rho = (2 a_x sigma + a_s sd) rhod
@@ -303,6 +304,7 @@ def _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es):
 
     (tests check it against the Christoffel symbols of `coriolis_matrix`).
     """
+    b, e, ax, bx, ex, cx, as_, bs, es = k
     sig = u * ud + v * vd
     w2 = ud * ud + vd * vd
     k1 = 2.0 * ax * sig + as_ * sd
@@ -325,22 +327,24 @@ def _state_terms(p, q, qd, o, gx, gy, gz):
     vd = (qd[o + 2] - qd[o + 1]) * (ir / _SQ3)
     sd = (qd[o + 0] + qd[o + 1] + qd[o + 2]) * (1.0 / 3.0)
     a, b, e, c, ax, bx, ex, cx, as_, bs, es, gu, gv, gs = coefficients_g(p, u, v, s, gx, gy, gz)
-    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, b, e, ax, bx, ex, cx, as_, bs, es)
+    hu, hv, hs = _velocity_product_z(u, v, ud, vd, sd, (b, e, ax, bx, ex, cx, as_, bs, es))
     return u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs
 
 
 @hot
-def section_rhs(p, q, qd, tau, h, o, ft0, ft1, ft2, gx, gy, gz, tip):
+def section_rhs(p, q, qd, tau, h, o, f_tip, g, tip):
     """One section's own terms of the equation of motion in z = (u, v, s); scalars only.
 
     The section's q, qd, tau, h are entries o..o+2 of the given arrays (o = 0 for one
     section; offsets rather than slices keep the hot path free of array views). Returns u, v,
     s, the right-hand side (f_u, f_v, f_s) of ``M_z zdd = f`` and the entries m00, m01, m02,
     m11, m12, m22 of the symmetric M_z. f = A^-T (tau - D qd - K q - H) - dV/dz - C_z zd
-    (+ J_z^T f_tip if `tip`, f_tip = (ft0, ft1, ft2) [N] in the section's base frame), with
-    gravity (gx, gy, gz) [m/s^2] in the section's base frame. `forward_dynamics` and
-    `multisection_dynamics` share it.
+    (+ J_z^T f_tip if `tip`, f_tip = (ft0, ft1, ft2) [N] in the section's base frame, a tuple),
+    with gravity g = (gx, gy, gz) [m/s^2] in the section's base frame (a tuple).
+    `forward_dynamics` and `multisection_dynamics` share it.
     """
+    ft0, ft1, ft2 = f_tip
+    gx, gy, gz = g
     r = p[P_R]
     u, v, s, a, b, e, c, gu, gv, gs, hu, hv, hs = _state_terms(p, q, qd, o, gx, gy, gz)
     # generalised non-conservative forces in q, pulled back to z by A^-T
@@ -381,7 +385,8 @@ def forward_dynamics(p, q, qd, tau, h, f_tip, qdd):
     """
     r = p[P_R]
     _, _, _, fu, fv, fs, m00, m01, m02, m11, m12, m22 = section_rhs(
-        p, q, qd, tau, h, 0, f_tip[0], f_tip[1], f_tip[2], p[P_G], p[P_G + 1], p[P_G + 2], True)
+        p, q, qd, tau, h, 0, (f_tip[0], f_tip[1], f_tip[2]), (p[P_G], p[P_G + 1], p[P_G + 2]),
+        True)
     uu, vv, ss = solve3_scalars(m00, m01, m02, m01, m11, m12, m02, m12, m22, fu, fv, fs)
     for i in range(3):
         qdd[i] = ss - r * (uu * _COSB[i] + vv * _SINB[i])
@@ -403,14 +408,17 @@ def mass_gravity_into(p, q, mq, gq):
     v = (q[2] - q[1]) * (ir / _SQ3)
     s = p[P_L0] + (q[0] + q[1] + q[2]) * (1.0 / 3.0)
     a, b, e, c, _, _, _, _, _, _, _, gu, gv, gs = _coefficients(p, u, v, s)
-    z_to_q_into(p, a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c, gu, gv, gs,
+    z_to_q_into(p, (a + b * u * u, b * u * v, e * u, a + b * v * v, e * v, c), (gu, gv, gs),
                 mq, gq, 0)
 
 
 @hot
-def z_to_q_into(p, m00, m01, m02, m11, m12, m22, gu, gv, gs, mq, gq, o):
+def z_to_q_into(p, mz, g_z, mq, gq, o):
     """mq[o:o+3, o:o+3] = A^T M_z A and gq[o:o+3] = A^T g_z for a symmetric M_z given by its
-    upper entries (A = dz/dq of section `p`); scalars only."""
+    upper entries ``mz = (m00, m01, m02, m11, m12, m22)`` and ``g_z = (gu, gv, gs)`` (A = dz/dq
+    of section `p`); scalars only."""
+    m00, m01, m02, m11, m12, m22 = mz
+    gu, gv, gs = g_z
     ir = 1.0 / p[P_R]
     ku, kv = ir / 3.0, ir / _SQ3
     # columns i of A = dz/dq

@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections import namedtuple
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,7 @@ from .logs import ExperimentLog, LogFormatError, find_log
 from .parameters import N_PARAMS, P_AEFF, P_D, P_HA, P_HB, P_HG, P_K, P_M, Arm
 from .payloads import Payload
 from .plant import NX, RigModel, equilibrium, plant_workspace, rk4_step
+from .rig_description import rig_from_metadata
 from .tick import Plant, apply, check, new_valves
 
 __all__ = ["identify", "IdentificationResult", "Experiment", "ParameterSpec", "parameter_specs",
@@ -280,39 +282,6 @@ class Experiment:
         return self.p_meas if self.input == "p_meas" else self.p_cmd
 
 
-def rig_from_metadata(meta: Mapping[str, Any]) -> RigModel | None:
-    """The rig a log was recorded on, if its sidecar describes one; else None.
-
-    Simulated logs carry the whole rig in ``meta["extra"]["rig"]`` (`RigModel.to_dict`
-    layout; missing sections come from ``paper-rig``); a ``meta["rig"]`` that names a preset
-    gives that preset.
-    """
-    from .plant import PRESETS
-
-    extra = meta.get("extra") or {}
-    d = extra.get("rig") if isinstance(extra, Mapping) else None
-    if isinstance(d, Mapping) and isinstance(d.get("arm"), Mapping):
-        from .actuation import Regulator as Reg
-        from .sensing import Camera, Encoder, PressureSensor, VelocityFilter
-        from .plant import Limits
-
-        base = RigModel.preset("paper-rig")
-        parts = {}
-        for key, kind in (("regulator", Reg), ("encoder", Encoder),
-                          ("pressure_sensor", PressureSensor),
-                          ("velocity_filter", VelocityFilter), ("camera", Camera),
-                          ("limits", Limits)):
-            sect = d.get(key)
-            parts[key] = (kind.from_dict({**getattr(base, key).to_dict(), **sect})
-                          if isinstance(sect, Mapping) else getattr(base, key))
-        arm = Arm.from_dict(dict(d["arm"]), base=base.arm, source="log metadata")
-        return RigModel(arm=arm, name=str(d.get("name", "from-log")), **parts)
-    name = meta.get("rig")
-    if isinstance(name, str) and name in PRESETS:
-        return RigModel.preset(name)
-    return None
-
-
 def load_experiment(log: "ExperimentLog | str | Path", input: str = "p_cmd",
                     regulator: Regulator | None = None) -> Experiment:
     """Read a log (or take an `ExperimentLog`) and prepare it for identification.
@@ -428,15 +397,19 @@ def _run(plant, valves, mode, dt, u, x, ws, scratch, out):
     return status
 
 
+#: the experiments of one identification, stacked (see `_simulate_batch`)
+_Stack = namedtuple("_Stack", "modes dts u offsets p0 q0")
+
+
 @nb.njit(cache=True, error_model="numpy", parallel=True)
-def _simulate_batch(arms, regs, tds, modes, dts, u, offsets, p0, q0, use_q0, act, pay, limits,
-                    out, status):
+def _simulate_batch(arms, regs, tds, stack, use_q0, act, pay, limits, out, status):
     """All (parameter column c, experiment e) simulations, in parallel.
 
-    arms (C, N_PARAMS), regs (C, E, N_REG), tds (C, E) [s], modes (E,), dts (E,) [s],
-    u (Ntot, 3) inputs of all experiments stacked, offsets (E + 1,) their row ranges,
-    p0, q0 (E, 3), out (C, Ntot, 3), status (C, E).
+    arms (C, N_PARAMS), regs (C, E, N_REG), tds (C, E) [s], `stack` the experiments
+    (`_Stack`: modes (E,), dts (E,) [s], u (Ntot, 3) inputs of all experiments stacked, offsets
+    (E + 1,) their row ranges, p0, q0 (E, 3)), out (C, Ntot, 3), status (C, E).
     """
+    modes, dts, u, offsets, p0, q0 = stack
     n_c = arms.shape[0]
     n_e = modes.shape[0]
     for idx in nb.prange(n_c * n_e):
@@ -525,8 +498,9 @@ class _Problem:
         n_c = arms.shape[0]
         out = np.empty((n_c, self.y.shape[0], 3))
         status = np.zeros((n_c, self.n_exp), dtype=np.int64)
-        _simulate_batch(arms, regs, tds, self.modes, self.dts, self.u, self.offsets, self.p0,
-                        self.q0, self.use_q0, self.act, self.pay, _LIMITS, out, status)
+        stack = _Stack(self.modes, self.dts, self.u, self.offsets, self.p0, self.q0)
+        _simulate_batch(arms, regs, tds, stack, self.use_q0, self.act, self.pay, _LIMITS, out,
+                        status)
         return out, status
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:

@@ -678,8 +678,8 @@ def _self_blocks(P, q, qd, tau, h, work, mz, rhs, forces):
     for j in range(n):
         o = 3 * j
         _, _, _, fu, fv, fs, m00, m01, m02, m11, m12, m22 = section_rhs(
-            P[j], q, qd, tau, h, o, work[j, _WF], work[j, _WF + 1], work[j, _WF + 2],
-            work[j, _WG], work[j, _WG + 1], work[j, _WG + 2], forces and j == n - 1)
+            P[j], q, qd, tau, h, o, (work[j, _WF], work[j, _WF + 1], work[j, _WF + 2]),
+            (work[j, _WG], work[j, _WG + 1], work[j, _WG + 2]), forces and j == n - 1)
         if forces:
             rhs[o] = fu - rhs[o]
             rhs[o + 1] = fv - rhs[o + 1]
@@ -761,8 +761,8 @@ def mass_gravity_into(P, q, work, mz, mq, gq):
         u, v, s = work[j, _WZ], work[j, _WZ + 1], work[j, _WZ + 2]
         gx, gy, gz = work[j, _WG], work[j, _WG + 1], work[j, _WG + 2]
         gu, gv, gs = _self_gravity(p, u, v, s, gx, gy, gz)
-        z_to_q_into(p, mz[o, o], mz[o, o + 1], mz[o, o + 2], mz[o + 1, o + 1], mz[o + 1, o + 2],
-                    mz[o + 2, o + 2], gu + gq[o], gv + gq[o + 1], gs + gq[o + 2], mq, gq, o)
+        z_to_q_into(p, (mz[o, o], mz[o, o + 1], mz[o, o + 2], mz[o + 1, o + 1], mz[o + 1, o + 2],
+                        mz[o + 2, o + 2]), (gu + gq[o], gv + gq[o + 1], gs + gq[o + 2]), mq, gq, o)
     for k in range(n):
         ok = 3 * k
         irk = 1.0 / P[k, P_R]

@@ -25,7 +25,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from . import __version__
+from ._version import __version__
 from .metrics import error_series
 
 __all__ = ["tracking_figure", "boxplot_figure", "study_table", "write_study", "orderings",
@@ -221,7 +221,7 @@ def study_table(results: Sequence, metrics: Sequence | None = None):
     """
     import pandas as pd
 
-    from .study import PAPER_TABLE_II
+    from .table2 import PAPER_TABLE_II
 
     rows = []
     for r, m in zip(results, _metrics_of(results, metrics)):
@@ -246,7 +246,7 @@ def study_table(results: Sequence, metrics: Sequence | None = None):
 
 def _paper_text(label: str) -> str:
     """The paper's Table II entry for a data ID: a number, 'unstable', or '' (not in the paper)."""
-    from .study import PAPER_TABLE_II
+    from .table2 import PAPER_TABLE_II
 
     if label not in PAPER_TABLE_II:
         return ""

@@ -30,7 +30,7 @@ import numpy as np
 
 from collections import namedtuple
 
-from . import __version__
+from ._version import __version__
 from ._jit import hot, inline, jit
 from .controllers import CompiledController, Controller
 from .controllers._kernels import FEEDFORWARD_KIND, ctrl_workspace

@@ -20,23 +20,10 @@ from .payloads import Payload
 from .plant import RigModel, load_rig
 from .references import Circle
 from .simulation import TrackingResult, simulate
+from .table2 import PAPER_TABLE_II
 
 __all__ = ["Scenario", "paper_scenarios", "run_study", "PAPER_TABLE_II", "run_scenario",
            "run_study_outputs", "StudyOutputs", "write_paper", "paper_cost"]
-
-def _read_table_ii() -> dict:
-    """The paper's Table II from the package data file ``softarm/data/table2.csv``."""
-    import csv
-    from importlib import resources
-
-    text = resources.files("softarm").joinpath("data/table2.csv").read_text()
-    return {row["label"]: (float(row["mean_task_mm"]) if row["mean_task_mm"].strip() else None)
-            for row in csv.DictReader(text.splitlines())}
-
-
-#: Table II of the paper: mean task-space L2 error [mm]; PDFL-L5-3 went unstable (None).
-#: Read from ``softarm/data/table2.csv`` (the file `softarm calibrate --paper` fits).
-PAPER_TABLE_II = _read_table_ii()
 
 
 @dataclass(frozen=True)

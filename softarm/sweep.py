@@ -379,7 +379,7 @@ class SweepSpec:
     def from_dict(cls, data: dict, source: str = "spec", *, base_dir: Path | None = None
                   ) -> "SweepSpec":
         """Validate a spec given as a dict (the parsed TOML); see `load_spec`."""
-        from .commands._options import MAX_DURATION_S, TRANSIENT_S
+        from .limits import MAX_DURATION_S, TRANSIENT_S
         from .plant import PRESETS, load_rig
 
         if not isinstance(data, dict):
@@ -603,7 +603,8 @@ def _scenario_value(key: str, v, where: str):
 
 def _axis_key(key: str, where: str, base) -> None:
     """Check an axis name: scenario key, gains.NAME or rig.KEY of the base rig."""
-    from .calibration import _field_value, _known_names, _tables
+    from .rig_description import field_value as _field_value, known_names as _known_names
+    from .rig_description import rig_tables as _tables
 
     if key in _SCENARIO_KEYS:
         return
@@ -789,7 +790,7 @@ def run_seed(sweep_seed: int, run: int) -> int:
 # =========================================================================== runs (workers)
 def _apply_rig(base, changes):
     """The base rig with ``[(("rig", table, field, index), factor, value), ...]`` applied."""
-    from .calibration import _field_value
+    from .rig_description import field_value as _field_value
 
     per_table: dict[str, dict] = {}
     for (_, table, fname, index), factor, v in changes:

@@ -147,8 +147,8 @@ def command(ctrl, tau, p_cmd):
 @inline
 def control(ctrl, cstate, t, dt, est, ref, k, tau, p_cmd, cwork):
     """The controller's step on reference row k, then `command`; returns its count."""
-    controller_step(ctrl.kind, ctrl.params, ctrl.model, cstate, t, dt, est.q, est.qd, ref.q[k],
-                    ref.qd[k], ref.qdd[k], tau, cwork)
+    controller_step(ctrl.kind, ctrl.params, ctrl.model, cstate, t, dt, est.q, est.qd,
+                    (ref.q[k], ref.qd[k], ref.qdd[k]), tau, cwork)
     return command(ctrl, tau, p_cmd)
 
 

@@ -12,16 +12,13 @@ import math
 
 import click
 
+from ..limits import MAX_DURATION_S, MAX_EXCITE_SAMPLES, TRANSIENT_S
+
 __all__ = ["FiniteFloat", "SEED", "DURATION", "EXCITE_DURATION", "RATE", "PAYLOAD", "OMEGA",
            "SPREAD", "PLANT_DT", "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES",
-           "DURATION_HELP", "out_dir_option_check"]
+           "DURATION_HELP", "out_dir_option_check", "engine_error", "progress", "check_duration",
+           "load_rig_option"]
 
-#: start-up ramp + settling excluded from the error statistics [s]
-TRANSIENT_S = 3.0
-#: longest simulated run [s] (chosen: the 1 kHz run log is held in memory, ~50 MB per 100 s)
-MAX_DURATION_S = 600.0
-#: most samples an excitation log may have (chosen: ~2 GB of simulator arrays at 1e7)
-MAX_EXCITE_SAMPLES = 2_000_000
 
 
 class FiniteFloat(click.ParamType):
@@ -146,3 +143,35 @@ def engine_error(exc: Exception, scheduler: "str | None") -> click.ClickExceptio
         return click.ClickException("the sweep engine needs the [sweep] extra "
                                     f"(pip install 'softarm[sweep]'): {exc}")
     return click.ClickException(f"sweep engine ({scheduler or 'the local cluster'}): {exc}")
+
+
+def progress():
+    """The commands' rich progress bar (description, bar, done/total, elapsed)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), transient=False)
+
+
+def check_duration(duration: float) -> None:
+    """For commands that take ``--duration`` as a plain float: the `DURATION` range.
+
+    Raises
+    ------
+    click.BadParameter
+        Naming ``--duration``, if it is not finite or outside (`TRANSIENT_S`, `MAX_DURATION_S`].
+    """
+    if not (math.isfinite(duration) and TRANSIENT_S < duration <= MAX_DURATION_S):
+        raise click.BadParameter(
+            f"must exceed the {TRANSIENT_S:g} s transient (2 s start-up ramp + 1 s settling) "
+            f"that the error statistics leave out, and be at most {MAX_DURATION_S:g} s "
+            f"(got {duration:g})", param_hint="--duration")
+
+
+def load_rig_option(value, hint: str = "--rig"):
+    """`softarm.plant.load_rig` of an option's value; a bad file or name is a usage error
+    naming `hint`."""
+    from ..plant import load_rig
+    try:
+        return load_rig(value)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint=hint) from None

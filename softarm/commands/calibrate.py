@@ -58,7 +58,8 @@ def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, see
 
     from .. import calibration as cal
     from ..sweep import EngineError
-    from ..cli import _check_duration, _load_rig_option, _progress
+    from ._options import check_duration as _check_duration, load_rig_option as _load_rig_option
+    from ._options import progress as _progress
 
     if paper == bool(observed):
         raise click.UsageError("give either OBSERVED.csv or --paper (exactly one)")

@@ -93,8 +93,8 @@ def rig() -> None:
               help=_REALTIME_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the server to this CPU (keep it apart from the host loop's).")
-def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, secret_file, rate_hz,
-          watchdog_s, seed, dt, realtime, cpu):
+def serve(*, sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, secret_file,
+          rate_hz, watchdog_s, seed, dt, realtime, cpu):
     """Serve a rig over UDP until Ctrl-C or SIGTERM; prints its URL first.
 
     The payload lives here, on the rig: give `softarm run` the same --payload and
@@ -192,7 +192,7 @@ def serve(sim, preset, rig_file, payload_kg, loose, port, host, allow_remote, se
               help=_SECRET_HELP)
 @click.option("--cpu", default=None, type=click.IntRange(min=0),
               help="Pin the control loop to this CPU (keep it apart from the rig server's).")
-def run(url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
+def run(*, url, controller, omega, payload_kg, loose, duration, out_dir, realtime, model,
         rig_model, rate_hz, ramp, watchdog_s, label, secret_file, cpu):
     """Track the paper's circle on a rig over UDP; writes what `softarm track` writes plus timing.json.
 

@@ -54,7 +54,7 @@ def sweep(spec_path, out_dir, scheduler, workers, resume, no_figures):
     from rich.markup import escape
     from rich.table import Table
 
-    from ..cli import _progress
+    from ._options import progress as _progress
     from ..sweep import EngineError, SweepSpecError, load_spec, run_sweep
 
     try:

@@ -26,8 +26,12 @@ def ctrl_workspace():
 
 
 @hot
-def controller_step(kind, params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Run controller `kind` for one period; writes tau (3,) [N], updates state in place."""
+def controller_step(kind, params, model, state, t, dt, q, qd, ref, tau, work):
+    """Run controller `kind` for one period; writes tau (3,) [N], updates state in place.
+
+    `ref` is the reference row ``(q_ref, qd_ref, qdd_ref)``, three (3,) arrays.
+    """
+    qr, qdr, qddr = ref
     if kind == PDFL_KIND:
         pdfl_step(params, model, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
     elif kind == AP_KIND:

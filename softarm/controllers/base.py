@@ -109,7 +109,7 @@ class CompiledController(Controller):
         work = self._ws
         f = lambda x: np.ascontiguousarray(x, dtype=np.float64)
         controller_step(self.kind, self.params, self.model.vector, state, float(t), float(dt),
-                        f(q), f(qd), f(q_ref), f(qd_ref), f(qdd_ref), tau, work)
+                        f(q), f(qd), (f(q_ref), f(qd_ref), f(qdd_ref)), tau, work)
         return tau
 
 

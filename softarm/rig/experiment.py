@@ -34,7 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..controllers import Controller
 from ..kinematics import tip_positions
 from ..payloads import Payload

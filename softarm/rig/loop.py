@@ -948,8 +948,10 @@ def run_loop(
                 columns = log.columns(m)
         else:
             columns = log.columns(m)
-        result = _loop_result(columns, m, dt, reason, detail, err, rate_hz, n, executed, missed,
-                              late, stale, rig, counters0, rt_status, wall)
+        result = _loop_result(columns, m=m, dt=dt, reason=reason, detail=detail, err=err,
+                              rate_hz=rate_hz, n=n, executed=executed, missed=missed, late=late,
+                              stale=stale, rig=rig, counters0=counters0, rt_status=rt_status,
+                              wall=wall)
         if disk is not None:
             closing = {"loop": _json_safe(result.figures()), "stop_reason": reason,
                        "stop_detail": detail, "realtime": rt_status.as_dict(),
@@ -973,8 +975,8 @@ def run_loop(
     return result
 
 
-def _loop_result(columns: dict, m, dt, reason, detail, err, rate_hz, n, executed, missed, late,
-                 stale, rig, counters0, rt_status, wall) -> LoopResult:
+def _loop_result(columns: dict, *, m, dt, reason, detail, err, rate_hz, n, executed, missed,
+                 late, stale, rig, counters0, rt_status, wall) -> LoopResult:
     c = columns
     k = len(c["t"])  # m, or the rows still in memory if the file failed
     executed_rows = c["missed"] == 0

@@ -348,10 +348,15 @@ _STATE_PLEN = _PAYLOAD_SIZE[MsgType.STATE]
 
 
 def _pack_state_into(buf: bytearray, mv: memoryview, seq: int, t_ns: int, status: int,
-                     c0: int, c1: int, c2: int, p0: float, p1: float, p2: float,
-                     a0: float, a1: float, a2: float, cmd_seq: int, cmd_host_t_ns: int,
-                     cmd_latency_ns: int, rig_overruns: int, key: bytes | None = None) -> None:
-    """STATE into ``buf`` (84 bytes, + 32 with ``key``); values must be valid."""
+                     counts, pressure, applied, cmd_seq: int, cmd_host_t_ns: int,
+                     cmd_latency_ns: int, rig_overruns: int, *, key: bytes | None = None) -> None:
+    """STATE into ``buf`` (84 bytes, + 32 with ``key``); values must be valid.
+
+    `counts` (3 ints), `pressure` and `applied` (3 floats each [Pa]) are sequences.
+    """
+    c0, c1, c2 = counts
+    p0, p1, p2 = pressure
+    a0, a1, a2 = applied
     _STATE_ST.pack_into(buf, 0, MAGIC, VERSION, 4, status, _STATE_PLEN, AUTH_TAG_SIZE if key else 0,
                         seq, t_ns, c0, c1, c2, p0, p1, p2, a0, a1, a2, cmd_seq, cmd_host_t_ns,
                         cmd_latency_ns if cmd_latency_ns < NO_LATENCY else NO_LATENCY,

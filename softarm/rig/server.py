@@ -717,13 +717,11 @@ class RigServer:
         if self._client is not None:
             seq = self._state_seq
             self._state_seq = (seq + 1) & 0xFFFFFFFF
-            c0, c1, c2 = self._counts.tolist()
-            p0, p1, p2 = self._pressure.tolist()
-            a0, a1, a2 = applied.tolist()
             P._pack_state_into(
                 self._state_buf, self._state_mv, seq, _perf_ns() - self._epoch_ns, int(status),
-                c0, c1, c2, p0, p1, p2, a0, a1, a2, self._cmd_seq, self._cmd_host_t_ns,
-                self._cmd_latency_ns, self.overruns, self._key,
+                self._counts.tolist(), self._pressure.tolist(), applied.tolist(),
+                self._cmd_seq, self._cmd_host_t_ns, self._cmd_latency_ns, self.overruns,
+                key=self._key,
             )
             self._send(self._state_buf, self._client)
 

@@ -1,0 +1,165 @@
+"""The package's import graph: no circles, lower layers never import higher ones, and no
+function takes more than 12 positional parameters (issue 8).
+
+The graph is read from the source with `ast` (nothing is imported), and it holds *every*
+import: module-level ones and those inside functions and methods (a lazy import is still a
+dependency: it only moves the circle from import time to call time).
+"""
+
+from __future__ import annotations
+
+import ast
+import fnmatch
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "softarm"
+
+#: most positional parameters a function may take (more: name them, or pass a record)
+MAX_POSITIONAL = 12
+
+#: layers, lowest first; a module may import its own layer or lower ones only. The first
+#: pattern that matches a module decides (fnmatch on the dotted name).
+LAYERS = [
+    ("base", ["softarm._version", "softarm._jit", "softarm._series", "softarm.indices",
+              "softarm.limits", "softarm.table2", "softarm.tracker", "softarm.viewer",
+              "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.rig.protocol",
+              "softarm.rig.realtime"]),
+    ("model", ["softarm.kinematics", "softarm.dynamics", "softarm.multisection*",
+               "softarm.parameters", "softarm.actuation", "softarm.sensing", "softarm.payloads",
+               "softarm.references", "softarm.excitation", "softarm.plant", "softarm.tick",
+               "softarm.controllers", "softarm.controllers.*", "softarm.rig_description"]),
+    ("io", ["softarm.logs", "softarm.validation", "softarm.animate", "softarm.reports"]),
+    ("rig", ["softarm.rig", "softarm.rig.base", "softarm.rig.server", "softarm.rig.udp",
+             "softarm.rig.flood", "softarm.rig.sim_plant", "softarm.rig.policy",
+             "softarm.rig.loop", "softarm.rig.loop.*"]),
+    ("engine", ["softarm.simulation"]),
+    ("experiments", ["softarm.identification", "softarm.identification.*", "softarm.study",
+                     "softarm.sweep", "softarm.robustness", "softarm.calibration",
+                     "softarm.rig.experiment"]),
+    ("api", ["softarm.api", "softarm.bench"]),
+    ("cli", ["softarm.cli", "softarm.commands", "softarm.commands.*", "softarm"]),
+]
+
+
+def _modules(root: Path = PKG) -> dict[str, Path]:
+    mods = {}
+    for path in sorted(root.rglob("*.py")):
+        parts = list(path.relative_to(root.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        mods[".".join(parts)] = path
+    return mods
+
+
+def import_graph(root: Path = PKG) -> dict[str, dict[str, int]]:
+    """module -> {imported softarm module: line of the first such import}.
+
+    ``from pkg import name`` is an edge to ``pkg.name`` if that is a module, else to ``pkg``.
+    """
+    mods = _modules(root)
+    graph: dict[str, dict[str, int]] = {m: {} for m in mods}
+    for mod, path in mods.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(tree):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    target = node.module or ""
+                subs = [f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in mods]
+                targets = subs or [target]
+            for t in targets:
+                # `import softarm.x.y` depends on softarm.x.y (the longest known prefix)
+                while t and t not in mods:
+                    t = t.rpartition(".")[0]
+                if t and t != mod:
+                    graph[mod].setdefault(t, node.lineno)
+    return graph
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
+    """One import circle [a, b, ..., a], or None (iterative depth-first search)."""
+    colour = dict.fromkeys(graph, 0)           # 0 new, 1 on the stack, 2 done
+    for start in sorted(graph):
+        if colour[start]:
+            continue
+        stack = [(start, iter(sorted(graph[start])))]
+        colour[start] = 1
+        while stack:
+            node, it = stack[-1]
+            nxt = next(it, None)
+            if nxt is None:
+                colour[node] = 2
+                stack.pop()
+            elif colour.get(nxt, 2) == 1:
+                path = [n for n, _ in stack]
+                return path[path.index(nxt):] + [nxt]
+            elif colour.get(nxt, 2) == 0:
+                colour[nxt] = 1
+                stack.append((nxt, iter(sorted(graph[nxt]))))
+    return None
+
+
+def layer_of(mod: str) -> int:
+    for i, (_, patterns) in enumerate(LAYERS):
+        if any(fnmatch.fnmatchcase(mod, p) for p in patterns):
+            return i
+    raise LookupError(f"module {mod} has no layer: add it to LAYERS in tests/test_imports.py")
+
+
+def test_the_graph_reader_sees_function_level_and_relative_imports():
+    # the checks below are only as good as the graph: these edges are known to exist
+    g = import_graph()
+    assert "softarm.tick" in g["softarm.simulation"]                     # module level, `.`
+    assert "softarm.study" in g["softarm.api"]                           # inside a function
+    assert "softarm.controllers._kernels" in g["softarm.tick"]           # `from .x.y import`
+    assert "softarm.plant" in g["softarm.rig.sim_plant"]                 # `from .. import`
+    assert "softarm.rig.protocol" in g["softarm.rig.flood"]              # `from pkg import mod`
+
+
+def test_find_cycle_finds_a_planted_circle():
+    g = {"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}, "d": {"a": 1}}
+    cyc = find_cycle(g)
+    assert cyc is not None and cyc[0] == cyc[-1] and set(cyc) == {"a", "b", "c"}
+    assert find_cycle({"a": {"b": 1}, "b": {}, "c": {"a": 1, "b": 1}}) is None
+
+
+def test_no_import_circles():
+    g = import_graph()
+    cyc = find_cycle(g)
+    assert cyc is None, "import circle: " + " -> ".join(
+        f"{a} (line {g[a][b]})" for a, b in zip(cyc, cyc[1:])) + f" -> {cyc[-1]}"
+
+
+def test_every_module_has_a_layer():
+    for mod in import_graph():
+        layer_of(mod)
+
+
+def test_no_module_imports_a_higher_layer():
+    g = import_graph()
+    bad = [f"{m} ({LAYERS[layer_of(m)][0]}) imports {t} ({LAYERS[layer_of(t)][0]}) at line {ln}"
+           for m, deps in g.items() for t, ln in deps.items() if layer_of(t) > layer_of(m)]
+    assert not bad, "\n".join(bad)
+
+
+def _positional(fn: ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda) -> int:
+    return len(fn.args.posonlyargs) + len(fn.args.args)
+
+
+@pytest.mark.parametrize("path", sorted(_modules().values()),
+                         ids=lambda p: str(p.relative_to(PKG.parent)))
+def test_no_function_takes_more_than_12_positional_parameters(path):
+    tree = ast.parse(path.read_text(), filename=str(path))
+    bad = [f"{path.relative_to(PKG.parent)}:{n.lineno} {getattr(n, 'name', 'lambda')} takes "
+           f"{_positional(n)}" for n in ast.walk(tree)
+           if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+           and _positional(n) > MAX_POSITIONAL]
+    assert not bad, "\n".join(bad)
