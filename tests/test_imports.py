@@ -53,10 +53,12 @@ def _modules(root: Path = PKG) -> dict[str, Path]:
     return mods
 
 
-def import_graph(root: Path = PKG) -> dict[str, dict[str, int]]:
+def import_graph(root: Path = PKG, missing: list | None = None) -> dict[str, dict[str, int]]:
     """module -> {imported softarm module: line of the first such import}.
 
     ``from pkg import name`` is an edge to ``pkg.name`` if that is a module, else to ``pkg``.
+    Imports of softarm modules that do not exist are appended to `missing` (module, line,
+    target).
     """
     mods = _modules(root)
     graph: dict[str, dict[str, int]] = {m: {} for m in mods}
@@ -76,6 +78,8 @@ def import_graph(root: Path = PKG) -> dict[str, dict[str, int]]:
                 subs = [f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in mods]
                 targets = subs or [target]
             for t in targets:
+                if missing is not None and t.split(".")[0] == "softarm" and t not in mods:
+                    missing.append((mod, node.lineno, t))
                 # `import softarm.x.y` depends on softarm.x.y (the longest known prefix)
                 while t and t not in mods:
                     t = t.rpartition(".")[0]
@@ -124,11 +128,34 @@ def test_the_graph_reader_sees_function_level_and_relative_imports():
     assert "softarm.rig.protocol" in g["softarm.rig.flood"]              # `from pkg import mod`
 
 
+def test_the_graph_reader_on_a_planted_package(tmp_path):
+    root = tmp_path / "softarm"
+    (root / "sub").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "plant.py").write_text("")
+    (root / "sub" / "__init__.py").write_text("from .fit import f\n")
+    (root / "sub" / "fit.py").write_text("def f():\n    from .plant import x\n"
+                                         "    from ..plant import y\n")
+    missing: list = []
+    g = import_graph(root, missing=missing)
+    assert missing == [("softarm.sub.fit", 2, "softarm.sub.plant")]
+    assert g["softarm.sub.fit"] == {"softarm.sub": 2, "softarm.plant": 3}
+    assert find_cycle(g) == ["softarm.sub", "softarm.sub.fit", "softarm.sub"]
+
+
 def test_find_cycle_finds_a_planted_circle():
     g = {"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}, "d": {"a": 1}}
     cyc = find_cycle(g)
     assert cyc is not None and cyc[0] == cyc[-1] and set(cyc) == {"a", "b", "c"}
     assert find_cycle({"a": {"b": 1}, "b": {}, "c": {"a": 1, "b": 1}}) is None
+
+
+def test_every_import_of_the_package_names_a_module_that_exists():
+    # a relative import left unchanged when a module moved into a subpackage
+    # (``from .plant import`` in softarm/identification/) fails only when its function runs
+    missing: list = []
+    import_graph(missing=missing)
+    assert not missing, "\n".join(f"{m} line {ln}: no module {t}" for m, ln, t in missing)
 
 
 def test_no_import_circles():
