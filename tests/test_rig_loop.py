@@ -302,3 +302,29 @@ def test_serve_prints_port_and_exits_cleanly_on_sigterm():
             proc.kill()
     assert proc.returncode == 0
     assert "terminated (SIGTERM)" in out
+
+
+class _Overdrive:
+    """A policy that asks for more than the rig's range on every 10th tick."""
+
+    def reset(self):
+        self.k = 0
+
+    def update(self, t, sample):
+        self.k += 1
+        return np.array([1e6, 2e4, 2e4]) if self.k % 10 == 0 else np.full(3, 2e4)
+
+
+def test_clamped_writes_are_reported_not_silent(rig_server, capsys):
+    with UdpRig(rig_server.url) as rig:
+        sent = rig.write(np.array([1e6, -5.0, 2e4]))          # above and below the range
+        assert sent.tolist() == [rig.p_max, rig.p_min, 2e4]
+        assert rig.clamped_writes == 1 and rig.counters()["clamped"] == 1
+        rig.write(np.full(3, 2e4))                              # inside: not counted
+        assert rig.counters()["clamped"] == 1
+        res = run_loop(rig, _Overdrive(), duration_s=0.2, stop=StopConditions(**LENIENT),
+                       realtime=False)
+    executed = res.columns["missed"] == 0
+    asked = int(np.count_nonzero(res.columns["p_cmd"][executed][:, 0] == rig.p_max))
+    assert res.rig_counters["clamped"] == asked > 0              # the run's own count
+    assert f"loop: {asked} command(s) clamped" in capsys.readouterr().out

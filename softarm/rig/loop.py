@@ -1,15 +1,16 @@
 """The host's real-time control loop: read the rig, run a policy, write setpoints, log every tick.
 
-:func:`run_loop` is three parts and the tick that uses them: a scheduler (:class:`_Scheduler`:
-absolute deadlines on ``perf_counter_ns``, sleep until ~200 µs before the deadline, then spin;
-never bursts to catch up: a tick more than one period late skips ahead and the skipped ticks
-are logged as ``missed``), the stop conditions (:class:`_SafetyChecks` applying
-:class:`StopConditions`) and a log writer (:class:`_TickLog`: one row per scheduled tick,
-streamed to disk while the loop runs and flushed at least every 100 ms, the newest rows only
-held in memory). It stops safely -- safe pressure, disarm, log closed -- on Ctrl-C, SIGTERM,
-an encoder jump, an out-of-range elongation, too many ticks without a fresh rig sample, a rig
-fault (watchdog, FAULT, disarmed) or a diverging policy; :attr:`LoopResult.stop_reason` says
-which. Repeated Ctrl-C during that safe stop are ignored (:class:`InterruptGuard`).
+:func:`run_loop` is three parts and the tick that uses them (:class:`_Ticks`): a scheduler
+(:class:`_Scheduler`: absolute deadlines on ``perf_counter_ns``, sleep until ~200 µs before the
+deadline, then spin; never bursts to catch up: a tick more than one period late skips ahead and
+the skipped ticks are logged as ``missed``), the stop conditions (:class:`_SafetyChecks`
+applying :class:`StopConditions`) and a log writer (:class:`_TickLog`: one row per scheduled
+tick, streamed to disk while the loop runs and flushed at least every 100 ms, the newest rows
+only held in memory; :func:`_close_log` ends it and builds the result). It stops safely -- safe
+pressure, disarm, log closed -- on Ctrl-C, SIGTERM, an encoder jump, an out-of-range
+elongation, too many ticks without a fresh rig sample, a rig fault (watchdog, FAULT, disarmed)
+or a diverging policy; :attr:`LoopResult.stop_reason` says which. Repeated Ctrl-C during that
+safe stop are ignored (:class:`InterruptGuard`).
 
 A *policy* is any object with
 
@@ -304,6 +305,9 @@ class LoopResult:
         ]
         if pk:
             lines.append(f"loop: rig packets: {pk}")
+        if rc.get("clamped"):
+            lines.append(f"loop: {rc['clamped']} command(s) clamped to the rig's setpoint range "
+                         "(the log's p_cmd columns hold the values sent)")
         if self.log_paths:
             lines.append(f"loop: log written to {self.log_paths[0]} (+ {Path(self.log_paths[1]).name})")
         return "\n".join(lines)
@@ -659,6 +663,166 @@ def _cell(v: float) -> str:
     return "" if v != v else repr(v)
 
 
+class _Ticks:
+    """The tick that uses the three parts: sense, check, control, actuate, log.
+
+    Holds the run's state (tick index, counters, the last sample, command and extra values),
+    so that `run_loop` only sets up, handles how the loop ended and builds the result.
+    """
+
+    def __init__(self, rig: AbstractRig, policy, q_fn, sched: _Scheduler, checks: _SafetyChecks,
+                 log: _TickLog, *, n: int, fresh_wait: float, late_tol_ns: int,
+                 safe: np.ndarray, extra_names: tuple):
+        self.rig, self.policy, self.q_fn = rig, policy, q_fn
+        self.sched, self.checks, self.log = sched, checks, log
+        self.n, self.period_ns, self.dt = n, sched.period_ns, sched.period_ns / _NS
+        self.fresh_wait, self.late_tol_ns = fresh_wait, late_tol_ns
+        self.extra_names = extra_names
+        self.get_extra = getattr(policy, "log_values", None) if extra_names else None
+        self.i = 0  # next tick
+        self.logged = 0  # rows started
+        self.executed = self.missed = self.late = self.stale = 0
+        self.prev: Sample | None = None
+        self.last_cmd = safe.copy()
+        self.q_prev = np.full(3, math.nan)
+        self.last_extra = np.full(len(extra_names), math.nan)
+        self.err = ""  # traceback of what stopped the loop, if anything raised
+
+    def reset_policy(self) -> None:
+        self.policy.reset()
+        if self.get_extra is not None:
+            self.last_extra = np.asarray(self.get_extra(), dtype=float).copy()
+            if self.last_extra.shape != (len(self.extra_names),):
+                raise ValueError(f"policy.log_values() returned shape {self.last_extra.shape}, "
+                                 f"expected ({len(self.extra_names)},) for log_columns "
+                                 f"{self.extra_names}")
+
+    def start(self, arm: bool) -> None:
+        """Arm (if asked), take the first sample, start the clock."""
+        if arm:
+            self.rig.arm()
+            self.checks.armed_here = True
+        self.prev = self.rig.read()
+        self.q_prev = np.asarray(self.q_fn(self.prev.counts), dtype=float)
+        self.checks.prev_fresh = self.prev
+        self.sched.start()
+
+    def run(self, requested: Callable[[], None]) -> None:
+        """Every scheduled tick, or until a stop condition raises :class:`_Stop`."""
+        sched, log, period_ns = self.sched, self.log, self.period_ns
+        while self.i < self.n:
+            wake, lateness = sched.wait(self.i, log.idle)
+            if lateness >= period_ns:
+                lateness = self._skip(lateness)
+                if self.i >= self.n:
+                    break
+            self._tick(wake, lateness)
+            requested()
+
+    def _skip(self, lateness: int) -> int:
+        # skip ahead instead of bursting; the skipped rows repeat the last values
+        i = self.i
+        k = min(lateness // self.period_ns, self.n - i)
+        self.log.fill_from_prev(i, i + k, self.last_cmd, self.last_extra, self.prev, self.q_prev,
+                                missed=True)
+        self.missed += k
+        self.i = self.logged = i + k
+        self.log.commit(self.i)
+        self.checks.missed(self.missed)
+        return lateness - k * self.period_ns
+
+    def _tick(self, wake: int, lateness: int) -> None:
+        i, log, perf = self.i, self.log, time.perf_counter_ns
+        deadline = self.sched.t0 + i * self.period_ns
+        t_tick = i * self.dt
+        # -- sense ----------------------------------------------------------------------
+        try:
+            s = self.rig.read(self.fresh_wait)
+        except (RigError, OSError) as exc:
+            raise _Stop("rig_error", f"read failed: {type(exc).__name__}: {exc}") from exc
+        t_read = perf()
+        qv = np.asarray(self.q_fn(s.counts), dtype=float)
+        self.prev, self.q_prev = s, qv
+        j = self._log_sample(i, s, qv, wake, lateness)
+        # -- safety checks on the measurement -------------------------------------------
+        self.checks.sample(i, s, qv, t_tick)
+        # -- control ----------------------------------------------------------------------
+        tc0 = perf()
+        try:
+            u = self.policy.update(t_tick, s)
+        except Exception as exc:
+            self.err = traceback.format_exc()
+            raise _Stop("policy_exception", f"{type(exc).__name__}: {exc}") from exc
+        tc1 = perf()
+        u = np.asarray(u, dtype=float)
+        if u.shape != (N_ACTUATORS,) or not np.all(np.isfinite(u)):
+            raise _Stop("policy_nonfinite", f"policy returned {u!r} (need 3 finite pressures in Pa)")
+        if self.get_extra is not None:
+            log.extra[j] = self.last_extra = self.get_extra()
+        # -- actuate ----------------------------------------------------------------------
+        try:
+            sent = self.rig.write(u)
+        except (RigError, OSError) as exc:
+            raise _Stop("rig_error", f"write failed: {type(exc).__name__}: {exc}") from exc
+        tw = perf()
+        self.last_cmd = sent
+        log.p_cmd[j] = sent
+        log.compute[j] = (tc1 - tc0) * 1e-3
+        log.io[j] = ((t_read - wake) + (tw - tc1)) * 1e-3
+        if tw > deadline + self.period_ns:
+            log.overrun[j] = 1
+        self.executed += 1
+        self.i = i + 1
+        # -- log (after the command went out: off the sample->actuation path) --------------
+        log.commit(self.i)
+
+    def _log_sample(self, i: int, s: Sample, qv: np.ndarray, wake: int, lateness: int) -> int:
+        """Start row i with the measurement (and the command still in force); its slot."""
+        log = self.log
+        j = log.slot(i)
+        log.t_wake[j] = (wake - self.sched.t0) * 1e-9
+        log.lateness[j] = lateness * 1e-3
+        log.rig_t[j] = s.t
+        log.rig_seq[j] = s.seq
+        log.status[j] = int(s.status)
+        log.p_meas[j] = s.pressure
+        log.counts[j] = s.counts
+        log.q[j] = qv
+        if s.p_applied is not None:
+            log.p_app[j] = s.p_applied
+        log.p_cmd[j] = self.last_cmd
+        if self.get_extra is not None:
+            log.extra[j] = self.last_extra
+        self.logged = i + 1
+        if lateness > self.late_tol_ns:
+            log.late[j] = 1
+            self.late += 1
+        if s.fresh:
+            log.fresh[j] = 1
+            if not math.isnan(s.cmd_latency):
+                log.lat[j] = s.cmd_latency * 1e6
+            if not math.isnan(s.rtt):
+                log.rtt[j] = s.rtt * 1e6
+        else:
+            self.stale += 1
+        return j
+
+    def mark_stop(self, reason: str, safe: np.ndarray) -> int:
+        """The tick that stopped the loop is logged (flag "stop") with the safe command it
+        ended on; returns the number of rows."""
+        log = self.log
+        if reason != "completed" and self.logged < self.n and self.prev is not None:
+            if self.logged == self.i:  # stop row not started: repeat the last measurement
+                log.fill_from_prev(self.i, self.i + 1, self.last_cmd, self.last_extra, self.prev,
+                                   self.q_prev)
+            self.logged = self.i + 1
+        if reason != "completed" and self.logged > log.written:
+            jj = (self.logged - 1) % log.cap
+            log.stop[jj] = 1
+            log.p_cmd[jj] = safe
+        return self.logged
+
+
 def run_loop(
     rig: AbstractRig,
     policy,
@@ -752,10 +916,7 @@ def run_loop(
     n = max(1, int(round(duration_s * rate_hz)))
     period_ns = int(round(_NS / rate_hz))
     dt = period_ns / _NS
-    fresh_wait = 0.3 * dt if fresh_wait_s is None else float(fresh_wait_s)
-    late_tol_ns = int((0.2 * dt if late_tol_s is None else late_tol_s) * _NS)
     extra_names = tuple(getattr(policy, "log_columns", ()) or ())
-    get_extra = getattr(policy, "log_values", None) if extra_names else None
     safe = np.full(N_ACTUATORS, float(rig.safe_pressure))
     rig_rate = float(getattr(rig, "rate_hz", math.nan))
     if not (rig_rate > 0):
@@ -768,22 +929,17 @@ def run_loop(
         "sample_rate_hz": float(rate_hz),
         "extra": {"policy": type(policy).__name__, **_json_safe(user)},
     }
-    sched = _Scheduler(period_ns, int(spin_s * _NS))
-    checks = _SafetyChecks(stop, rig_rate)
     log = _TickLog(n, dt, extra_names, log_path, log_meta)
+    ticks = _Ticks(rig, policy, q_fn, _Scheduler(period_ns, int(spin_s * _NS)),
+                   _SafetyChecks(stop, rig_rate), log, n=n,
+                   fresh_wait=0.3 * dt if fresh_wait_s is None else float(fresh_wait_s),
+                   late_tol_ns=int((0.2 * dt if late_tol_s is None else late_tol_s) * _NS),
+                   safe=safe, extra_names=extra_names)
 
-    reason, detail, err = "completed", "", ""
-    executed = missed = late = stale = 0
-    i = 0
-    logged = 0
-    perf = time.perf_counter_ns
+    reason, detail = "completed", ""
     counters0 = _numeric(rig.counters())
     rt_status = RealtimeStatus()
     wall0 = time.perf_counter()
-    prev: Sample | None = None
-    last_cmd = safe.copy()
-    q_prev = np.full(3, math.nan)
-    last_extra = np.full(len(extra_names), math.nan)
     guard = None
 
     def requested() -> None:
@@ -796,122 +952,25 @@ def run_loop(
 
     with InterruptGuard() as guard:
         try:
-            policy.reset()
-            if get_extra is not None:
-                last_extra = np.asarray(get_extra(), dtype=float).copy()
-                if last_extra.shape != (len(extra_names),):
-                    raise ValueError(f"policy.log_values() returned shape {last_extra.shape}, "
-                                     f"expected ({len(extra_names)},) for log_columns {extra_names}")
+            ticks.reset_policy()
             with realtime_section(realtime, priority=rt_priority, lock_memory=lock_memory, cpu=cpu,
                                   print_fn=print_fn) as rt_status:
                 try:
                     requested()
-                    if arm:
-                        rig.arm()
-                        checks.armed_here = True
-                    prev = rig.read()
-                    q_prev = np.asarray(q_fn(prev.counts), dtype=float)
-                    checks.prev_fresh = prev
-                    sched.start()
-                    while i < n:
-                        wake, lateness = sched.wait(i, log.idle)
-                        if lateness >= period_ns:
-                            # skip ahead instead of bursting; the skipped rows repeat the last values
-                            k = min(lateness // period_ns, n - i)
-                            log.fill_from_prev(i, i + k, last_cmd, last_extra, prev, q_prev,
-                                               missed=True)
-                            missed += k
-                            i += k
-                            logged = i
-                            log.commit(i)
-                            checks.missed(missed)
-                            if i >= n:
-                                break
-                            lateness -= k * period_ns
-                        deadline = sched.t0 + i * period_ns
-                        t_tick = i * dt
-
-                        # -- sense --------------------------------------------------------------
-                        try:
-                            s = rig.read(fresh_wait)
-                        except (RigError, OSError) as exc:
-                            raise _Stop("rig_error", f"read failed: {type(exc).__name__}: {exc}") from exc
-                        t_read = perf()
-                        qv = np.asarray(q_fn(s.counts), dtype=float)
-                        prev, q_prev = s, qv
-                        j = log.slot(i)
-                        log.t_wake[j] = (wake - sched.t0) * 1e-9
-                        log.lateness[j] = lateness * 1e-3
-                        log.rig_t[j] = s.t
-                        log.rig_seq[j] = s.seq
-                        log.status[j] = int(s.status)
-                        log.p_meas[j] = s.pressure
-                        log.counts[j] = s.counts
-                        log.q[j] = qv
-                        if s.p_applied is not None:
-                            log.p_app[j] = s.p_applied
-                        log.p_cmd[j] = last_cmd
-                        if get_extra is not None:
-                            log.extra[j] = last_extra
-                        logged = i + 1
-                        if lateness > late_tol_ns:
-                            log.late[j] = 1
-                            late += 1
-                        if s.fresh:
-                            log.fresh[j] = 1
-                            if not math.isnan(s.cmd_latency):
-                                log.lat[j] = s.cmd_latency * 1e6
-                            if not math.isnan(s.rtt):
-                                log.rtt[j] = s.rtt * 1e6
-                        else:
-                            stale += 1
-
-                        # -- safety checks on the measurement -----------------------------------
-                        checks.sample(i, s, qv, t_tick)
-
-                        # -- control ------------------------------------------------------------
-                        tc0 = perf()
-                        try:
-                            u = policy.update(t_tick, s)
-                        except Exception as exc:
-                            err = traceback.format_exc()
-                            raise _Stop("policy_exception", f"{type(exc).__name__}: {exc}") from exc
-                        tc1 = perf()
-                        u = np.asarray(u, dtype=float)
-                        if u.shape != (N_ACTUATORS,) or not np.all(np.isfinite(u)):
-                            raise _Stop("policy_nonfinite", f"policy returned {u!r} (need 3 finite pressures in Pa)")
-                        if get_extra is not None:
-                            log.extra[j] = last_extra = get_extra()
-
-                        # -- actuate ------------------------------------------------------------
-                        try:
-                            sent = rig.write(u)
-                        except (RigError, OSError) as exc:
-                            raise _Stop("rig_error", f"write failed: {type(exc).__name__}: {exc}") from exc
-                        tw = perf()
-                        last_cmd = sent
-                        log.p_cmd[j] = sent
-                        log.compute[j] = (tc1 - tc0) * 1e-3
-                        log.io[j] = ((t_read - wake) + (tw - tc1)) * 1e-3
-                        if tw > deadline + period_ns:
-                            log.overrun[j] = 1
-                        executed += 1
-                        i += 1
-                        # -- log (after the command went out: off the sample->actuation path) ----
-                        log.commit(i)
-                        requested()
+                    ticks.start(arm)
+                    ticks.run(requested)
                 except _Stop as exc:
                     reason, detail = exc.reason, exc.detail
-                    if exc.__cause__ is not None and not err:
-                        err = "".join(traceback.format_exception(exc.__cause__))
+                    if exc.__cause__ is not None and not ticks.err:
+                        ticks.err = "".join(traceback.format_exception(exc.__cause__))
                 except KeyboardInterrupt:  # a thread without the guard's handler
                     reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C)"
                 except (RigError, OSError) as exc:  # arming or the first read failed
                     reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
-                    err = traceback.format_exc()
+                    ticks.err = traceback.format_exc()
                 except Exception as exc:  # a bug must still vent the rig and keep the log
                     reason, detail = "error", f"{type(exc).__name__}: {exc}"
-                    err = traceback.format_exc()
+                    ticks.err = traceback.format_exc()
                 finally:
                     notes = _safe_stop(rig, safe)
                     if notes:
@@ -920,58 +979,61 @@ def run_loop(
             reason, detail = "interrupt", "KeyboardInterrupt (Ctrl-C) before the first tick"
         except (RigError, OSError) as exc:
             reason, detail = "rig_error", f"{type(exc).__name__}: {exc}"
-            err = traceback.format_exc()
+            ticks.err = traceback.format_exc()
         except BaseException:
             log.abandon()  # the sidecar stays "complete": false: the reader will say so
             raise
         wall = time.perf_counter() - wall0
-
-        # The tick that stopped the loop is logged (flag "stop") with the safe command it ended on.
-        if reason != "completed" and logged < n and prev is not None:
-            if logged == i:  # stop row not started: repeat the last measurement
-                log.fill_from_prev(i, i + 1, last_cmd, last_extra, prev, q_prev)
-            logged = i + 1
-        if reason != "completed" and logged > log.written:
-            jj = (logged - 1) % log.cap
-            log.stop[jj] = 1
-            log.p_cmd[jj] = safe
-        m = logged
-        disk = None
-        if m and log.stream is not None:
-            try:
-                disk = log.finish(m)  # every row on disk, read back: the file is the result
-                columns = _columns_of_frame(disk.data, log.float_names, log.int_names)
-            except Exception as exc:  # never lose the result because the disk failed
-                msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
-                out(f"loop: WARNING: {msg}")
-                warnings.warn(msg, RuntimeWarning, stacklevel=2)
-                columns = log.columns(m)
-        else:
-            columns = log.columns(m)
-        result = _loop_result(columns, m=m, dt=dt, reason=reason, detail=detail, err=err,
-                              rate_hz=rate_hz, n=n, executed=executed, missed=missed, late=late,
-                              stale=stale, rig=rig, counters0=counters0, rt_status=rt_status,
-                              wall=wall)
-        if disk is not None:
-            closing = {"loop": _json_safe(result.figures()), "stop_reason": reason,
-                       "stop_detail": detail, "realtime": rt_status.as_dict(),
-                       "rig_counters": result.rig_counters, "signals_ignored": guard.ignored}
-            try:
-                result.log_paths = log.close(closing, m)
-                from softarm.logs import ExperimentLog
-
-                meta = dict(log.stream.meta)
-                meta["units"] = disk.meta["units"]
-                result.log = ExperimentLog(disk.data, meta)
-            except Exception as exc:
-                msg = f"could not close the log {log_path}: {type(exc).__name__}: {exc}"
-                out(f"loop: WARNING: {msg}")
-                warnings.warn(msg, RuntimeWarning, stacklevel=2)
-        elif log.stream is not None:
-            log.abandon()
-        if m and result.log is None and log.cap >= m:
-            result.log = _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detail)
+        m = ticks.mark_stop(reason, safe)
+        result = _close_log(ticks, m, reason=reason, detail=detail, rate_hz=rate_hz,
+                            counters0=counters0, rt_status=rt_status, wall=wall,
+                            log_path=log_path, log_meta=log_meta,
+                            signals_ignored=guard.ignored, out=out)
     out(result.summary())
+    return result
+
+
+def _close_log(ticks: _Ticks, m: int, *, reason, detail, rate_hz, counters0, rt_status, wall,
+               log_path, log_meta, signals_ignored, out) -> LoopResult:
+    """The log writer's end: every row on disk and read back (the file is the result), the
+    final sidecar, the result; a failing disk never loses the result (a warning says so)."""
+    log = ticks.log
+    disk = None
+    if m and log.stream is not None:
+        try:
+            disk = log.finish(m)  # every row on disk, read back: the file is the result
+            columns = _columns_of_frame(disk.data, log.float_names, log.int_names)
+        except Exception as exc:  # never lose the result because the disk failed
+            msg = f"could not write the log to {log_path}: {type(exc).__name__}: {exc}"
+            out(f"loop: WARNING: {msg}")
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+            columns = log.columns(m)
+    else:
+        columns = log.columns(m)
+    result = _loop_result(columns, m=m, dt=ticks.dt, reason=reason, detail=detail,
+                          err=ticks.err, rate_hz=rate_hz, n=ticks.n, executed=ticks.executed,
+                          missed=ticks.missed, late=ticks.late, stale=ticks.stale, rig=ticks.rig,
+                          counters0=counters0, rt_status=rt_status, wall=wall)
+    if disk is not None:
+        closing = {"loop": _json_safe(result.figures()), "stop_reason": reason,
+                   "stop_detail": detail, "realtime": rt_status.as_dict(),
+                   "rig_counters": result.rig_counters, "signals_ignored": signals_ignored}
+        try:
+            result.log_paths = log.close(closing, m)
+            from softarm.logs import ExperimentLog
+
+            meta = dict(log.stream.meta)
+            meta["units"] = disk.meta["units"]
+            result.log = ExperimentLog(disk.data, meta)
+        except Exception as exc:
+            msg = f"could not close the log {log_path}: {type(exc).__name__}: {exc}"
+            out(f"loop: WARNING: {msg}")
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    elif log.stream is not None:
+        log.abandon()
+    if m and result.log is None and log.cap >= m:
+        result.log = _memory_log(columns, log_meta, result, rt_status, ticks.extra_names, reason,
+                                 detail)
     return result
 
 
@@ -1013,7 +1075,7 @@ def _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detai
     try:
         return ExperimentLog.from_arrays(t, meta=meta, **cols)
     except Exception as exc:  # e.g. a policy column with inf: the file on disk still has it
-        warnings.warn(f"loop: could not build the in-memory log: {exc}", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"loop: could not build the in-memory log: {exc}", RuntimeWarning, stacklevel=4)
         return None
 
 

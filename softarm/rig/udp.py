@@ -145,6 +145,8 @@ class UdpRig(AbstractRig):
         self._ping_mv = memoryview(self._ping_buf)
         self._rcvtimeo_us = -1  # SO_RCVTIMEO in force on the socket (-1: unknown)
         self._armed = False
+        #: writes with at least one setpoint clamped to [p_min, p_max] (``counters()["clamped"]``)
+        self.clamped_writes = 0
         self._connected = False
         self._rig_stop: int | None = None
         self._ack: P.Packet | None = None
@@ -360,7 +362,9 @@ class UdpRig(AbstractRig):
         Parameters
         ----------
         setpoints_pa : array_like, shape (3,)
-            [Pa]; clamped to ``[p_min, p_max]``.
+            [Pa]; clamped to ``[p_min, p_max]``: the returned values are what was sent, and
+            each write that clamped a setpoint is counted (`clamped_writes`, the
+            ``"clamped"`` entry of `counters`, which `run_loop` reports per run).
 
         Returns
         -------
@@ -384,9 +388,11 @@ class UdpRig(AbstractRig):
         if not (_isfinite(a) and _isfinite(b) and _isfinite(c)):
             raise ValueError(f"setpoints must be finite, got {np.array((a, b, c))}")
         lo, hi = self.p_min, self.p_max
-        a = lo if a < lo else hi if a > hi else a
-        b = lo if b < lo else hi if b > hi else b
-        c = lo if c < lo else hi if c > hi else c
+        if not (lo <= a <= hi and lo <= b <= hi and lo <= c <= hi):
+            self.clamped_writes += 1
+            a = lo if a < lo else hi if a > hi else a
+            b = lo if b < lo else hi if b > hi else b
+            c = lo if c < lo else hi if c > hi else c
         self._send_command3(a, b, c, _ARM if self._armed else 0)
         return np.array((a, b, c))
 
@@ -435,8 +441,10 @@ class UdpRig(AbstractRig):
     def counters(self) -> dict:
         """Packet counters: sent, received, accepted (STATE), lost (seq gaps), late,
         duplicated, reordered, flooded (superseded before read), malformed (+ per kind),
-        unexpected, send/rx errors."""
-        return self.link.as_dict(self.state_tracker)
+        unexpected, send/rx errors; and ``clamped``, the writes whose setpoints were clamped."""
+        d = self.link.as_dict(self.state_tracker)
+        d["clamped"] = self.clamped_writes
+        return d
 
     # -- internals ----------------------------------------------------------------------------
 
