@@ -51,6 +51,19 @@ SIGNALS = {"chirp": "chirp", "multisine": "multisine", "steps": "step_train"}
 
 
 # --------------------------------------------------------------------------- argument checks
+def _check_pressure_band(offset_kpa: float, amplitude_kpa: float) -> None:
+    """offset +- amplitude inside the regulators' range, said in kPa, the unit they are given
+    in (`softarm.excitation.Programme` checks the same in Pa)."""
+    from .excitation import P_MAX, P_MIN
+
+    lo, hi = offset_kpa - amplitude_kpa, offset_kpa + amplitude_kpa
+    for value, bound, word, sign in ((lo, P_MIN / 1e3, "below the regulator minimum", "-"),
+                                     (hi, P_MAX / 1e3, "above the regulator maximum", "+")):
+        if (value < bound) if sign == "-" else (value > bound):
+            raise ValueError(f"offset {sign} amplitude = {value:g} kPa is {word} {bound:g} kPa "
+                             f"(offset {offset_kpa:g} kPa, amplitude {amplitude_kpa:g} kPa)")
+
+
 def _check_range(name: str, value, lo: float, hi: float, *, lo_open: bool = False,
                  unit: str = "", why: str = "") -> float:
     """`value` as a float in [lo, hi] ((lo, hi] with `lo_open`), else a ValueError naming it."""
@@ -513,6 +526,7 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
     actuator = str(actuator)
     offset_kpa = _check_range("offset_kpa", offset_kpa, 0.0, 1e6, unit="kPa")
     amplitude_kpa = _check_range("amplitude_kpa", amplitude_kpa, 0.0, 1e6, unit="kPa")
+    _check_pressure_band(offset_kpa, amplitude_kpa)
     f0 = _check_range("f0", f0, 0.0, 1e4, lo_open=True, unit="Hz")
     f1 = _check_range("f1", f1, 0.0, 1e4, lo_open=True, unit="Hz")
     duration = _check_range("duration", duration, 0.0, MAX_DURATION_S, lo_open=True, unit="s")

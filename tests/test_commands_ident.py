@@ -168,3 +168,15 @@ def test_validate_kinematics_reports_a_bad_sidecar_rig_cleanly(tmp_path):
     assert r.exit_code == 1
     assert "sidecar is not valid" in r.output and "stiffness" in r.output
     assert "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--offset", "900"], "offset + amplitude = 950 kPa is above the regulator maximum 500 kPa"),
+    (["--offset", "20", "--signal", "steps"],
+     "offset - amplitude = -30 kPa is below the regulator minimum 5 kPa"),
+])
+def test_excite_refuses_an_offset_out_of_range_in_the_unit_it_takes(tmp_path, args, said):
+    # --offset and --amplitude are kPa: the refusal says kPa too (it said Pa, x1000)
+    r = CliRunner().invoke(excite, args + ["--duration", "1", "--out", str(tmp_path / "x.csv")])
+    assert r.exit_code != 0 and said in r.output and " Pa" not in r.output
+    assert not (tmp_path / "x.csv").exists()
