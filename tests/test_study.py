@@ -1,5 +1,7 @@
 """End to end: `softarm paper` and `softarm track` on a short duration write every file."""
 
+import json
+
 import pandas as pd
 from click.testing import CliRunner
 
@@ -13,9 +15,17 @@ def test_paper_scenarios_follow_the_boxplot_codes():
     assert labels == list(PAPER_TABLE_II)
 
 
+#: the paper's findings the README and the report say the simulated study reproduces (on
+#: 20 s runs; PDFL-L5-3's divergence comes at 18 s, so tests/test_twin.py checks that one)
+CLAIMED = ("AP better than PDFL in every scenario", "AP error grows with speed (1 -> 3 rad/s)",
+           "PDFL error grows with speed (1 -> 3 rad/s)", "AP stable in every scenario")
+
+
 def test_paper_command_writes_every_file(tmp_path):
     out = tmp_path / "paper"
-    result = CliRunner().invoke(main, ["paper", "--out", str(out), "--duration", "3.5",
+    # 6 s: 3 s of error statistics after the transient (the smallest claimed margin, PDFL-L5
+    # 1 -> 3 rad/s, is then 33 -> 39 mm; measured with seed 1)
+    result = CliRunner().invoke(main, ["paper", "--out", str(out), "--duration", "6",
                                        "--jobs", "2", "--seed", "1"])
     assert result.exit_code == 0, result.output
     for name in ["report.html", "table.md", "table.csv", "boxplot.png", "study.json"] + \
@@ -35,6 +45,17 @@ def test_paper_command_writes_every_file(tmp_path):
     assert "| PDFL-L5-3 |" in md and "unstable" in md.split("| PDFL-L5-3 |")[1].splitlines()[0]
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "PDFL-L5-3" in html
+    # the simulated orderings the report claims hold, in the numbers of the table itself
+    mean = dict(zip(df["label"], df["mean_task_mm"]))
+    stable = dict(zip(df["label"], df["stable"].astype(str).str.lower().isin(["true", "yes"])))
+    pays = ("F", "L2", "L5")
+    assert all(mean[f"AP-{k}-{w}"] < mean[f"PDFL-{k}-{w}"] for k in pays for w in (1, 3))
+    for ctrl in ("AP", "PDFL"):
+        assert all(mean[f"{ctrl}-{k}-3"] > mean[f"{ctrl}-{k}-1"] for k in pays), ctrl
+    assert all(stable[label] for label in mean if label.startswith("AP-"))
+    study = json.loads((out / "study.json").read_text())
+    holds = {o["claim"]: o["holds"] for o in study["orderings"]}
+    assert all(holds[c] for c in CLAIMED), holds
 
 
 def test_track_command_one_scenario(tmp_path):
