@@ -88,8 +88,9 @@ def test_log_is_on_disk_while_the_loop_runs(tmp_path):
                    realtime=False, print_fn=None,
                    stop=StopConditions(max_consecutive_stale=10**6, max_stale_fraction=1.0))
     assert res.stop_reason == "completed"
-    # flushed at least every 100 ms: rows of the first 0.3 s are in the file 0.4 s in
-    assert seen["rows"] >= 1 and seen["sidecar"]["complete"] is False
+    # flushed at least every 100 ms: 0.4 s in, the file holds the rows up to ~0.2 s at least
+    # (0.4 s, less one flush period and the writer's 100 ms backlog), not just a first flush
+    assert seen["rows"] >= 150 and seen["sidecar"]["complete"] is False
     back = ExperimentLog.read(tmp_path / "live.csv")
     assert back.meta["complete"] is True and len(back) == 1000
     assert np.array_equal(back.data["tick"].to_numpy(), np.arange(1000))
@@ -134,10 +135,12 @@ def start_run(url, out, label):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
-def wait_for_rows(proc, csv, nbytes=30_000, timeout=60.0):
+def wait_for_rows(proc, csv, rows=60, timeout=60.0):
+    # complete lines, not bytes: a row's width depends on its values (a 30 kB wait once
+    # gave 48 rows, under the 50 the SIGKILL test needs)
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if csv.exists() and csv.stat().st_size > nbytes:
+        if csv.exists() and csv.read_bytes().count(b"\n") > rows + 1:    # + the header
             return
         if proc.poll() is not None:
             out, err = proc.communicate()
