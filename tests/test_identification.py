@@ -163,9 +163,12 @@ def test_joint_fit_of_two_logs_and_the_saved_files(tmp_path):
     alone = identify(logs[0], initial=out.arm)
     assert est.loc["stiffness", "std_error_iid"] < alone.std_error("stiffness", "iid")
     assert list(out.estimates.columns[:4]) == ["parameter", "estimate", "std_error", "unit"]
-    corr = out.correlation.to_numpy()
-    np.testing.assert_allclose(np.diag(corr), 1.0, atol=1e-12)
-    assert np.all(np.abs(corr) <= 1.0 + 1e-9)
+    # the correlation is the HAC covariance normalised, and the standard errors its diagonal
+    # (|r| <= 1, asserted here before, holds for any covariance: it checked nothing)
+    corr, cov = out.correlation.to_numpy(), out.covariance
+    sd = np.sqrt(np.diag(cov))
+    np.testing.assert_allclose(corr, cov / np.outer(sd, sd), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(est["std_error"].to_numpy(), sd, rtol=1e-10)
 
     files = out.save(tmp_path / "ident")
     for name in ("identified.toml", "identified-rig.toml", "estimates.csv", "correlation.csv",
