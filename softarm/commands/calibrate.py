@@ -50,7 +50,7 @@ __all__ = ["calibrate"]
               help="After the fit, rerun the best point's cells at N more seeds and report "
                    "which verdicts depend on the seed (0 = no check).")
 @SCHEDULER_OPTION
-def calibrate(observed, paper, out_dir, rig, free, hold_out, duration, jobs, seed, budget,
+def calibrate(observed, paper, out_dir, *, rig, free, hold_out, duration, jobs, seed, budget,
               polish, seeds, check_seeds, scheduler):
     """Fit bounded rig-mismatch parameters so that the simulated study reproduces OBSERVED.csv.
 
