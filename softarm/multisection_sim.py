@@ -582,7 +582,7 @@ _STATUS = {0: "done", 1: "left the elongation range", 2: "Bouc-Wen hysteresis ru
 
 def simulate_multisection(rig, controller, path, duration: float, *, dt: float = 1e-3,
                           substeps: int = 1, payload: Payload | None = None,
-                          ramp: float = 2.0) -> MultiSectionRun:
+                          ramp: float = 2.0, p0=None) -> MultiSectionRun:
     """Closed-loop run of an N-section rig tracking a task-space path.
 
     Parameters
@@ -601,6 +601,10 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
         RK4 steps of the plant per control period.
     payload : Payload, optional
         A loose payload on the last end plate (default none).
+    ramp : float
+        Duration of the blend from rest onto the path [s].
+    p0 : float or (3N,) float, optional
+        Pressures [Pa] the rig rests under at t = 0 (default the regulators' minimum).
     """
     from .multisection_references import multisection_reference
 
@@ -618,7 +622,7 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
         raise ValueError(f"substeps must be an integer in [1, 100] (got {substeps!r})")
     pay = Payload.none() if payload is None else payload
     n, m = rig.n_sections, 3 * rig.n_sections
-    x = rest_state(rig, payload=pay)
+    x = rest_state(rig, p0, payload=pay)
     ticks = int(round(duration / dt))
     t = np.arange(ticks) * dt
     ref = multisection_reference(controller.model, path, t, q_start=x[:m], ramp=ramp)
