@@ -298,12 +298,41 @@ def redundant_path_reference(arm, path: TaskPath, t_span=None, *, weight=None,
     ValueError
         For a point out of reach (naming the time, the point and the reach), a path whose
         solution does not close over a period, or a grid that would need more than max_points.
-    """
-    from scipy.interpolate import make_interp_spline
 
+    Notes
+    -----
+    Results are cached by (arm, path, weight, options) (32 entries; the returned object is
+    shared and its arrays are read-only): the runs of a study solve each path once.
+    """
     arm = _as_multi(arm)
     w = _check_weight(arm, weight)
     period = _period(path)
+    key = None
+    try:
+        key = (arm.vector.tobytes(), path, w.tobytes(), float(tol), float(max_strain),
+               None if period is not None else (t_span[0], t_span[1]) if t_span else None,
+               None if q0 is None else np.asarray(q0, dtype=float).tobytes(), max_points)
+        hash(key)
+    except TypeError:        # an unhashable path: no caching
+        key = None
+    if key is not None and key in _CACHE:
+        return _CACHE[key]
+    ref = _redundant_path_reference(arm, path, t_span, w, period, tol, max_strain, q0,
+                                    max_points)
+    if key is not None:
+        if len(_CACHE) >= 32:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = ref
+    return ref
+
+
+#: solved references by (arm, path, weight, options): runs of a study share them
+_CACHE: dict = {}
+
+
+def _redundant_path_reference(arm, path, t_span, w, period, tol, max_strain, q0, max_points):
+    from scipy.interpolate import make_interp_spline
+
     if period is None:
         if t_span is None:
             raise ValueError(f"{type(path).__name__} is not periodic: give t_span = (t0, t1) [s]")
@@ -348,6 +377,8 @@ def redundant_path_reference(arm, path: TaskPath, t_span=None, *, weight=None,
     if period is not None:
         from scipy.interpolate import BSpline
         spline = BSpline(spline.t, spline.c, spline.k, extrapolate="periodic")
+    for a in (spline.t, spline.c, ts, qs):
+        a.setflags(write=False)            # shared through the cache
     return RedundantPathReference(spline, ts, qs, period, acc)
 
 

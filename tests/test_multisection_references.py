@@ -182,3 +182,11 @@ def test_non_periodic_paths_need_a_span():
     np.testing.assert_allclose(tip_positions(UNEQUAL, ref.q), Ramp().sample(t)[0], atol=1e-9)
     jq = np.array([UNEQUAL.jacobian(q) @ qd for q, qd in zip(ref.q, ref.qd)])
     np.testing.assert_allclose(jq, Ramp().sample(t)[1], atol=1e-8)     # J qd = p dot
+
+
+def test_solved_references_are_cached_and_read_only(refs):
+    again = redundant_path_reference(UNEQUAL, CIRCLE)
+    assert again is refs["circle"]
+    assert not again.grid_q.flags.writeable and not again.spline.c.flags.writeable
+    other = redundant_path_reference(UNEQUAL, Circle(height=0.23, omega=1.0))
+    assert other is not again     # another path (its period differs)
