@@ -16,6 +16,10 @@ the rig tables the N-section plant models::
     [regulator]          # one regulator per actuator, all alike (keys of `Regulator`)
     time_constant = 0.03
     dead_time = 0.005
+    [encoder]            # one string encoder per actuator (keys of `sensing.Encoder`)
+    pulses_per_rev = 600
+    [velocity_filter]    # the host's velocity estimate (keys of `sensing.VelocityFilter`)
+    cutoff_hz = 40.0
     [limits]             # keys of `plant.Limits`, for every actuator
     elongation_max = 0.12
 
@@ -39,8 +43,11 @@ pressures [Pa]) and, with a loose payload, its position and velocity (3 + 3): 12
   the point's Jacobian (`point_state`); rigid payloads are not supported;
 - classical RK4 with ``substeps`` steps per control period.
 
-The sensors are ideal (the controller reads q and qd of the plant; no encoder quantisation
-or velocity filter yet). The loop (`closed_loop`) is one compiled function, allocation-free
+The controller reads the string encoders (`sensing.encoder_counts` and
+`sensing.encoder_elongations` per section, with that section's actuator radius in the
+linear-ratio compensation) and the host's velocity estimate from them (the low-pass of
+`sensing.velocity_update`); ``pulses_per_rev = 0`` and ``cutoff_hz = 0`` make them ideal.
+Pressure sensors and the camera are not simulated for N sections. The loop (`closed_loop`) is one compiled function, allocation-free
 (`softarm._jit.hot` throughout).
 """
 
@@ -66,6 +73,7 @@ from .multisection_dynamics import forward_dynamics, hysteresis_rate_into, works
 from .parameters import MAX_TOML_BYTES, Arm, parse_toml, show
 from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
+from .sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongations, velocity_gain
 
 __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
            "plant_rhs_n", "rk4_step_n", "closed_loop", "simulate_multisection",
@@ -73,7 +81,8 @@ __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "
 
 #: N-section rig presets shipped in softarm/presets/
 MULTISECTION_PRESETS = ("two-section", "two-section-nominal")
-_TABLES = {"regulator": Regulator, "limits": Limits}
+_TABLES = {"regulator": Regulator, "encoder": Encoder, "velocity_filter": VelocityFilter,
+           "limits": Limits}
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,11 @@ class MultiSectionRig:
         The rig's sections (its truth, not the controllers' nominal model).
     regulator : Regulator
         One per actuator, all alike (lag, dead time, quantisation, range; module docstring).
+    encoder : Encoder
+        One string encoder per actuator, all alike (each section's own actuator radius in
+        the linear-ratio compensation).
+    velocity_filter : VelocityFilter
+        The host's velocity estimate from the encoder readings (0 Hz: the true velocity).
     limits : Limits
         Range of every actuator's elongation and of the Bouc–Wen states.
     name : str
@@ -93,6 +107,8 @@ class MultiSectionRig:
 
     arm: MultiSectionArm = field(default_factory=lambda: MultiSectionArm((Arm(), Arm())))
     regulator: Regulator = field(default_factory=Regulator)
+    encoder: Encoder = field(default_factory=Encoder)
+    velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
     limits: Limits = field(default_factory=Limits)
     name: str = "custom"
 
@@ -188,9 +204,8 @@ class MultiSectionRig:
     def to_toml(self, path=None) -> str:
         """The rig as an N-section rig file (round-trips through `from_toml`)."""
         import tomli_w
-        doc = {"name": self.name,
-               "section": [s.to_dict() for s in self.arm.sections],
-               "regulator": self.regulator.to_dict(), "limits": self.limits.to_dict()}
+        doc = {"name": self.name, "section": [s.to_dict() for s in self.arm.sections],
+               **{k: getattr(self, k).to_dict() for k in _TABLES}}
         text = tomli_w.dumps(doc)
         if path is not None:
             Path(path).write_text(text)
@@ -198,7 +213,7 @@ class MultiSectionRig:
 
     def to_dict(self) -> dict:
         return {"name": self.name, "sections": [s.to_dict() for s in self.arm.sections],
-                "regulator": self.regulator.to_dict(), "limits": self.limits.to_dict()}
+                **{k: getattr(self, k).to_dict() for k in _TABLES}}
 
 
 def load_multisection_rig(spec) -> MultiSectionRig:
@@ -387,26 +402,30 @@ def rk4_step_n(P, reg, pay, x, p_set, dt, ws):
 
 
 #: loop scratch: the controller's measured q, qd, forces, commands, setpoints and the delay line
-LoopWork = namedtuple("LoopWork", ["qm", "qdm", "tau", "pcmd", "pset", "cin", "cout", "delay"])
+LoopWork = namedtuple("LoopWork", ["qm", "qdm", "tau", "pcmd", "pset", "cin", "cout", "delay",
+                                   "counts", "qprev"])
 
 
 def loop_workspace(n: int, delay_ticks: int) -> LoopWork:
     m = 3 * n
     return LoopWork(np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m),
-                    np.zeros(3), np.zeros(3), np.zeros((delay_ticks + 1, m)))
+                    np.zeros(3), np.zeros(3), np.zeros((delay_ticks + 1, m)),
+                    np.zeros((n, 3), dtype=np.int64), np.zeros(m))
 
 
 @hot
-def closed_loop(kind, cparams, Pc, cstate, P, reg, lim, pay, x, qr, qdr, qddr, dt, nsub,
-                delay, p_lo, p_hi, log_q, log_tip, log_tau, log_p, cwork, pwork, lw):
+def closed_loop(kind, cparams, Pc, cstate, P, reg, enc, alpha, lim, pay, x, qr, qdr, qddr, dt,
+                nsub, delay, p_lo, p_hi, log_q, log_qm, log_tip, log_tau, log_p, cwork, pwork,
+                lw):
     """Run the N-section closed loop for qr.shape[0] control periods of dt [s].
 
     Each period: the controller (`controller_step_n` of `kind` on the nominal model Pc) reads
-    q, qd; its forces become pressures with the nominal areas, clipped to [p_lo, p_hi]
+    the encoders (enc = `Encoder.vector`, resolution 0 = ideal) and the velocity estimate
+    (alpha = (dt, gain), gain 0 = the true velocity); its forces become pressures with the nominal areas, clipped to [p_lo, p_hi]
     (counted); the regulators quantise and clamp them (`regulator_setpoint`), delay them by
     `delay` periods and the plant (rig sections P) advances by nsub RK4 steps. Logs (before
-    the step): q (K, 3N), the tip position (K, 3), the forces (K, 3N) and the commanded
-    pressures (K, 3N). Returns (ticks run, saturated commands, status): status 0 = done,
+    the step): the true q (K, 3N), the measured q (K, 3N), the tip position (K, 3), the forces
+    (K, 3N) and the commanded pressures (K, 3N). Returns (ticks run, saturated commands, status): status 0 = done,
     1 = left the elongation range, 2 = Bouc–Wen runaway, 3 = non-finite state.
     """
     n = P.shape[0]
@@ -420,10 +439,27 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, lim, pay, x, qr, qdr, qddr, d
             buf[b, i] = x[3 * m + i]
     nsat = 0
     h = dt / nsub
+    counts, qprev = lw.counts, lw.qprev
     for k in range(ticks):
-        for i in range(m):
-            qm[i] = x[i]
-            qdm[i] = x[m + i]
+        # measurements: string encoders (per section: its own actuator radius) and the
+        # host's velocity estimate (as `sensing.velocity_update`)
+        if enc[0] == 0.0:
+            for i in range(m):
+                qm[i] = x[i]
+        else:
+            for j in range(n):
+                encoder_counts(P[j], enc, x[3 * j:3 * j + 3], counts[j])
+                encoder_elongations(P[j], enc, counts[j], qm[3 * j:3 * j + 3])
+        if alpha[1] == 0.0:
+            for i in range(m):
+                qdm[i] = x[m + i]
+        else:
+            for i in range(m):
+                if k == 0:
+                    qdm[i] = 0.0
+                else:
+                    qdm[i] += alpha[1] * ((qm[i] - qprev[i]) / alpha[0] - qdm[i])
+                qprev[i] = qm[i]
         status = 0
         for i in range(m):
             xi = x[i]
@@ -435,7 +471,7 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, lim, pay, x, qr, qdr, qddr, d
                 status = 2
         if status != 0:
             return k, nsat, status
-        point_state(P, qm, qdm, pwork.zero3, pwork)
+        point_state(P, x[0:m], x[m:2 * m], pwork.zero3, pwork)
         for i in range(3):
             log_tip[k, i] = pwork.pos[i]
         controller_step_n(kind, cparams, Pc, cstate, k * dt, dt, qm, qdm, qr[k], qdr[k],
@@ -458,7 +494,8 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, lim, pay, x, qr, qdr, qddr, d
         slot = (k + 1) % nbuf          # written `delay` periods ago (nbuf = delay + 1)
         for i in range(m):
             pset[i] = buf[slot, i]
-            log_q[k, i] = qm[i]
+            log_q[k, i] = x[i]
+            log_qm[k, i] = qm[i]
             log_tau[k, i] = tau[i]
             log_p[k, i] = pcmd[i]
         for _ in range(nsub):
@@ -530,7 +567,7 @@ class MultiSectionRun:
     Attributes
     ----------
     t : (K,) [s]
-    q, q_ref : (K, 3N) [m] measured and reference elongations
+    q, q_measured, q_ref : (K, 3N) [m] true, measured (encoders) and reference elongations
     tip, tip_ref : (K, 3) [m] tip position of the rig and of the reference (FK of q_ref on the
         nominal model)
     tau, p_cmd : (K, 3N) [N], [Pa] controller forces and commanded pressures
@@ -545,6 +582,7 @@ class MultiSectionRun:
 
     t: np.ndarray
     q: np.ndarray
+    q_measured: np.ndarray
     q_ref: np.ndarray
     tip: np.ndarray
     tip_ref: np.ndarray
@@ -628,10 +666,12 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     ref = multisection_reference(controller.model, path, t, q_start=x[:m], ramp=ramp)
     delay = int(round(rig.regulator.dead_time / dt))
     cstate = controller.initial_state()
-    logs = (np.zeros((ticks, m)), np.zeros((ticks, 3)), np.zeros((ticks, m)),
-            np.zeros((ticks, m)))
+    logs = (np.zeros((ticks, m)), np.zeros((ticks, m)), np.zeros((ticks, 3)),
+            np.zeros((ticks, m)), np.zeros((ticks, m)))
+    alpha = np.array([dt, velocity_gain(dt, rig.velocity_filter.cutoff_hz)])
     args = (controller.kind, controller.params, controller.model.vector, cstate,
-            rig.arm.vector, rig.regulator.vector, rig.limits_vector, pay.vector, x,
+            rig.arm.vector, rig.regulator.vector, rig.encoder.vector, alpha, rig.limits_vector,
+            pay.vector, x,
             ref.q, ref.qd, ref.qdd, float(dt), int(substeps), delay,
             float(controller.p_range[0]), float(controller.p_range[1]), *logs,
             ctrl_workspace_n(n), plant_workspace_n(n), loop_workspace(n, delay))
@@ -640,8 +680,8 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     sl = slice(0, done)
     return MultiSectionRun(
-        t=t[sl], q=logs[0][sl], q_ref=ref.q[sl], tip=logs[1][sl], tip_ref=ref.p[sl],
-        tau=logs[2][sl], p_cmd=logs[3][sl], saturated=int(nsat), status=_STATUS[status],
+        t=t[sl], q=logs[0][sl], q_measured=logs[1][sl], q_ref=ref.q[sl], tip=logs[2][sl],
+        tip_ref=ref.p[sl], tau=logs[3][sl], p_cmd=logs[4][sl], saturated=int(nsat), status=_STATUS[status],
         loop_cpu_s=cpu, loop_wall_s=wall,
         meta={"dt": dt, "ramp": ramp, "substeps": substeps, "rig": rig.name,
               "controller": controller.describe(), "path": path.describe(),

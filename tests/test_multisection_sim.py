@@ -14,6 +14,7 @@ from softarm.multisection_sim import (MultiSectionRig, load_multisection_rig, pl
 from softarm.payloads import Payload
 from softarm.plant import plant_rhs, plant_workspace
 from softarm.references import Circle
+from softarm.sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongations
 
 RIG = MultiSectionRig.preset("two-section")
 NOMINAL = MultiSectionRig.preset("two-section-nominal")
@@ -30,6 +31,8 @@ def test_presets_and_round_trip(tmp_path):
     back = MultiSectionRig.from_toml(path)
     assert back.arm.sections == RIG.arm.sections
     assert back.regulator == RIG.regulator and back.limits == RIG.limits
+    assert back.encoder == RIG.encoder and back.velocity_filter == RIG.velocity_filter
+    assert RIG.encoder.pulses_per_rev == 600 and NOMINAL.encoder.pulses_per_rev == 0
     assert load_multisection_rig(str(path)).arm.sections == RIG.arm.sections
     assert load_multisection_rig("two-section-nominal").arm.sections[0] == Arm.paper()
 
@@ -52,7 +55,8 @@ def test_sections_take_missing_keys_from_the_paper_section():
     ("[[section]]\n[[section]]\ngravity = [0.0, 0.0, -9.81]\n",
      r"r.toml: all sections must share one base-frame gravity .* section 2 has"),
     ("mass = 1.0\n[[section]]\n", r"unknown key\(s\) or table\(s\) 'mass' \(arm keys go inside"),
-    ("[[section]]\n[encoder]\npulses_per_rev = 600\n", r"unknown key\(s\) or table\(s\) 'encoder'"),
+    ("[[section]]\n[camera]\nrate_hz = 16.0\n", r"unknown key\(s\) or table\(s\) 'camera'"),
+    ("[[section]]\n[encoder]\npulses_per_rev = 1.5\n", r"r.toml \[encoder\].*pulses_per_rev"),
     ("name = 'x'\n", r"r.toml: an N-section rig needs \[\[section\]\] tables"),
     ("section = 3\n", r"section must be an array of tables"),
     ("[[section]]\n[regulator]\ntime_constant = -1.0\n", r"r.toml \[regulator\].*time_constant"),
@@ -156,7 +160,9 @@ def test_rest_state_is_static():
 def _ideal(rig):
     """The nominal arm as its own rig, without hysteresis, ideal regulators."""
     secs = tuple(s.replace(hysteresis_alpha=0.0) for s in rig.arm.sections)
-    return MultiSectionRig(arm=MultiSectionArm(secs), regulator=Regulator.ideal(), name="ideal")
+    return MultiSectionRig(arm=MultiSectionArm(secs), regulator=Regulator.ideal(),
+                           encoder=Encoder(pulses_per_rev=0),
+                           velocity_filter=VelocityFilter(cutoff_hz=0.0), name="ideal")
 
 
 def test_pdfl_on_its_own_model_tracks_exactly():
@@ -197,7 +203,7 @@ def test_ap_closed_loop_with_a_loose_payload():
 
 
 def test_unstable_runs_stop_with_a_reason():
-    tight = MultiSectionRig(arm=RIG.arm, regulator=RIG.regulator,
+    tight = MultiSectionRig(arm=RIG.arm, regulator=RIG.regulator, encoder=RIG.encoder,
                             limits=RIG.limits.__class__(elongation_max=0.02))
     run = simulate_multisection(tight, MultiSectionPDFL(NOMINAL.arm), Circle(height=0.33),
                                 3.0, ramp=1.0)
@@ -218,3 +224,22 @@ def test_simulation_argument_errors():
         simulate_multisection(RIG, ctrl, Circle(height=0.33), 1.0, substeps=0)
     with pytest.raises(ValueError, match="out of reach"):
         simulate_multisection(RIG, ctrl, Circle(height=0.6), 1.0)
+
+
+def test_the_controller_reads_the_encoders():
+    """Measured q are the one-section encoder kernels applied per section (each with its own
+    actuator radius), within the quantisation of the true q."""
+    run = simulate_multisection(RIG, MultiSectionAP(NOMINAL.arm), Circle(height=0.33), 1.0,
+                                ramp=1.0)
+    enc = RIG.encoder.vector
+    counts = np.zeros(3, dtype=np.int64)
+    for k in (0, 333, 999):
+        for j, sec in enumerate(RIG.arm.sections):
+            sl = slice(3 * j, 3 * j + 3)
+            want = np.empty(3)
+            encoder_counts(sec.vector, enc, np.ascontiguousarray(run.q[k, sl]), counts)
+            encoder_elongations(sec.vector, enc, counts, want)
+            np.testing.assert_array_equal(run.q_measured[k, sl], want)
+            bound = RIG.encoder.resolution * (0.5 + sec.actuator_radius / 0.035)
+            assert np.max(np.abs(run.q_measured[k, sl] - run.q[k, sl])) <= bound
+    assert np.any(run.q_measured != run.q)
