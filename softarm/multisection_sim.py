@@ -77,7 +77,7 @@ from .sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongation
 
 __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
            "plant_rhs_n", "rk4_step_n", "closed_loop", "simulate_multisection",
-           "MultiSectionRun", "rest_state"]
+           "MultiSectionRun", "rest_state", "bench_figures", "BENCH_UNITS"]
 
 #: N-section rig presets shipped in softarm/presets/
 MULTISECTION_PRESETS = ("two-section", "two-section-nominal")
@@ -687,3 +687,45 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
               "controller": controller.describe(), "path": path.describe(),
               "payload": pay.to_dict(), "dead_time_ticks": delay,
               "final_state": x.copy(), "controller_state": cstate.copy()})
+
+
+#: units of `bench_figures` (for `softarm bench`)
+BENCH_UNITS = {
+    "multisection_closed_loop_rtf": "simulated s per wall s, 2 sections, AP, loose 0.5 kg, "
+                                    "3-D figure-eight at 3 rad/s, compiled loop",
+    "multisection_closed_loop_cpu_rtf": "simulated s per CPU s of that loop (one core)",
+    "multisection_closed_loop_tick_us": "µs CPU per 1 kHz tick of that run (median)",
+    "multisection_run_wall_s": "s wall of one whole 20 s run (reference, loop, results)",
+}
+
+
+def bench_figures(quick: bool = False) -> dict:
+    """Speed of the two-section closed loop (medians over repeats; compile excluded).
+
+    The "two-section" rig under AP on its "two-section-nominal" model with a loose 0.5 kg
+    payload, tracking `FigureEight3D(height=0.33, omega=3.0)` for 20 s (5 s if quick).
+    Raises RuntimeError if a run does not complete.
+    """
+    from .controllers.multisection import MultiSectionAP
+    from .multisection_references import FigureEight3D
+
+    rig = MultiSectionRig.preset("two-section")
+    ctrl = MultiSectionAP(MultiSectionRig.preset("two-section-nominal").arm)
+    path = FigureEight3D(height=0.33, omega=3.0)
+    pay = Payload.loose(0.5)
+    duration = 5.0 if quick else 20.0
+    simulate_multisection(rig, ctrl, path, 0.1, payload=pay)           # compile, cache the path
+    runs, whole = [], []
+    for _ in range(3 if quick else 7):
+        t0 = time.perf_counter()
+        runs.append(simulate_multisection(rig, ctrl, path, duration, payload=pay))
+        whole.append(time.perf_counter() - t0)
+    bad = [r.status for r in runs if not r.stable]
+    if bad:
+        raise RuntimeError(f"the benchmark run did not complete: {bad[0]}")
+    wall = float(np.median([r.loop_wall_s for r in runs]))
+    cpu = float(np.median([r.loop_cpu_s for r in runs]))
+    return {"multisection_closed_loop_rtf": duration / wall,
+            "multisection_closed_loop_cpu_rtf": duration / cpu,
+            "multisection_closed_loop_tick_us": cpu / runs[0].t.size * 1e6,
+            "multisection_run_wall_s": float(np.median(whole))}

@@ -243,3 +243,13 @@ def test_the_controller_reads_the_encoders():
             bound = RIG.encoder.resolution * (0.5 + sec.actuator_radius / 0.035)
             assert np.max(np.abs(run.q_measured[k, sl] - run.q[k, sl])) <= bound
     assert np.any(run.q_measured != run.q)
+
+
+def test_bench_figures_are_reported():
+    from softarm.multisection_sim import BENCH_UNITS, bench_figures
+    figs = bench_figures(quick=True)
+    assert set(figs) == set(BENCH_UNITS)
+    assert all(np.isfinite(v) and v > 0 for v in figs.values())
+    # the loop's CPU time is one tick per control period: the figures are consistent
+    assert figs["multisection_closed_loop_cpu_rtf"] == pytest.approx(
+        1e3 / figs["multisection_closed_loop_tick_us"], rel=1e-9)
