@@ -28,7 +28,7 @@ requested span), and the reference is the quintic B-spline interpolating the gri
 derivatives, so q, qd, qdd are consistent exactly (qd is d/dt of the q that is returned) and
 C^4 in time. The grid is refined (step halved, the new points solved exactly) until the spline
 agrees with the exact IK at the midpoints of the grid to `tol` [m] (default 1e-10 m): that
-is the (tested) accuracy of q, and through the Jacobian (|J| ~ 1) of the tip. For N = 1 the
+is the (tested) accuracy of q, and through the Jacobian (of norm ~ 1) of the tip. For N = 1 the
 problem is not redundant (W = 0) and the result is the one-section closed-form IK to that
 accuracy.
 
@@ -70,7 +70,7 @@ class FigureEight3D(TaskPath):
     depth : float
         Z excursion [m]: the crossing is passed at height + depth and height - depth.
     omega : float
-        w [rad/s]; the period is 2 pi / |w|.
+        w [rad/s]; the period is 2 pi / abs(w).
     """
 
     amplitude: float = 0.05
@@ -235,7 +235,7 @@ class RedundantPathReference:
     period : float or None
         Period [s] of the path (the spline is periodic), or None.
     accuracy : float
-        Largest |q_spline - q_exact| [m] at the midpoints of the final grid.
+        Largest abs(q_spline - q_exact) [m] at the midpoints of the final grid.
     """
 
     spline: object

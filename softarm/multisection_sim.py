@@ -605,7 +605,7 @@ class MultiSectionRun:
         return dur / self.loop_cpu_s if self.loop_cpu_s > 0 else math.inf
 
     def tracking_error_mm(self, after: float | None = None) -> float:
-        """Mean task-space L2 error |tip - tip_ref| [mm] from `after` [s] (default: the end of
+        """Mean task-space L2 error norm(tip - tip_ref) [mm] from `after` [s] (default: the end of
         the start ramp) to the end."""
         t0 = self.meta.get("ramp", 0.0) if after is None else after
         sel = self.t >= t0

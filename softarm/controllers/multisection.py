@@ -2,7 +2,7 @@
 
 The same laws as `laws.pdfl_step` and `laws.ap_step` (written out and argued in `pdfl` and
 `adaptive_passivity`), on the stacked 3N coordinates of a `MultiSectionArm`, with the model
-terms of `softarm.multisection_dynamics`:
+terms of `softarm.multisection_dynamics`::
 
     PDFL:  tau = M (qdd_d - k_d edot - k_p e) + C(q, qd) qd + D qd + K q + G
     AP:    v = qd_d - Lambda e,  a = qdd_d - Lambda edot,  r = qd - v
