@@ -131,6 +131,13 @@ def reach(arm, max_strain: float = 1.0) -> float:
     return float(sum((1.0 + max_strain) * s.length0 for s in arm.sections))
 
 
+def _check_options(tol, max_strain):
+    for name, val in (("tol", tol), ("max_strain", max_strain)):
+        if not (isinstance(val, (int, float)) and not isinstance(val, bool)
+                and math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a finite number > 0 (got {val!r})")
+
+
 def _check_weight(arm, weight) -> np.ndarray:
     m = 3 * arm.n_sections
     if weight is None:
@@ -166,6 +173,13 @@ def posture_ik(arm, p, q0=None, *, weight=None, tol: float = 1e-12, max_iter: in
     p = np.asarray(p, dtype=float)
     if p.shape != (3,) or not np.all(np.isfinite(p)):
         raise ValueError(f"target position must be 3 finite numbers [m] (got {p!r})")
+    _check_options(tol, max_strain)
+    m = 3 * arm.n_sections
+    if q0 is not None:
+        q0 = np.asarray(q0, dtype=float)
+        if q0.shape != (m,) or not np.all(np.isfinite(q0)):
+            raise ValueError(f"q0 must be {m} finite elongations [m] for {arm.n_sections} "
+                             f"sections (got shape {q0.shape})")
     far = reach(arm, max_strain)
     dist = float(np.linalg.norm(p))
     if dist > far:
@@ -174,7 +188,6 @@ def posture_ik(arm, p, q0=None, *, weight=None, tol: float = 1e-12, max_iter: in
             f"{arm.n_sections}-section arm reaches {far:.4g} m at most (every section straight "
             f"at elongation {max_strain:g} L0)")
     w = _check_weight(arm, weight)
-    m = 3 * arm.n_sections
     try:
         q = arm.inverse_kinematics(p, q0, tol=1e-9, max_strain=max_strain)
     except ValueError as exc:
@@ -305,6 +318,9 @@ def redundant_path_reference(arm, path: TaskPath, t_span=None, *, weight=None,
     shared and its arrays are read-only): the runs of a study solve each path once.
     """
     arm = _as_multi(arm)
+    if not isinstance(path, TaskPath):
+        raise TypeError(f"path must be a TaskPath (got {type(path).__name__})")
+    _check_options(tol, max_strain)
     w = _check_weight(arm, weight)
     period = _period(path)
     key = None

@@ -659,6 +659,8 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     if not (isinstance(substeps, int) and 1 <= substeps <= 100):
         raise ValueError(f"substeps must be an integer in [1, 100] (got {substeps!r})")
     pay = Payload.none() if payload is None else payload
+    if not isinstance(pay, Payload):
+        raise TypeError(f"payload must be a Payload (got {type(pay).__name__})")
     n, m = rig.n_sections, 3 * rig.n_sections
     x = rest_state(rig, p0, payload=pay)
     ticks = int(round(duration / dt))

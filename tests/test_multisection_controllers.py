@@ -144,3 +144,10 @@ def test_interface_pressures_and_errors():
         MultiSectionPDFL("arm")
     with pytest.raises(ValueError, match="unknown controller"):
         make_multisection_controller("pid", TWO)
+
+
+def test_the_laws_are_hot_kernels():
+    """Compiled without numba's runtime: they cannot allocate (softarm._jit rules)."""
+    from softarm.controllers.multisection import ap_step_n, controller_step_n, pdfl_step_n
+    for kernel in (pdfl_step_n, ap_step_n, controller_step_n):
+        assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__

@@ -190,3 +190,18 @@ def test_solved_references_are_cached_and_read_only(refs):
     assert not again.grid_q.flags.writeable and not again.spline.c.flags.writeable
     other = redundant_path_reference(UNEQUAL, Circle(height=0.23, omega=1.0))
     assert other is not again     # another path (its period differs)
+
+
+def test_option_errors():
+    with pytest.raises(ValueError, match=r"q0 must be 6 finite elongations"):
+        posture_ik(UNEQUAL, [0.0, 0.0, 0.25], np.zeros(3))
+    with pytest.raises(ValueError, match="tol must be a finite number > 0"):
+        redundant_path_reference(UNEQUAL, CIRCLE, tol=0.0)
+    with pytest.raises(ValueError, match="max_strain must be a finite number > 0"):
+        posture_ik(UNEQUAL, [0.0, 0.0, 0.25], max_strain=float("nan"))
+    with pytest.raises(TypeError, match="path must be a TaskPath"):
+        redundant_path_reference(UNEQUAL, "circle")
+    with pytest.raises(TypeError, match="MultiSectionArm or an Arm"):
+        posture_weight("arm")
+    with pytest.raises(ValueError, match=r"t must be a non-empty 1-D array"):
+        multisection_reference(UNEQUAL, CIRCLE, np.array([]))

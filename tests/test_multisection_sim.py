@@ -253,3 +253,9 @@ def test_bench_figures_are_reported():
     # the loop's CPU time is one tick per control period: the figures are consistent
     assert figs["multisection_closed_loop_cpu_rtf"] == pytest.approx(
         1e3 / figs["multisection_closed_loop_tick_us"], rel=1e-9)
+
+
+def test_the_plant_and_loop_are_hot_kernels():
+    from softarm.multisection_sim import closed_loop, rk4_step_n
+    for kernel in (point_state, plant_rhs_n, rk4_step_n, closed_loop):
+        assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
