@@ -75,7 +75,7 @@ from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
 from .sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongations, velocity_gain
 
-__all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
+__all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state", "chain_poses",
            "plant_rhs_n", "rk4_step_n", "closed_loop", "simulate_multisection",
            "MultiSectionRun", "rest_state", "bench_figures", "BENCH_UNITS"]
 
@@ -258,16 +258,11 @@ def plant_workspace_n(n: int) -> MSPlantWork:
 
 
 @hot
-def point_state(P, q, qd, c, ws):
-    """Position ws.pos (3,) [m], velocity ws.vel (3,) [m/s] and Jacobian ws.jc (3, 3N) of the
-    point at offset c (3,) [m] on the last section's end plate (c in that plate's frame).
-
-    The chain of section transforms (base j = end plate j - 1), then column block j of J_c is
-    R_<j times the one-section point Jacobian of section j at the point expressed in section
-    j's end frame (`kinematics.point_jacobian_into`), as `MultiSectionArm.jacobian` does.
-    """
+def chain_poses(P, q, ws):
+    """Base pose of every section (ws.rb (N, 9) row-major rotations, ws.pb (N + 1, 3)
+    positions; pb[N] is the tip) and the last end plate's rotation ws.rend (9,)."""
     n = P.shape[0]
-    rb, pb, cj, pj, jq, jc, z = ws.rb, ws.pb, ws.cj, ws.pj, ws.jq, ws.jc, ws.z
+    rb, pb, z = ws.rb, ws.pb, ws.z
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     t0, t1, t2 = 0.0, 0.0, 0.0
     for j in range(n):
@@ -293,6 +288,27 @@ def point_state(P, q, qd, c, ws):
         r20, r21, r22 = (r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21,
                          r20 * a02 + r21 * a12 + r22 * a22)
     pb[n, 0], pb[n, 1], pb[n, 2] = t0, t1, t2
+    re = ws.rend
+    re[0], re[1], re[2], re[3], re[4], re[5] = r00, r01, r02, r10, r11, r12
+    re[6], re[7], re[8] = r20, r21, r22
+
+
+@hot
+def point_state(P, q, qd, c, ws):
+    """Position ws.pos (3,) [m], velocity ws.vel (3,) [m/s] and Jacobian ws.jc (3, 3N) of the
+    point at offset c (3,) [m] on the last section's end plate (c in that plate's frame).
+
+    The chain of section transforms (base j = end plate j - 1), then column block j of J_c is
+    R_<j times the one-section point Jacobian of section j at the point expressed in section
+    j's end frame (`kinematics.point_jacobian_into`), as `MultiSectionArm.jacobian` does.
+    """
+    n = P.shape[0]
+    rb, pb, cj, pj, jq, jc = ws.rb, ws.pb, ws.cj, ws.pj, ws.jq, ws.jc
+    chain_poses(P, q, ws)
+    re = ws.rend
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (re[0], re[1], re[2], re[3], re[4], re[5],
+                                                   re[6], re[7], re[8])
+    t0, t1, t2 = pb[n, 0], pb[n, 1], pb[n, 2]
     # the point in the base frame
     w0 = t0 + r00 * c[0] + r01 * c[1] + r02 * c[2]
     w1 = t1 + r10 * c[0] + r11 * c[1] + r12 * c[2]
@@ -471,9 +487,9 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, enc, alpha, lim, pay, x, qr, 
                 status = 2
         if status != 0:
             return k, nsat, status
-        point_state(P, x[0:m], x[m:2 * m], pwork.zero3, pwork)
+        chain_poses(P, x[0:m], pwork)
         for i in range(3):
-            log_tip[k, i] = pwork.pos[i]
+            log_tip[k, i] = pwork.pb[n, i]
         controller_step_n(kind, cparams, Pc, cstate, k * dt, dt, qm, qdm, qr[k], qdr[k],
                           qddr[k], tau, cwork)
         for j in range(n):

@@ -257,5 +257,6 @@ def test_bench_figures_are_reported():
 
 def test_the_plant_and_loop_are_hot_kernels():
     from softarm.multisection_sim import closed_loop, rk4_step_n
-    for kernel in (point_state, plant_rhs_n, rk4_step_n, closed_loop):
+    from softarm.multisection_sim import chain_poses
+    for kernel in (chain_poses, point_state, plant_rhs_n, rk4_step_n, closed_loop):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
