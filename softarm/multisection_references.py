@@ -437,7 +437,8 @@ def multisection_reference(arm, path: TaskPath, t, q_start=None, ramp: float = 2
     arm = _as_multi(arm)
     t = np.ascontiguousarray(t, dtype=float)
     if t.ndim != 1 or t.size == 0 or not np.all(np.isfinite(t)):
-        raise ValueError(f"t must be a non-empty 1-D array of finite times [s] (got shape {t.shape})")
+        raise ValueError("t must be a non-empty 1-D array of finite times [s] (got shape "
+                         f"{t.shape})")
     m = 3 * arm.n_sections
     q0 = np.zeros(m) if q_start is None else np.asarray(q_start, dtype=float)
     if q0.shape != (m,):

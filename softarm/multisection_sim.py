@@ -47,8 +47,8 @@ The controller reads the string encoders (`sensing.encoder_counts` and
 `sensing.encoder_elongations` per section, with that section's actuator radius in the
 linear-ratio compensation) and the host's velocity estimate from them (the low-pass of
 `sensing.velocity_update`); ``pulses_per_rev = 0`` and ``cutoff_hz = 0`` make them ideal.
-Pressure sensors and the camera are not simulated for N sections. The loop (`closed_loop`) is one compiled function, allocation-free
-(`softarm._jit.hot` throughout).
+Pressure sensors and the camera are not simulated for N sections. The loop (`closed_loop`) is
+one compiled function, allocation-free (`softarm._jit.hot` throughout).
 """
 
 from __future__ import annotations
@@ -62,20 +62,22 @@ from pathlib import Path
 
 import numpy as np
 
-from ._jit import hot, jit
-from .actuation import R_PMAX, R_PMIN, R_TAU, Regulator, regulator_setpoint
+from ._jit import hot
+from .actuation import R_TAU, Regulator, regulator_setpoint
 from .controllers.multisection import (_MultiSectionController, controller_step_n,
                                        ctrl_workspace_n)
-from .indices import P_AEFF, P_G, P_K
+from .indices import P_AEFF, P_G
 from .kinematics import point_jacobian_into, shape_scalars, z_of_q
 from .multisection import MultiSectionArm
 from .multisection_dynamics import forward_dynamics, hysteresis_rate_into, workspace
 from .parameters import MAX_TOML_BYTES, Arm, parse_toml, show
 from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
-from .sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongations, velocity_gain
+from .sensing import (Encoder, VelocityFilter, encoder_counts, encoder_elongations,
+                      velocity_gain)
 
-__all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state", "chain_poses",
+__all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
+           "chain_poses",
            "plant_rhs_n", "rk4_step_n", "closed_loop", "simulate_multisection",
            "MultiSectionRun", "rest_state", "bench_figures", "BENCH_UNITS"]
 
@@ -437,12 +439,13 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, enc, alpha, lim, pay, x, qr, 
 
     Each period: the controller (`controller_step_n` of `kind` on the nominal model Pc) reads
     the encoders (enc = `Encoder.vector`, resolution 0 = ideal) and the velocity estimate
-    (alpha = (dt, gain), gain 0 = the true velocity); its forces become pressures with the nominal areas, clipped to [p_lo, p_hi]
-    (counted); the regulators quantise and clamp them (`regulator_setpoint`), delay them by
-    `delay` periods and the plant (rig sections P) advances by nsub RK4 steps. Logs (before
-    the step): the true q (K, 3N), the measured q (K, 3N), the tip position (K, 3), the forces
-    (K, 3N) and the commanded pressures (K, 3N). Returns (ticks run, saturated commands, status): status 0 = done,
-    1 = left the elongation range, 2 = Bouc–Wen runaway, 3 = non-finite state.
+    (alpha = (dt, gain), gain 0 = the true velocity); its forces become pressures with the
+    nominal areas, clipped to [p_lo, p_hi] (counted); the regulators quantise and clamp them
+    (`regulator_setpoint`), delay them by `delay` periods and the plant (rig sections P)
+    advances by nsub RK4 steps. Logs (before the step): the true q (K, 3N), the measured q
+    (K, 3N), the tip position (K, 3), the forces (K, 3N) and the commanded pressures (K, 3N).
+    Returns (ticks run, saturated commands, status): status 0 = done, 1 = left the elongation
+    range, 2 = Bouc–Wen runaway, 3 = non-finite state.
     """
     n = P.shape[0]
     m = 3 * n
@@ -699,7 +702,8 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     sl = slice(0, done)
     return MultiSectionRun(
         t=t[sl], q=logs[0][sl], q_measured=logs[1][sl], q_ref=ref.q[sl], tip=logs[2][sl],
-        tip_ref=ref.p[sl], tau=logs[3][sl], p_cmd=logs[4][sl], saturated=int(nsat), status=_STATUS[status],
+        tip_ref=ref.p[sl], tau=logs[3][sl], p_cmd=logs[4][sl], saturated=int(nsat),
+        status=_STATUS[status],
         loop_cpu_s=cpu, loop_wall_s=wall,
         meta={"dt": dt, "ramp": ramp, "substeps": substeps, "rig": rig.name,
               "controller": controller.describe(), "path": path.describe(),
