@@ -7,8 +7,9 @@ to run the same controllers on real hardware.
 
 from ._version import __version__
 
-__all__ = ["Arm", "MultiSectionArm", "__version__", "paper", "track", "excite", "identify",
-           "validate_kinematics", "run_robustness", "run_sweep", "calibrate", "animate_run",
+__all__ = ["Arm", "MultiSectionArm", "MultiSectionPDFL", "MultiSectionAP", "MultiSectionRig",
+           "simulate_multisection", "FigureEight3D", "__version__", "paper", "track", "excite",
+           "identify", "validate_kinematics", "run_robustness", "run_sweep", "calibrate", "animate_run",
            "serve_sim", "rig_run", "load_model"]
 
 #: the Python API (`softarm.api`), one function per command, imported on first use so that
@@ -17,7 +18,10 @@ _API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robu
         "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
 #: the model classes, likewise imported on first use (PEP 562): ``import softarm`` and
 #: ``softarm --help`` load neither numba nor the model until something needs them
-_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection"}
+_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection",
+         "MultiSectionPDFL": ".controllers", "MultiSectionAP": ".controllers",
+         "MultiSectionRig": ".multisection_sim", "simulate_multisection": ".multisection_sim",
+         "FigureEight3D": ".multisection_references"}
 
 
 def __getattr__(name: str):

@@ -157,6 +157,14 @@ def bench_multisection(quick: bool = False) -> dict:
     return out
 
 
+@benchmark("multisection_closed_loop", "two-section closed loop: AP, loose 0.5 kg payload, "
+           "3-D figure-eight at 3 rad/s, 20 s")
+def bench_multisection_closed_loop(quick: bool = False) -> dict:
+    from .multisection_sim import BENCH_UNITS, bench_figures
+    UNITS.update(BENCH_UNITS)
+    return bench_figures(quick)
+
+
 @benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s; the "
            "plant step alone")
 def bench_closed_loop(quick: bool = False) -> dict:

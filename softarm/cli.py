@@ -167,16 +167,29 @@ def _print_summary(results, metrics=None):
                    "identified.toml; missing keys from the nominal preset).")
 @click.option("--out", "out_dir", default="track-out", show_default=True,
               type=click.Path(file_okay=False))
+@click.option("--path", "path", type=click.Choice(["circle", "figure8"]), default="circle",
+              show_default=True, help="Tip path; figure8 (3-D) needs an N-section rig.")
 @_log_format_option
 def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir,
-          log_format):
+          path, log_format):
     """Run one tracking scenario of the study with the same outputs as `softarm paper`.
 
+    A rig with [[section]] tables (or the two-section preset) runs the N-section closed loop.
     The exit status is 1 when the run diverged (after its outputs are written).
     """
     from .api import load_model, track as run_track
     from .outputs import staged_dir
 
+    from .multisection_study import is_multisection_rig
+    if is_multisection_rig(rig):
+        from .commands.multisection import track_multisection
+        return track_multisection(controller=controller, path=path, omega=omega,
+                                  payload_kg=payload_kg, loose=loose, duration=duration,
+                                  seed=seed, rig=rig, model=model, out_dir=out_dir,
+                                  log_format=log_format)
+    if path != "circle":
+        raise click.BadParameter("the one-section study tracks the circle; figure8 needs an "
+                                 "N-section rig (e.g. --rig two-section)", param_hint="--path")
     out_dir_option_check(out_dir)
     _load_rig_option(rig)
     try:
@@ -275,11 +288,13 @@ def _register_commands() -> None:
     from .commands.calibrate import calibrate
     from .commands.excite import excite
     from .commands.identify import identify
+    from .commands.multisection import study
     from .commands.rig import rig, run
     from .commands.sweep import sweep
     from .commands.validate import validate_kinematics
 
-    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate, sweep):
+    for cmd in (calibrate, excite, identify, validate_kinematics, rig, run, animate, sweep,
+                study):
         main.add_command(cmd)
 
 

@@ -2,10 +2,11 @@
 
 from .adaptive_passivity import AdaptivePassivity
 from .base import CompiledController, Controller, PythonController
+from .multisection import MultiSectionAP, MultiSectionPDFL
 from .pdfl import PDFL
 
 __all__ = ["Controller", "CompiledController", "PythonController", "PDFL", "AdaptivePassivity",
-           "make_controller"]
+           "MultiSectionPDFL", "MultiSectionAP", "make_controller"]
 
 
 def make_controller(name: str, model=None, **options) -> Controller:
