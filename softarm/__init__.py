@@ -9,8 +9,8 @@ from ._version import __version__
 
 __all__ = ["Arm", "MultiSectionArm", "MultiSectionPDFL", "MultiSectionAP", "MultiSectionRig",
            "simulate_multisection", "FigureEight3D", "__version__", "paper", "track", "excite",
-           "identify", "validate_kinematics", "run_robustness", "run_sweep", "calibrate", "animate_run",
-           "serve_sim", "rig_run", "load_model"]
+           "identify", "validate_kinematics", "run_robustness", "run_sweep", "calibrate",
+           "animate_run", "serve_sim", "rig_run", "load_model"]
 
 #: the Python API (`softarm.api`), one function per command, imported on first use so that
 #: ``import softarm`` stays cheap

@@ -1,0 +1,214 @@
+"""N-section commands: `softarm track --rig two-section`, `softarm study multisection`, the
+bench figure and the exports (softarm.multisection_study, softarm.commands.multisection)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from softarm import MultiSectionArm
+from softarm.cli import main
+from softarm.logs import ExperimentLog
+from softarm.multisection_sim import MultiSectionRig
+from softarm.multisection_study import (MSScenario, findings, is_multisection_rig,
+                                        multisection_scenarios)
+
+NOMINAL = MultiSectionRig.preset("two-section-nominal")
+
+
+def _invoke(args):
+    return CliRunner().invoke(main, args, catch_exceptions=False)
+
+
+def _mean_task_from_log(log: ExperimentLog, transient: float = 3.0) -> float:
+    """The mean task-space error [mm], recomputed from the log's own columns."""
+    d = log.data
+    keep = d["t"].to_numpy() >= transient
+    tip = d[["tip_x", "tip_y", "tip_z"]].to_numpy()[keep]
+    ref = d[["tip_ref_x", "tip_ref_y", "tip_ref_z"]].to_numpy()[keep]
+    return float(1e3 * np.mean(np.linalg.norm(tip - ref, axis=1)))
+
+
+def _q(log: ExperimentLog, name: str, n: int = 2) -> np.ndarray:
+    return log.data[[f"{name}_s{j}_{i}" for j in range(1, n + 1)
+                     for i in (1, 2, 3)]].to_numpy()
+
+
+# ------------------------------------------------------------------ track
+def test_track_two_section_figure8_outputs(tmp_path):
+    out = tmp_path / "t"
+    res = _invoke(["track", "--rig", "two-section", "--path", "figure8", "--payload", "0.5",
+                   "--omega", "3", "--duration", "4", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "AP-8-L5-3" in res.output
+    for name in ("report.html", "table.csv", "table.md", "study.json", "boxplot.png",
+                 "fig-8-L5-3.png", "runs/AP-8-L5-3.parquet", "runs/AP-8-L5-3-metrics.json"):
+        assert (out / name).is_file(), name
+    log = ExperimentLog.read(out / "runs" / "AP-8-L5-3.parquet")
+    assert log.meta["source"] == "simulated" and log.meta["extra"]["n_sections"] == 2
+    assert log.meta["units"]["q_s2_3"] == "m" and log.meta["units"]["p_cmd_s1_1"] == "Pa"
+    assert "q_1" not in log.data.columns          # not mistaken for a one-section log
+    assert len(log) == 4000 and np.allclose(np.diff(log.t), 1e-3)
+    # the measured tip column is the forward kinematics of the measured elongations on the
+    # controllers' model (checked here through the Python FK, not the compiled batch one)
+    q = _q(log, "q")
+    tip = log.data[["tip_x", "tip_y", "tip_z"]].to_numpy()
+    for k in (0, 1234, 3999):
+        assert np.allclose(NOMINAL.arm.tip_position(q[k]), tip[k], atol=1e-12)
+    metrics = json.loads((out / "runs" / "AP-8-L5-3-metrics.json").read_text())
+    assert metrics["mean_task_mm"] == pytest.approx(_mean_task_from_log(log), rel=1e-12)
+    dq = np.linalg.norm(q - _q(log, "q_ref"), axis=1)[log.t >= 3.0] * 1e3
+    assert metrics["mean_actuator_mm"] == pytest.approx(float(np.mean(dq)), rel=1e-12)
+    assert metrics["stable"] and metrics["samples"] == 1000
+    table = pd.read_csv(out / "table.csv")
+    assert list(table["label"]) == ["AP-8-L5-3"]
+    assert table["mean_task_mm"][0] == pytest.approx(metrics["mean_task_mm"], rel=1e-12)
+
+
+def test_track_rig_file_pdfl_circle_csv(tmp_path):
+    rig = tmp_path / "mine.toml"
+    MultiSectionRig.preset("two-section").to_toml(rig)
+    assert is_multisection_rig(rig) and is_multisection_rig("two-section")
+    out = tmp_path / "t"
+    res = _invoke(["track", "--rig", str(rig), "--model", "two-section-nominal",
+                   "--controller", "pdfl", "--duration", "3.5", "--log-format", "csv",
+                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    log = ExperimentLog.read(out / "runs" / "PDFL-C-F-1.csv")
+    assert (out / "runs" / "PDFL-C-F-1.json").is_file()
+    p = _q(log, "p_cmd")
+    assert p.shape == (3500, 6) and np.all((p >= 0) & (p <= 5e5))
+    settings = json.loads((out / "study.json").read_text())["settings"]
+    assert settings["model"] == "two-section-nominal" and settings["sections"] == 2
+
+
+def test_is_multisection_rig(tmp_path):
+    one = tmp_path / "one.toml"
+    one.write_text('name = "x"\n[arm]\nmass = 1.0\n')
+    bad = tmp_path / "bad.toml"
+    bad.write_text("this is = = not toml")
+    assert not is_multisection_rig("paper-rig")
+    assert not is_multisection_rig(one)
+    assert not is_multisection_rig(bad)
+    assert not is_multisection_rig(tmp_path / "missing.toml")
+
+
+def test_track_errors_name_the_file_and_option(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[section]]\nlength0 = 0.15\n[[section]]\nmasss = 0.8\n')
+    res = _invoke(["track", "--rig", str(bad), "--duration", "4", "--out",
+                   str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert "bad.toml" in res.output and "[[section]] 2" in res.output
+    assert "masss" in res.output and "Traceback" not in res.output
+    res = _invoke(["track", "--rig", "two-section", "--payload", "0.5", "--rigid",
+                   "--duration", "4", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--rigid" in res.output and "loose" in res.output
+    res = _invoke(["track", "--path", "figure8", "--duration", "4", "--out",
+                   str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--path" in res.output and "N-section" in res.output
+    three = tmp_path / "three.toml"
+    three.write_text('[[section]]\n[[section]]\n[[section]]\n')
+    res = _invoke(["track", "--rig", "two-section", "--model", str(three), "--duration",
+                   "4", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--model" in res.output and "3 sections" in res.output
+    assert not (tmp_path / "o").exists()      # nothing written on a usage error
+
+
+# ------------------------------------------------------------------ the study
+def test_scenarios():
+    scs = multisection_scenarios()
+    labels = [s.label for s in scs]
+    assert len(scs) == 16 and len(set(labels)) == 16
+    assert {s.controller for s in scs} == {"ap", "pdfl"}
+    assert {s.path for s in scs} == {"circle", "figure8"}
+    assert {s.omega for s in scs} == {1.0, 3.0} and {s.payload_kg for s in scs} == {0.0, 0.5}
+    assert "AP-8-L5-3" in labels and "PDFL-C-F-1" in labels
+    with pytest.raises(ValueError, match="path"):
+        MSScenario("ap", "square", 1.0)
+
+
+def test_study_multisection_short(tmp_path):
+    out = tmp_path / "s"
+    res = _invoke(["study", "multisection", "--out", str(out), "--duration", "3.5",
+                   "--jobs", "2", "--seed", "7"])
+    assert res.exit_code == 0, res.output
+    table = pd.read_csv(out / "table.csv")
+    labels = [s.label for s in multisection_scenarios()]
+    assert list(table["label"]) == labels
+    study = json.loads((out / "study.json").read_text())
+    assert study["settings"]["seed"] == 7 and len(study["runs"]) == 16
+    html = (out / "report.html").read_text()
+    for _, row in table.iterrows():
+        lab = row["label"]
+        assert lab in res.output and lab in html
+        # every number of the table is its run's: the metrics file and the log agree
+        m = json.loads((out / "runs" / f"{lab}-metrics.json").read_text())
+        for col in ("mean_task_mm", "max_task_mm", "mean_actuator_mm", "mean_task_true_mm",
+                    "mean_actuator_s1_mm", "mean_actuator_s2_mm", "saturated_ticks"):
+            assert row[col] == pytest.approx(m[col], rel=1e-12), (lab, col)
+        assert study["runs"][lab]["mean_task_mm"] == pytest.approx(row["mean_task_mm"])
+    for lab in ("AP-8-L5-3", "PDFL-C-F-1"):
+        log = ExperimentLog.read(out / "runs" / f"{lab}.parquet")
+        row = table.set_index("label").loc[lab]
+        assert row["mean_task_mm"] == pytest.approx(_mean_task_from_log(log), rel=1e-12)
+    for key in ("C-F-1", "C-F-3", "C-L5-1", "C-L5-3", "8-F-1", "8-F-3", "8-L5-1", "8-L5-3"):
+        assert (out / f"fig-{key}.png").is_file()
+    assert (out / "boxplot.png").is_file()
+    assert "AP lower than PDFL in every scenario" in res.output
+
+
+class _R:
+    def __init__(self, label, stable=True):
+        self.label, self.stable = label, stable
+
+
+def test_findings_count_what_the_numbers_say():
+    rs = [_R("AP-C-F-1"), _R("PDFL-C-F-1"), _R("AP-C-F-3"), _R("PDFL-C-F-3", stable=False),
+          _R("AP-C-L5-1"), _R("PDFL-C-L5-1")]
+    ms = [{"mean_task_mm": v, "stable": r.stable} for v, r in zip((5, 6, 7, 1, 30, 15), rs)]
+    out = {c.split(" (")[0]: (h, e) for c, h, e in findings(rs, ms)}
+    claim = next(c for c, _, _ in findings(rs, ms) if c.startswith("AP lower"))
+    assert "AP lower in 2 of 3" in claim          # PDFL-C-F-3 unstable counts as worse
+    assert out["AP lower than PDFL in every scenario"][0] is False
+    assert out["AP error grows with speed"][0] is True
+    assert out["PDFL error grows with speed"][0] is True      # unstable at 3 rad/s
+    assert out["AP error grows with the loose 0.5 kg payload"][0] is True
+    assert out["every run stable"] == (False, "PDFL-C-F-3")
+
+
+def test_study_errors(tmp_path):
+    res = _invoke(["study", "multisection", "--rig", "paper-rig", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--rig" in res.output and "N-section" in res.output
+    res = _invoke(["study", "multisection", "--duration", "2", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--duration" in res.output
+
+
+# ------------------------------------------------------------------ bench and exports
+def test_bench_registers_the_closed_loop_figure():
+    from softarm import bench
+
+    assert "multisection_closed_loop" in bench.BENCHMARKS
+    figures = bench.run(["multisection_closed_loop"], quick=True)
+    assert figures["multisection_closed_loop_rtf"] > 0
+    assert "multisection_closed_loop_cpu_rtf" in bench.UNITS
+
+
+def test_exports_are_the_classes_and_lazy():
+    import softarm
+    from softarm.controllers import MultiSectionAP, MultiSectionPDFL
+    from softarm.controllers import multisection as cm
+    from softarm.multisection_references import FigureEight3D
+    from softarm.multisection_sim import MultiSectionRig as Rig, simulate_multisection
+
+    assert MultiSectionAP is cm.MultiSectionAP and MultiSectionPDFL is cm.MultiSectionPDFL
+    assert softarm.MultiSectionAP is MultiSectionAP and softarm.MultiSectionRig is Rig
+    assert softarm.simulate_multisection is simulate_multisection
+    assert softarm.FigureEight3D is FigureEight3D and softarm.MultiSectionArm is MultiSectionArm
+    code = ("import sys, softarm; assert 'numba' not in sys.modules; "
+            "softarm.MultiSectionPDFL; assert 'softarm.controllers.multisection' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
