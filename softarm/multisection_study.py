@@ -612,12 +612,14 @@ def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -
             "mean_task_true_mm", "mean_actuator_mm"]
     show += [c for c in df.columns if c.startswith("mean_actuator_s")] + ["saturated_ticks",
                                                                            "stable"]
-    rows = [[("yes" if row[c] else "NO") if c == "stable" else row[c] for c in show]
+    rows = [[("yes" if row[c] else "NO") if c == "stable" else
+             round(float(row[c]), 2) if isinstance(row[c], float) else row[c] for c in show]
             for _, row in df.iterrows()]
     table = _table(show, rows, "Mean per-sample L2 errors after the transient [mm]")
     check_rows = "".join(
-        f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>{'holds' if h else 'does not hold'}"
-        f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)
+        f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>"
+        f"{'holds' if h else 'does not hold'}</td><td class=text>{esc(e)}</td></tr>"
+        for c, h, e in checks)
     by_key = {}
     for r in results:
         by_key.setdefault(r.scenario.key, []).append(r)
