@@ -186,6 +186,16 @@ def test_study_errors(tmp_path):
     assert res.exit_code == 2 and "--rig" in res.output and "N-section" in res.output
     res = _invoke(["study", "multisection", "--duration", "2", "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "--duration" in res.output
+    bad = tmp_path / "arm2.toml"
+    bad.write_text('[[section]]\nstiffness = [1.0, 2.0]\n')
+    res = _invoke(["study", "multisection", "--rig", str(bad), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "arm2.toml" in res.output and "stiffness" in res.output
+    assert "[[section]] 1" in res.output
+    taken = tmp_path / "file"
+    taken.write_text("not a folder")
+    res = _invoke(["study", "multisection", "--out", str(taken)])
+    assert res.exit_code == 2 and "--out" in res.output and "is a file" in res.output
+    assert not (tmp_path / "o").exists()
 
 
 # ------------------------------------------------------------------ bench and exports
