@@ -8,9 +8,9 @@ to run the same controllers on real hardware.
 from ._version import __version__
 
 __all__ = ["Arm", "MultiSectionArm", "MultiSectionPDFL", "MultiSectionAP", "MultiSectionRig",
-           "simulate_multisection", "FigureEight3D", "__version__", "paper", "track", "excite",
-           "identify", "validate_kinematics", "run_robustness", "run_sweep", "calibrate",
-           "animate_run", "serve_sim", "rig_run", "load_model"]
+           "simulate_multisection", "FigureEight3D", "study_multisection", "__version__",
+           "paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
+           "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model"]
 
 #: the Python API (`softarm.api`), one function per command, imported on first use so that
 #: ``import softarm`` stays cheap
@@ -21,7 +21,8 @@ _API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robu
 _LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection",
          "MultiSectionPDFL": ".controllers", "MultiSectionAP": ".controllers",
          "MultiSectionRig": ".multisection_sim", "simulate_multisection": ".multisection_sim",
-         "FigureEight3D": ".multisection_references"}
+         "FigureEight3D": ".multisection_references",
+         "study_multisection": ".multisection_study"}
 
 
 def __getattr__(name: str):

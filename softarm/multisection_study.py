@@ -37,7 +37,8 @@ from .multisection_sim import (MULTISECTION_PRESETS, MultiSectionRig, MultiSecti
                                load_multisection_rig, simulate_multisection)
 from .payloads import Payload
 
-__all__ = ["MSScenario", "MSResult", "multisection_scenarios", "make_path", "PATHS",
+__all__ = ["study_multisection", "MultiSectionStudy", "MSScenario", "MSResult",
+           "multisection_scenarios", "make_path", "PATHS",
            "PATH_HEIGHT", "TRANSIENT_S", "is_multisection_rig", "load_multisection_model",
            "run_scenario", "run_scenarios", "ms_metrics", "study_table", "findings",
            "tracking_figure", "boxplot_figure", "write_outputs"]
@@ -53,6 +54,7 @@ _PATH_CODE = {"circle": "C", "figure8": "8"}
 #: start ramp (2 s) + settling (1 s) left out of the error statistics [s], as in the paper study
 TRANSIENT_S = 3.0
 _RAMP_S = 2.0
+#: as `softarm.reports.COLORS` (not imported from there: it loads matplotlib)
 COLORS = {"AP": "tab:red", "PDFL": "tab:blue"}
 
 
@@ -329,11 +331,39 @@ def _dpi() -> int:
 def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="nominal",
                   duration: float = 20.0, seed: int = 0, jobs: int = 1, out_dir=None,
                   log_format: str = "parquet", progress=None) -> list[MSResult]:
-    """Run the scenarios (results in their order); with `out_dir`, also write each run's log
-    and metrics (``runs/``) and each scenario's tracking figure there, in the same (forked)
-    worker processes. Run i records seed + i.
+    """Run the scenarios; with `out_dir`, also write each run's log and metrics (``runs/``)
+    and each scenario's tracking figure there, in the same (forked) worker processes.
 
-    Raises ValueError on a bad rig, model, duration or scenario list.
+    Parameters
+    ----------
+    scenarios : sequence of MSScenario
+        E.g. `multisection_scenarios()`; AP and PDFL of one scenario share a job.
+    rig : MultiSectionRig, preset name or rig file
+        The truth plant.
+    model : MultiSectionArm or str
+        The controllers' model (`load_multisection_model`).
+    duration : float
+        Simulated seconds per run [s], more than the 3 s transient, at most 600.
+    seed : int
+        Base seed: run i records seed + i (the N-section rig has no random element).
+    jobs : int
+        Worker processes (forked after the first job has compiled the kernels).
+    out_dir : str or Path, optional
+        Existing output folder; None writes nothing.
+    log_format : {"parquet", "csv"}
+        Format of the run logs.
+    progress : callable, optional
+        Called with each finished `MSResult`.
+
+    Returns
+    -------
+    list of MSResult
+        In the order of `scenarios`.
+
+    Raises
+    ------
+    ValueError
+        On a bad rig, model or duration.
     """
     import multiprocessing as mp
     import os
@@ -683,3 +713,101 @@ error after the transient, in actuator space (all 3N elongations, top) and task 
     path = out / "report.html"
     path.write_text(doc, encoding="utf-8")
     return path
+
+
+# --------------------------------------------------------------------------- the Python API
+@dataclass(eq=False)
+class MultiSectionStudy:
+    """The runs of `study_multisection` (``softarm study multisection``).
+
+    ``to_pandas`` gives the table (one row per run, errors in mm), ``plot`` the boxplot,
+    ``findings`` what the numbers show, ``save`` the command's files.
+
+    Attributes
+    ----------
+    results : list of MSResult
+    settings : dict
+        Duration, seed, rig, model, sections.
+    """
+
+    results: list
+    settings: dict
+
+    def to_pandas(self):
+        """One row per run (`study_table`)."""
+        return study_table(self.results)
+
+    def plot(self):
+        """The boxplot of the per-sample errors (`boxplot_figure`)."""
+        return boxplot_figure(self.results)
+
+    def findings(self) -> list:
+        """(claim, holds, evidence) on the mean task-space errors (`findings`)."""
+        return findings(self.results)
+
+    def save(self, out_dir, log_format: str = "parquet") -> dict:
+        """Write what ``softarm study multisection --out out_dir`` writes: ``runs/`` (logs and
+        metrics), ``fig-<key>.png``, ``boxplot.png``, ``table.csv``, ``table.md``,
+        ``study.json``, ``report.html``. The folder is replaced as a whole
+        (`softarm.outputs.staged_dir`). Returns the paths of `write_outputs`."""
+        from .outputs import check_out_dir, staged_dir
+
+        check_out_dir(out_dir)
+        groups: dict[str, list] = {}
+        for r in self.results:
+            groups.setdefault(r.scenario.key, []).append(r)
+        with staged_dir(out_dir, "softarm study multisection") as stage:
+            for r in self.results:
+                r.save(Path(stage) / "runs", log_format=log_format)
+            for key, runs in groups.items():
+                tracking_figure(runs).savefig(Path(stage) / f"fig-{key}.png", dpi=_dpi())
+            written = write_outputs(self.results, stage, settings=self.settings,
+                                    title=_study_title(self.results))
+        return {k: Path(out_dir) / Path(v).relative_to(stage) for k, v in written.items()}
+
+
+def _study_title(results) -> str:
+    n = results[0].n_sections if results else 0
+    return f"AP vs PDFL on the {n}-section arm"
+
+
+def study_multisection(*, duration: float = 20.0, seed: int = 0, jobs: int = 1,
+                       rig="two-section", model="nominal", scenarios=None,
+                       progress=None) -> MultiSectionStudy:
+    """AP against PDFL on an N-section arm (``softarm study multisection``).
+
+    Parameters
+    ----------
+    duration : float
+        Simulated seconds per run [s], more than the 3 s transient, at most 600.
+    seed : int
+        Base seed (recorded: the N-section rig has no random element).
+    jobs : int
+        Worker processes.
+    rig : str, Path or MultiSectionRig
+        The truth plant: an N-section preset or rig file (default ``two-section``).
+    model : str, Path or MultiSectionArm
+        The controllers' model (`load_multisection_model`; default ``nominal``).
+    scenarios : sequence of MSScenario, optional
+        Default `multisection_scenarios()` (16 runs).
+    progress : callable, optional
+        Called with each finished `MSResult`.
+
+    Returns
+    -------
+    MultiSectionStudy
+
+    Raises
+    ------
+    ValueError
+        On a bad rig, model or duration.
+    """
+    rig_model = load_multisection_rig(rig)
+    arm = model if hasattr(model, "n_sections") else load_multisection_model(model, rig_model)
+    scs = list(scenarios) if scenarios is not None else multisection_scenarios()
+    results = run_scenarios(scs, rig=rig_model, model=arm, duration=duration, seed=seed,
+                            jobs=jobs, progress=progress)
+    text = model if isinstance(model, (str, Path)) else "custom"
+    return MultiSectionStudy(results, {"duration_s": duration, "seed": seed,
+                                       "rig": rig_model.name, "model": str(text),
+                                       "sections": rig_model.n_sections})

@@ -43,6 +43,9 @@ EXPECTED = {
     "`softarm animate`": ["pdfl.gif"],
     "`softarm rig serve --sim` and `softarm run`": ["rig-out/timing.json",
                                                     "rig-out/report.html"],
+    "`softarm study multisection`": ["multisection-out/report.html",
+                                     "multisection-out/table.csv",
+                                     "multisection-out/runs/AP-8-L5-3.parquet"],
 }
 
 
