@@ -75,6 +75,7 @@ from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
 from .sensing import (Encoder, VelocityFilter, encoder_counts, encoder_elongations,
                       velocity_gain)
+from .tick import Ref
 
 __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
            "chain_poses",
@@ -422,6 +423,18 @@ def rk4_step_n(P, reg, pay, x, p_set, dt, ws):
 #: loop scratch: the controller's measured q, qd, forces, commands, setpoints and the delay line
 LoopWork = namedtuple("LoopWork", ["qm", "qdm", "tau", "pcmd", "pset", "cin", "cout", "delay",
                                    "counts", "qprev"])
+#: the truth plant of the loop: the rig's sections arm (N, N_PARAMS), the `Regulator` vector
+#: reg, the `Payload` vector pay (none or loose) and limits = (elongation_min [m],
+#: elongation_max [m], hysteresis_max [N]) (`MultiSectionRig.limits_vector`)
+MSPlant = namedtuple("MSPlant", ["arm", "reg", "pay", "limits"])
+#: a compiled N-section controller: kind (`PDFL_KIND`, `AP_KIND`), params (its packing), the
+#: nominal model (N, N_PARAMS) and prange = (p_lo, p_hi) [Pa], the commanded pressure range
+MSCtrl = namedtuple("MSCtrl", ["kind", "params", "model", "prange"])
+#: the loop's logs, one row per control period: true q (K, 3N) [m], measured q (K, 3N) [m],
+#: tip position (K, 3) [m], forces tau (K, 3N) [N], commanded pressures p (K, 3N) [Pa]
+MSLog = namedtuple("MSLog", ["q", "qm", "tip", "tau", "p"])
+#: the loop's scratch: (`ctrl_workspace_n`, `plant_workspace_n`, `loop_workspace`)
+MSWork = namedtuple("MSWork", ["ctrl", "plant", "loop"])
 
 
 def loop_workspace(n: int, delay_ticks: int) -> LoopWork:
@@ -432,21 +445,31 @@ def loop_workspace(n: int, delay_ticks: int) -> LoopWork:
 
 
 @hot
-def closed_loop(kind, cparams, Pc, cstate, P, reg, enc, alpha, lim, pay, x, qr, qdr, qddr, dt,
-                nsub, delay, p_lo, p_hi, log_q, log_qm, log_tip, log_tau, log_p, cwork, pwork,
-                lw):
-    """Run the N-section closed loop for qr.shape[0] control periods of dt [s].
+def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
+    """Run the N-section closed loop for ref.q.shape[0] control periods of dt [s].
 
-    Each period: the controller (`controller_step_n` of `kind` on the nominal model Pc) reads
+    plant an `MSPlant` (the rig: sections, regulators, payload, limits), ctrl an `MSCtrl`,
+    cfg = (dt [s], nsub: RK4 steps per period), ref a `softarm.tick.Ref` of (K, 3N) arrays,
+    x the plant state (advanced in place), cstate the controller state (updated in place),
+    log an `MSLog`, work an `MSWork` (allocated by the caller: the loop allocates nothing).
+
+    Each period: the controller (`controller_step_n` of ctrl.kind on the nominal model) reads
     the encoders (enc = `Encoder.vector`, resolution 0 = ideal) and the velocity estimate
     (alpha = (dt, gain), gain 0 = the true velocity); its forces become pressures with the
-    nominal areas, clipped to [p_lo, p_hi] (counted); the regulators quantise and clamp them
-    (`regulator_setpoint`), delay them by `delay` periods and the plant (rig sections P)
-    advances by nsub RK4 steps. Logs (before the step): the true q (K, 3N), the measured q
-    (K, 3N), the tip position (K, 3), the forces (K, 3N) and the commanded pressures (K, 3N).
+    nominal areas, clipped to ctrl.prange (counted); the regulators quantise and clamp them
+    (`regulator_setpoint`), delay them by the dead time (the delay line of work.loop, one row
+    per period plus one) and the plant advances by nsub RK4 steps. Logs (before the step): the
+    true q, the measured q, the tip position, the forces and the commanded pressures.
     Returns (ticks run, saturated commands, status): status 0 = done, 1 = left the elongation
     range, 2 = Bouc–Wen runaway, 3 = non-finite state.
     """
+    P, reg, pay, lim = plant.arm, plant.reg, plant.pay, plant.limits
+    kind, cparams, Pc = ctrl.kind, ctrl.params, ctrl.model
+    p_lo, p_hi = ctrl.prange[0], ctrl.prange[1]
+    dt, nsub = cfg
+    qr, qdr, qddr = ref.q, ref.qd, ref.qdd
+    log_q, log_qm, log_tip, log_tau, log_p = log.q, log.qm, log.tip, log.tau, log.p
+    cwork, pwork, lw = work.ctrl, work.plant, work.loop
     n = P.shape[0]
     m = 3 * n
     ticks = qr.shape[0]
@@ -493,8 +516,8 @@ def closed_loop(kind, cparams, Pc, cstate, P, reg, enc, alpha, lim, pay, x, qr, 
         chain_poses(P, x[0:m], pwork)
         for i in range(3):
             log_tip[k, i] = pwork.pb[n, i]
-        controller_step_n(kind, cparams, Pc, cstate, k * dt, dt, qm, qdm, qr[k], qdr[k],
-                          qddr[k], tau, cwork)
+        controller_step_n(kind, cparams, Pc, cstate, k * dt, dt, qm, qdm,
+                          (qr[k], qdr[k], qddr[k]), tau, cwork)
         for j in range(n):
             area = Pc[j, P_AEFF]
             for i in range(3):
@@ -687,22 +710,22 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     ref = multisection_reference(controller.model, path, t, q_start=x[:m], ramp=ramp)
     delay = int(round(rig.regulator.dead_time / dt))
     cstate = controller.initial_state()
-    logs = (np.zeros((ticks, m)), np.zeros((ticks, m)), np.zeros((ticks, 3)),
-            np.zeros((ticks, m)), np.zeros((ticks, m)))
+    log = MSLog(np.zeros((ticks, m)), np.zeros((ticks, m)), np.zeros((ticks, 3)),
+                np.zeros((ticks, m)), np.zeros((ticks, m)))
     alpha = np.array([dt, velocity_gain(dt, rig.velocity_filter.cutoff_hz)])
-    args = (controller.kind, controller.params, controller.model.vector, cstate,
-            rig.arm.vector, rig.regulator.vector, rig.encoder.vector, alpha, rig.limits_vector,
-            pay.vector, x,
-            ref.q, ref.qd, ref.qdd, float(dt), int(substeps), delay,
-            float(controller.p_range[0]), float(controller.p_range[1]), *logs,
-            ctrl_workspace_n(n), plant_workspace_n(n), loop_workspace(n, delay))
+    plant = MSPlant(rig.arm.vector, rig.regulator.vector, pay.vector, rig.limits_vector)
+    ctrl = MSCtrl(controller.kind, controller.params, controller.model.vector,
+                  np.array([float(controller.p_range[0]), float(controller.p_range[1])]))
+    work = MSWork(ctrl_workspace_n(n), plant_workspace_n(n), loop_workspace(n, delay))
+    args = (plant, rig.encoder.vector, alpha, ctrl, (float(dt), int(substeps)),
+            Ref(ref.q, ref.qd, ref.qdd), x, cstate, log, work)
     c0, w0 = time.process_time(), time.perf_counter()
     done, nsat, status = closed_loop(*args)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     sl = slice(0, done)
     return MultiSectionRun(
-        t=t[sl], q=logs[0][sl], q_measured=logs[1][sl], q_ref=ref.q[sl], tip=logs[2][sl],
-        tip_ref=ref.p[sl], tau=logs[3][sl], p_cmd=logs[4][sl], saturated=int(nsat),
+        t=t[sl], q=log.q[sl], q_measured=log.qm[sl], q_ref=ref.q[sl], tip=log.tip[sl],
+        tip_ref=ref.p[sl], tau=log.tau[sl], p_cmd=log.p[sl], saturated=int(nsat),
         status=_STATUS[status],
         loop_cpu_s=cpu, loop_wall_s=wall,
         meta={"dt": dt, "ramp": ramp, "substeps": substeps, "rig": rig.name,

@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .multisection_sim import (MULTISECTION_PRESETS, MultiSectionRig, MultiSectionRun,
                                load_multisection_rig, simulate_multisection)
 from .payloads import Payload

@@ -26,7 +26,10 @@ LAYERS = [
               "softarm.limits", "softarm.table2", "softarm.tracker", "softarm.viewer",
               "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.rig.protocol",
               "softarm.rig.realtime"]),
-    ("model", ["softarm.kinematics", "softarm.dynamics", "softarm.multisection*",
+    # softarm.multisection* except softarm.multisection_study (an experiment, below): the
+    # first layer with a matching pattern decides, and model comes before experiments
+    ("model", ["softarm.kinematics", "softarm.dynamics", "softarm.multisection",
+               "softarm.multisection_[!s]*", "softarm.multisection_s[!t]*",
                "softarm.parameters", "softarm.actuation", "softarm.sensing", "softarm.payloads",
                "softarm.references", "softarm.excitation", "softarm.plant", "softarm.tick",
                "softarm.controllers", "softarm.controllers.*", "softarm.rig_description"]),
@@ -37,7 +40,7 @@ LAYERS = [
     ("engine", ["softarm.simulation"]),
     ("experiments", ["softarm.identification", "softarm.identification.*", "softarm.study",
                      "softarm.sweep", "softarm.robustness", "softarm.calibration",
-                     "softarm.rig.experiment"]),
+                     "softarm.rig.experiment", "softarm.multisection_study"]),
     ("api", ["softarm.api", "softarm.bench"]),
     ("cli", ["softarm.cli", "softarm.commands", "softarm.commands.*", "softarm"]),
 ]

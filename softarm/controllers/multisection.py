@@ -122,9 +122,14 @@ def ap_step_n(params, P, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
 
 
 @hot
-def controller_step_n(kind, params, P, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
+def controller_step_n(kind, params, P, state, t, dt, q, qd, ref, tau, work):
     """Run N-section controller `kind` (`PDFL_KIND`, `AP_KIND`) for one period; writes tau
-    (3N,) [N] and updates state in place (unknown kinds command zero force)."""
+    (3N,) [N] and updates state in place (unknown kinds command zero force).
+
+    `ref` is the reference row ``(q_ref, qd_ref, qdd_ref)``, three (3N,) arrays (as
+    `controllers._kernels.controller_step`'s).
+    """
+    qr, qdr, qddr = ref
     if kind == PDFL_KIND:
         pdfl_step_n(params, P, state, t, dt, q, qd, qr, qdr, qddr, tau, work)
     elif kind == AP_KIND:
@@ -192,8 +197,8 @@ class _MultiSectionController(CompiledController):
         tau = np.empty(3 * self.n_sections)
         controller_step_n(self.kind, self.params, self.model.vector, state, float(t),
                           float(dt), self._vec(q, "q"), self._vec(qd, "qd"),
-                          self._vec(q_ref, "q_ref"), self._vec(qd_ref, "qd_ref"),
-                          self._vec(qdd_ref, "qdd_ref"), tau, self._ws)
+                          (self._vec(q_ref, "q_ref"), self._vec(qd_ref, "qd_ref"),
+                           self._vec(qdd_ref, "qdd_ref")), tau, self._ws)
         return tau
 
     def pressures(self, tau) -> tuple[np.ndarray, int]:
