@@ -63,7 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from ._jit import hot
-from .actuation import R_TAU, Regulator, regulator_setpoint
+from .actuation import R_TAU, Regulator, force_to_pressure, regulator_setpoint
 from .controllers.multisection import (_MultiSectionController, controller_step_n,
                                        ctrl_workspace_n)
 from .indices import P_AEFF, P_G
@@ -519,17 +519,10 @@ def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
         controller_step_n(kind, cparams, Pc, cstate, k * dt, dt, qm, qdm,
                           (qr[k], qdr[k], qddr[k]), tau, cwork)
         for j in range(n):
-            area = Pc[j, P_AEFF]
+            # force -> pressure and the range clamp: the one-section chain's own kernel
+            nsat += force_to_pressure(tau[3 * j:3 * j + 3], Pc[j, P_AEFF], p_lo, p_hi, cin)
             for i in range(3):
-                pc = tau[3 * j + i] / area
-                if pc < p_lo:
-                    pc = p_lo
-                    nsat += 1
-                elif pc > p_hi:
-                    pc = p_hi
-                    nsat += 1
-                pcmd[3 * j + i] = pc
-                cin[i] = pc
+                pcmd[3 * j + i] = cin[i]
             regulator_setpoint(reg, cin, cout)
             for i in range(3):
                 buf[k % nbuf, 3 * j + i] = cout[i]
