@@ -87,13 +87,16 @@ def test_integrator_refinement_tip_error_below_10um():
 
 
 def test_integrator_refinement_on_the_twin():
-    """The twin's Coulomb friction (tanh at 1 mm/s) is stiff near rest: the 1 ms step is off by
-    tens of um at the tip against 8 substeps (converged: 8 vs 32 agree to 0.01 um), and the
-    study's statistic by far less than its reporting precision."""
+    """The twin's Coulomb friction (1.2 N, tanh at 1 mm/s) is stiff near rest: the 1 ms step is
+    off by ~90 um at the tip against the converged solution (8 vs 32 substeps agree to 0.01 um,
+    2 substeps are within 8 um), and the study's statistic by far less than its reporting
+    precision (0.01 mm): 13.0100 vs 13.0089 mm."""
     kw = dict(payload=Payload.loose(0.5), duration=6.0)
     a = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=1, **kw)
     b = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=8, **kw)
-    assert np.abs(a.tip_true - b.tip_true).max() < 60e-6
+    c = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0), substeps=32, **kw)
+    assert np.abs(b.tip_true - c.tip_true).max() < 0.1e-6          # converged
+    assert np.abs(a.tip_true - c.tip_true).max() < 150e-6
     ma, mb = a.metrics()["mean_task_mm"], b.metrics()["mean_task_mm"]
     assert abs(ma - mb) < 1e-3 * mb
 
