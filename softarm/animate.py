@@ -31,7 +31,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from .kinematics import tip_positions, transform
+from .kinematics import disk_frames, tip_positions
 from .parameters import Arm
 from .payloads import Payload
 
@@ -351,25 +351,29 @@ def arm_geometry(arm: Arm, q, *, n_backbone: int = 21, n_disks: int = 5,
                          f"({n_disks - 1}), both >= 1")
     xi = np.linspace(0.0, 1.0, n_backbone)
     p = arm.vector
-    frames = np.empty((q.shape[0], n_backbone, 4, 4))
-    for f in range(q.shape[0]):
-        qf = q[f]
-        for j in range(n_backbone):
-            frames[f, j] = transform(p, qf, float(xi[j]))
+    frames = disk_frames(p, q, xi)   # = transform(p, q[f], xi[j]), vectorised
     pos = frames[:, :, :3, 3]
     rot = frames[:, :, :3, :3]
     r = arm.actuator_radius
     b = 2.0 * np.pi * np.arange(3) / 3.0
     offs = np.stack([r * np.cos(b), r * np.sin(b), np.zeros(3)], axis=1)   # (3, 3)
-    act = pos[:, None] + np.einsum("fbij,aj->fabi", rot, offs)
+    act = pos[:, None] + _rotate(rot[:, None], offs[None, :, None])
     step = (n_backbone - 1) // (n_disks - 1)
     rd = DISK_RADIUS_FACTOR * r if disk_radius is None else float(disk_radius)
     a = np.linspace(0.0, 2.0 * np.pi, n_circle + 1)
     circle = np.stack([rd * np.cos(a), rd * np.sin(a), np.zeros_like(a)], axis=1)
     dpos, drot = pos[:, ::step], rot[:, ::step]
-    disks = dpos[:, :, None] + np.einsum("fdij,cj->fdci", drot, circle)
+    disks = dpos[:, :, None] + _rotate(drot[:, :, None], circle[None, None])
     return {"xi": xi, "backbone": pos, "actuators": act, "disks": disks,
             "tip_frame": frames[:, -1]}
+
+
+def _rotate(rot, v):
+    """rot @ v over broadcast leading axes: rot (..., 3, 3), v (..., 3) -> (..., 3).
+
+    Three broadcast products (numpy's einsum without a path is ~10x slower at these sizes)."""
+    return (rot[..., 0] * v[..., 0, None] + rot[..., 1] * v[..., 1, None]
+            + rot[..., 2] * v[..., 2, None])
 
 
 def frame_indices(t: np.ndarray, fps: float, speed: float = 1.0, start: float | None = None,

@@ -243,9 +243,10 @@ def bench_paper(quick: bool = False) -> dict:
     import resource
 
     with tempfile.TemporaryDirectory() as out:
-        # a short run first, so that the numba cache is warm whatever ran before
+        # a short run first, so that the numba cache is warm whatever ran before (the shortest
+        # duration accepted: just over the 3 s transient the statistics leave out)
         subprocess.run([sys.executable, "-m", "softarm.cli", "paper", "--out", out + "/warm",
-                        "--duration", "1"], check=True, capture_output=True)
+                        "--duration", "3.5"], check=True, capture_output=True)
         shutil.rmtree(out + "/warm")
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()

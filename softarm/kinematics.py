@@ -28,7 +28,7 @@ from ._jit import hot
 from . import _series
 from .indices import P_L0, P_R
 
-__all__ = ["configuration", "transform", "tip_position", "jacobian", "inverse_kinematics",
+__all__ = ["configuration", "transform", "disk_frames", "tip_position", "jacobian", "inverse_kinematics",
            "z_of_q", "q_of_z", "shape_functions", "tip_z", "tip_jacobian_z", "tip_bias_z",
            "point_jacobian", "point_jacobian_into", "shape_scalars",
            "reference_from_task", "tip_positions"]
@@ -180,10 +180,72 @@ def transform(p, q, xi):
     rot = np.empty((3, 3))
     pos = np.empty(3)
     _disk(p, q, xi, rot, pos)
-    t[:3, :3] = rot
-    t[:3, 3] = pos
+    # element by element: a slice assignment (t[:3, :3] = rot) makes numba compile its
+    # shape-mismatch error path with string formatting, 4-7 s of a first-ever run
+    for i in range(3):
+        for j in range(3):
+            t[i, j] = rot[i, j]
+        t[i, 3] = pos[i]
     t[3, 3] = 1.0
     return t
+
+
+def disk_frames(p, q, xi) -> np.ndarray:
+    """`transform` of many poses at many xi at once, in numpy (nothing to compile).
+
+    For post-processing (the report's replay, animations): the same formulas as `_disk`,
+    evaluated element-wise in the same order, with the same number of series terms per
+    element (`n_terms`), so each frame equals `transform(p, q[f], xi[j])`.
+
+    Parameters
+    ----------
+    p : (NP,) float
+        Packed parameters (`Arm.vector`).
+    q : (F, 3) float
+        Elongations [m], one pose per row.
+    xi : (B,) float
+        Positions along the backbone, in [0, 1].
+
+    Returns
+    -------
+    numpy.ndarray, shape (F, B, 4, 4)
+        Homogeneous transforms of the disks.
+    """
+    q = np.asarray(q, dtype=float).reshape(-1, 3)
+    xi = np.asarray(xi, dtype=float).reshape(1, -1)
+    ir = 1.0 / p[P_R]
+    u = ((q[:, 1] + q[:, 2] - 2.0 * q[:, 0]) * (ir / 3.0))[:, None]
+    v = ((q[:, 2] - q[:, 1]) * (ir / _SQ3))[:, None]
+    s = (p[P_L0] + (q[:, 0] + q[:, 1] + q[:, 2]) * (1.0 / 3.0))[:, None]
+    x = u * u + v * v
+    y = xi * xi * x                                              # (F, B)
+    # Horner on F1, F2 with each element's own number of terms (as n_terms / shape_scalars)
+    n = np.full(y.shape, int(_KCUTS[-1, 1]))
+    for cut, terms in _KCUTS[::-1]:
+        n = np.where(y <= cut, int(terms), n)
+    g1 = np.zeros(y.shape)
+    g2 = np.zeros(y.shape)
+    for k in range(_NK - 1, -1, -1):
+        start, inside = n - 1 == k, k < n - 1
+        g1 = np.where(start, _KIN[k, 0], np.where(inside, g1 * y + _KIN[k, 0], g1))
+        g2 = np.where(start, _KIN[k, 1], np.where(inside, g2 * y + _KIN[k, 1], g2))
+    f1 = xi * xi * g1
+    f2 = xi * g2
+    out = np.zeros(y.shape + (4, 4))
+    out[..., 0, 0] = 1.0 - f1 * u * u
+    out[..., 0, 1] = -f1 * u * v
+    out[..., 0, 2] = f2 * u
+    out[..., 1, 0] = -f1 * u * v
+    out[..., 1, 1] = 1.0 - f1 * v * v
+    out[..., 1, 2] = f2 * v
+    out[..., 2, 0] = -f2 * u
+    out[..., 2, 1] = -f2 * v
+    out[..., 2, 2] = 1.0 - f1 * x
+    out[..., 0, 3] = s * f1 * u
+    out[..., 1, 3] = s * f1 * v
+    out[..., 2, 3] = s * f2
+    out[..., 3, 3] = 1.0
+    return out
 
 
 # --------------------------------------------------------------------------- tip

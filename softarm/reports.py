@@ -310,10 +310,43 @@ def orderings(results: Sequence, metrics: Sequence | None = None) -> list[tuple[
     return out
 
 
-def _png(fig: Figure, path: Path) -> str:
+#: zlib level of the PNG figures: 3 encodes in half the time of the default 6, for files
+#: 1 % larger (a 1430 x 825 tracking figure: 33 vs 60 ms, measured)
+PNG_COMPRESS_LEVEL = 3
+
+
+def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
+    """The figure as PNG bytes: what ``fig.savefig(..., format="png", dpi=dpi)`` draws.
+
+    Written as RGB when every pixel is opaque (the figures here have an opaque background;
+    the alpha channel then carries nothing), at `PNG_COMPRESS_LEVEL`: the encoding is a
+    fifth of a figure's CPU time with matplotlib's RGBA at level 6.
+    """
+    from matplotlib import __version__ as mpl_version
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image, PngImagePlugin
+
+    old = fig.dpi
+    try:
+        fig.dpi = dpi
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        rgba = np.asarray(canvas.buffer_rgba())
+        img = Image.fromarray(rgba)
+        if rgba[..., 3].min() == 255:
+            img = img.convert("RGB")
+    finally:
+        fig.dpi = old
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"Matplotlib version{mpl_version}, https://matplotlib.org/")
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=FIGURE_DPI)
-    data = buf.getvalue()
+    img.save(buf, format="png", compress_level=PNG_COMPRESS_LEVEL, pnginfo=info,
+             dpi=(dpi, dpi))
+    return buf.getvalue()
+
+
+def _png(fig: Figure, path: Path) -> str:
+    data = png_bytes(fig)
     path.write_bytes(data)
     return base64.b64encode(data).decode("ascii")
 

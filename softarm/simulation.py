@@ -31,7 +31,7 @@ import numpy as np
 from collections import namedtuple
 
 from . import __version__
-from ._jit import hot, inline, jit
+from ._jit import hot, inline
 from .controllers import CompiledController, Controller
 from .controllers._kernels import FEEDFORWARD_KIND, ctrl_workspace
 from .kinematics import tip_positions
@@ -111,18 +111,21 @@ def _tick_end(plant, valves, cfg, x, k, n_sat, cstate, inputs, sig, ws, log):
     return status
 
 
-@jit
 def _buffers():
     est = Estimate(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, dtype=np.int64))
     sig = Signals(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(NX))
     return est, sig
 
 
-@jit
 def _loop_work():
-    """The scratch of one closed loop: (Estimate, Signals, PlantWork, controller scratch)."""
+    """The scratch of one closed loop: (Estimate, Signals, PlantWork, controller scratch).
+
+    Plain Python (as the other scratch constructors): the same arrays a compiled constructor
+    would return, without its ~2.5 s of compilation on a first run.
+    """
     est, sig = _buffers()
-    return est, sig, plant_workspace(), ctrl_workspace()
+    # plant_workspace's Python function: compiled only where a kernel calls it
+    return est, sig, plant_workspace.py_func(), ctrl_workspace()
 
 
 @hot

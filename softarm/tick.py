@@ -106,7 +106,9 @@ def new_valves(p0, dead_time, h):
 def make_valves(reg, p0, h: float) -> Valves:
     """Fresh `Valves` for a `Regulator` at rest under p0 (3,) [Pa], plant step h [s]."""
     p0 = np.ascontiguousarray(np.broadcast_to(np.asarray(p0, dtype=float), (3,)))
-    return new_valves(p0, float(reg.dead_time), float(h))
+    # its Python function: the same arrays, without compiling the constructor (compiled only
+    # where a kernel calls it, identification's); saves a first-ever run ~0.5 s
+    return new_valves.py_func(p0, float(reg.dead_time), float(h))
 
 
 # --------------------------------------------------------------------------- stages

@@ -152,3 +152,17 @@ def test_point_jacobian_against_finite_differences():
             tp, tm = ARM.transform(q + e, 1.0), ARM.transform(q - e, 1.0)
             fd[:, j] = ((tp[:3, :3] @ c + tp[:3, 3]) - (tm[:3, :3] @ c + tm[:3, 3])) / (2 * h)
         np.testing.assert_allclose(jq, fd, atol=FINITE_DIFF)
+
+
+def test_disk_frames_equals_transform_bit_for_bit():
+    # the vectorised numpy disk frames (post-processing: replay, animation) against the
+    # compiled transform, over the workspace, the straight pose and both series-term ranges
+    rng = np.random.default_rng(7)
+    qs = sample_q(rng, 60, phi_max=6.0) + [np.zeros(3), np.full(3, 0.02),
+                                           np.array([1e-9, 0.0, -1e-9])]
+    xi = np.array([0.0, 0.125, 0.3, 0.5, 0.77, 1.0])
+    frames = kin.disk_frames(ARM.vector, np.array(qs), xi)
+    assert frames.shape == (len(qs), xi.size, 4, 4)
+    for f, q in enumerate(qs):
+        for j, x in enumerate(xi):
+            assert np.array_equal(frames[f, j], kin.transform(ARM.vector, q, float(x)))

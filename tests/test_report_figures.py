@@ -58,3 +58,34 @@ def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
     assert y.max() == pytest.approx(500.0)   # ... and the peak is still drawn
     assert np.asarray(lines[0].get_xdata())[np.argmax(y)] == run.t[2_345]
     assert not fig.get_layout_engine()       # a fixed layout, no constrained layout
+
+
+def test_png_bytes_draws_the_pixels_savefig_draws():
+    # the report's PNG writer (RGB when opaque, a faster zlib level) against matplotlib's own
+    # savefig: the same image, pixel for pixel; a figure with transparency keeps its alpha
+    import io
+
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    from softarm.reports import FIGURE_DPI, png_bytes
+
+    def pixels(data):
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
+
+    rng = np.random.default_rng(1)
+    for transparent in (False, True):
+        fig = Figure(figsize=(4, 3))
+        if transparent:
+            fig.patch.set_alpha(0.0)
+        ax = fig.add_subplot(projection="3d" if transparent else None)
+        ax.plot(*rng.standard_normal((3 if transparent else 2, 300)), color="tab:red")
+        ax.set_title("$l_1$ tracking")
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=FIGURE_DPI)
+        new = png_bytes(fig)
+        img = Image.open(io.BytesIO(new))
+        assert img.mode == ("RGBA" if transparent else "RGB")
+        assert img.size == (round(4 * FIGURE_DPI), round(3 * FIGURE_DPI))
+        assert np.array_equal(pixels(new), pixels(buf.getvalue()))
+        assert fig.dpi == Figure().dpi        # the figure's own dpi is left as it was

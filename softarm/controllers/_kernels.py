@@ -6,7 +6,6 @@ kernel cacheable by numba and callable from the compiled closed loop.
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
 
 from .._jit import hot
@@ -18,9 +17,10 @@ __all__ = ["controller_step", "ctrl_workspace", "FEEDFORWARD_KIND"]
 FEEDFORWARD_KIND = 2
 
 
-@nb.njit(cache=True)
 def ctrl_workspace():
-    """Scratch for the controller kernels: (unused, M, G, (3, 3), seven (3,) vectors)."""
+    """Scratch for the controller kernels: (unused, M, G, (3, 3), seven (3,) vectors).
+
+    Plain Python (called once per run; not compiled, which saves a first run ~0.3 s)."""
     return (np.zeros(0), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
             np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
 
