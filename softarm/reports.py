@@ -315,6 +315,39 @@ def orderings(results: Sequence, metrics: Sequence | None = None) -> list[tuple[
 PNG_COMPRESS_LEVEL = 3
 
 
+_CANVAS = None
+
+
+def _shared_renderer_canvas():
+    """An Agg canvas class that draws with one renderer per (size, dpi) in this process.
+
+    matplotlib keys its text-metrics and mathtext-parse caches on the renderer, and a new
+    canvas makes a new renderer: with one renderer per figure size every tick label, title
+    and ``$l_1$`` of the study's figures is laid out once per process instead of once per
+    figure. ``draw`` clears the renderer's buffer first, so the pixels are those of a fresh
+    renderer (tested against ``savefig``).
+    """
+    global _CANVAS
+    if _CANVAS is None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg
+
+        renderers: dict = {}
+
+        class SharedRendererCanvas(FigureCanvasAgg):
+            def get_renderer(self):
+                w, h = self.get_width_height(physical=True)
+                key = (w, h, self.figure.dpi)
+                if key not in renderers:
+                    if len(renderers) >= 4:          # a few sizes at most: keep memory bounded
+                        renderers.pop(next(iter(renderers)))
+                    renderers[key] = RendererAgg(w, h, self.figure.dpi)
+                self.renderer = renderers[key]
+                return self.renderer
+
+        _CANVAS = SharedRendererCanvas
+    return _CANVAS
+
+
 def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
     """The figure as PNG bytes: what ``fig.savefig(..., format="png", dpi=dpi)`` draws.
 
@@ -323,13 +356,12 @@ def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
     fifth of a figure's CPU time with matplotlib's RGBA at level 6.
     """
     from matplotlib import __version__ as mpl_version
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from PIL import Image, PngImagePlugin
 
     old = fig.dpi
     try:
         fig.dpi = dpi
-        canvas = FigureCanvasAgg(fig)
+        canvas = _shared_renderer_canvas()(fig)
         canvas.draw()
         rgba = np.asarray(canvas.buffer_rgba())
         img = Image.fromarray(rgba)
