@@ -174,15 +174,19 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
 
     The exit status is 1 when the run diverged (after its outputs are written).
     """
+    from ._prewarm import compile_in_parallel
     from .api import load_model, track as run_track
     from .outputs import staged_dir
 
     out_dir_option_check(out_dir)
-    _load_rig_option(rig)
-    try:
-        arm = load_model(model)
-    except (OSError, ValueError) as exc:
-        raise click.BadParameter(str(exc), param_hint="--model") from None
+    # a first-ever run (empty numba cache) compiles on two cores; nothing otherwise
+    with compile_in_parallel(controller.lower(), "none" if payload_kg <= 0 else
+                             "loose" if loose else "rigid"):
+        _load_rig_option(rig)
+        try:
+            arm = load_model(model)
+        except (OSError, ValueError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--model") from None
     try:
         res = run_track(controller, omega=omega, payload_kg=payload_kg, loose=loose,
                         duration=duration, seed=seed, rig=rig, model=arm)

@@ -1,0 +1,159 @@
+"""A first-ever run compiles on two cores: the closed loop in a helper process, the rest here.
+
+With an empty numba cache (a fresh install), `softarm track` spends most of its time
+compiling, one kernel after the other: the static equilibrium and the reference's inverse
+kinematics (~8 s of CPU), then the closed loop (~13 s). The closed loop does not depend on
+the others' results, so `compile_in_parallel` starts a second Python process that compiles
+it (into numba's on-disk cache) while this process compiles the set-up kernels, then waits
+for it; the run itself then loads the closed loop from the cache. Wall time falls by the
+shorter of the two parts (~5 s on the 2-core development machine) for ~3 s more CPU (the
+kernels both parts call are compiled twice).
+
+Nothing happens when the closed loop is cached already (every run after the first), on a
+single core, or when numba's cache is off; if the helper fails, this process compiles as it
+always did. The helper compiles the signature `softarm.simulation.simulate` calls (checked by
+tests/test_prewarm.py: the run after it adds no second signature).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+
+__all__ = ["compile_in_parallel", "closed_loop_cached"]
+
+#: longest wait for the helper [s] (a cold compile takes ~15 s; far more means something hangs)
+HELPER_TIMEOUT_S = 300.0
+
+
+def closed_loop_cached() -> bool:
+    """Whether numba's on-disk cache holds the compiled closed loop (or caching is off).
+
+    Reads numba's cache index location (private API: any surprise counts as cached, so that
+    nothing is started)."""
+    from .simulation import _closed_loop
+
+    try:
+        cache = _closed_loop._cache
+        index = cache._cache_file._index_path
+    except AttributeError:
+        return True
+    if type(cache).__name__ == "NullCache":
+        return True
+    return os.path.exists(index)
+
+
+def _helper_code(controller: str, payload_mode: str) -> str:
+    return ("import softarm._prewarm as p; "
+            f"p._compile_closed_loop({controller!r}, {payload_mode!r})")
+
+
+@contextlib.contextmanager
+def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
+    """On a cold numba cache, compile the closed loop in a helper process while the body of
+    the ``with`` block and then the set-up kernels compile here; leave once both are done.
+
+    Put the command's own set-up (loading the rig, which solves a static equilibrium) in the
+    block: it overlaps with the helper too. If the block raises, the helper is stopped.
+    Yields whether a helper was started.
+
+    Parameters
+    ----------
+    controller : {"ap", "pdfl"}
+        The law of the run (any compiled law gives the same loop signature).
+    payload_mode : {"none", "rigid", "loose"}
+        The payload of the run (likewise).
+    """
+    helper = None
+    if not closed_loop_cached() and (os.cpu_count() or 1) >= 2:
+        try:
+            helper = subprocess.Popen(
+                [sys.executable, "-c", _helper_code(controller, payload_mode)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        except OSError:
+            helper = None
+    try:
+        yield helper is not None
+        if helper is not None:
+            _compile_setup(controller, payload_mode)
+            try:
+                helper.wait(timeout=HELPER_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        if helper is not None and helper.poll() is None:
+            helper.kill()
+        if helper is not None:
+            helper.wait()
+
+
+def _scenario(controller: str, payload_mode: str):
+    from .controllers import make_controller
+    from .payloads import Payload
+    from .plant import RigModel
+
+    rig = RigModel.preset("paper-rig")
+    ctrl = make_controller(controller, RigModel.preset("nominal").arm)
+    pay = {"none": Payload.none(), "rigid": Payload.rigid(0.2)}.get(payload_mode,
+                                                                     Payload.loose(0.2))
+    return rig, ctrl, pay
+
+
+def _compile_setup(controller: str, payload_mode: str) -> None:
+    """Compile (or load) what `simulate` runs before and after its loop: the static
+    equilibrium, the encoder model, the reference (inverse kinematics, FK) and the valves."""
+    import numpy as np
+
+    from .plant import initial_state
+    from .references import Circle, actuator_reference
+    from .simulation import first_measurement
+    from .tick import make_valves
+
+    rig, ctrl, pay = _scenario(controller, payload_mode)
+    p0 = np.full(3, max(ctrl.p_range[0], rig.regulator.p_min))
+    x = initial_state(rig, pay, p0)
+    t = np.arange(4) * 1e-3
+    actuator_reference(ctrl.model, Circle(), t, q_start=first_measurement(rig, x), ramp=2.0)
+    make_valves(rig.regulator, p0, 1e-3)
+    # and, while the helper still compiles, the imports the run's outputs need anyway
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import mpl_toolkits.mplot3d  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+
+    from . import reports  # noqa: F401
+
+
+def _closed_loop_args(controller: str, payload_mode: str) -> tuple:
+    """Arguments of `softarm.simulation._closed_loop` of the types `simulate` passes (built
+    by the same helpers), for zero ticks: nothing in them needs the equilibrium or the
+    reference, so building them compiles nothing."""
+    import numpy as np
+
+    from .controllers import CompiledController
+    from .plant import NX
+    from .simulation import Inputs, _loop_work, _new_log, _rig_setup
+    from .tick import Ctrl, Ref
+
+    rig, ctrl, pay = _scenario(controller, payload_mode)
+    if not isinstance(ctrl, CompiledController):
+        raise TypeError(f"{controller!r} is not a compiled controller")
+    p_lo, p_hi = ctrl.p_range
+    p0 = np.full(3, max(p_lo, rig.regulator.p_min))
+    n = 0
+    plant, valves, sens, alpha, cfg, xi = _rig_setup(rig, pay, p0, 1e-3, 1, n, 0)
+    model = ctrl.model
+    c = Ctrl(ctrl.kind, ctrl.params, model.vector, np.array([model.piston_area, p_lo, p_hi]))
+    cstate = np.ascontiguousarray(ctrl.initial_state(), dtype=float)
+    ref = Ref(np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)))
+    inputs = Inputs(np.zeros((n, 3)), xi, np.zeros((n, 3)))
+    return (plant, valves, sens, alpha, c, cfg, ref, inputs, np.zeros(NX), cstate,
+            _new_log(n, cstate.size), _loop_work())
+
+
+def _compile_closed_loop(controller: str, payload_mode: str) -> None:
+    """The helper's work: compile (and cache) the closed loop, running zero ticks."""
+    from .simulation import _closed_loop
+
+    _closed_loop(*_closed_loop_args(controller, payload_mode))
