@@ -108,11 +108,13 @@ def paper(out_dir, duration, seed, jobs, rig, log_format):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
 
+    from ._prewarm import compile_in_parallel
     from .reports import orderings
     from .study import write_paper
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
+    with compile_in_parallel():    # a first-ever run compiles on two cores
+        rig_model = _load_rig_option(rig)
     t0 = time.perf_counter()
     with _progress() as bar:
         # each job simulates one scenario and writes its logs and figure
