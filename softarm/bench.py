@@ -38,6 +38,9 @@ UNITS = {
     "multisection_forward_dynamics_n4_us": "µs per evaluation, N = 4",
     "import_cold_s": "s, import + compile, empty numba cache",
     "import_warm_s": "s, import + compile, warm numba cache",
+    "track_cold_s": "s wall, first-ever `softarm track` (empty numba cache), all defaults",
+    "track_cold_cpu_s": "s CPU (all processes, incl. the compile helper) of that run",
+    "track_warm_s": "s wall, the same command again (warm cache)",
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
     "closed_loop_tick_us": "µs CPU per 1 kHz tick of that run (median), compiled loop",
     "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations (CPU)",
@@ -304,6 +307,27 @@ def bench_import(quick: bool = False) -> dict:
             subprocess.run([sys.executable, "-c", _WARMUP], env=env, check=True)
             warm.append(time.perf_counter() - t0)
     return {"import_cold_s": times[0], "import_warm_s": float(np.median(warm))}
+
+
+@benchmark("cold", "first-ever `softarm track` with an empty numba cache, then warm (fresh "
+           "subprocesses; the cold run compiles on two cores, see softarm._prewarm)")
+def bench_cold(quick: bool = False) -> dict:
+    import resource
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "NUMBA_CACHE_DIR": tmp + "/numba"}
+        for name in ("cold", "warm"):
+            args = [sys.executable, "-m", "softarm.cli", "track", "--out", f"{tmp}/{name}"]
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(args, env=env, check=True, capture_output=True)
+            out[f"track_{name}_s"] = time.perf_counter() - t0
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if name == "cold":
+                out["track_cold_cpu_s"] = ((after.ru_utime - before.ru_utime)
+                                           + (after.ru_stime - before.ru_stime))
+    return out
 
 
 def run(names=None, quick: bool = False, progress=None) -> dict:
