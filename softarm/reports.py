@@ -101,14 +101,46 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     runs : sequence of TrackingResult
         Typically (AP, PDFL) of the same scenario; the first run's reference is drawn.
     """
+    fig = _tracking_layout(title)
+    _tracking_data(fig.axes, runs)
+    return fig
+
+
+def _tracking_layout(title: str | None = None) -> Figure:
+    """The tracking figure without data: its five axes, labels, titles and grids."""
     # a fixed layout (constrained layout measures every text again on each draw)
     fig = Figure(figsize=(13, 7.5))
     gs = fig.add_gridspec(2, 6, left=0.045, right=0.99, bottom=0.065, top=0.9 if title else 0.96,
                           wspace=0.75, hspace=0.3)
     axes = [fig.add_subplot(gs[0, 2 * i:2 * i + 2]) for i in range(3)]
+    for i, ax in enumerate(axes):
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(f"$l_{i + 1}$ [mm]")
+        ax.set_title(f"({'abc'[i]}) $l_{i + 1}$ tracking", y=_TITLE_Y)
+        ax.grid(alpha=0.3)
+    ax = fig.add_subplot(gs[1, 0:3])
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("X [mm]")
+    ax.set_ylabel("Y [mm]")
+    ax.set_title("(d) position tracking in XY plane\n(seen from below: +z, down along gravity, "
+                 "points at you)", fontsize=10, y=_TITLE_Y)
+    ax.grid(alpha=0.3)
+    ax = fig.add_subplot(gs[1, 3:6], projection="3d")
+    ax.set_xlabel("X [mm]")
+    ax.set_ylabel("Y [mm]")
+    ax.set_zlabel("Z [mm], +z down (gravity)")
+    ax.set_box_aspect((1, 1, 0.6))
+    ax.set_title("(e) position tracking in XYZ", y=_TITLE_Y)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _tracking_data(axes, runs: Sequence) -> None:
+    """Draw the runs into the axes of `_tracking_layout` (empty of lines) and scale them."""
     ref = runs[0]
     # decimated by min/max per bin: the figure cannot show more, and the peaks stay
-    for i, ax in enumerate(axes):
+    for i, ax in enumerate(axes[:3]):
         ri = minmax_indices(ref.q_ref[:, i])
         ax.plot(ref.t[ri], ref.q_ref[ri, i] * 1e3, color="black", lw=1.6, ls="--",
                 label="desired")
@@ -116,36 +148,48 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
             ri = minmax_indices(run.q_meas[:, i])
             ax.plot(run.t[ri], run.q_meas[ri, i] * 1e3, color=_color(run), lw=1.0,
                     label=_name(run) + ("" if run.stable else " (unstable)"))
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(f"$l_{i + 1}$ [mm]")
-        ax.set_title(f"({'abc'[i]}) $l_{i + 1}$ tracking", y=_TITLE_Y)
-        ax.grid(alpha=0.3)
+        ax.relim()
+        ax.autoscale_view()
     axes[0].legend(loc="best", fontsize=8)
-    ax = fig.add_subplot(gs[1, 0:3])
+    ax = axes[3]
     ref_p = ref.p_ref[minmax_indices(ref.p_ref)] * 1e3
     tips = [run.tip_meas[minmax_indices(run.tip_meas)] * 1e3 for run in runs]
     ax.plot(ref_p[:, 0], ref_p[:, 1], color="black", ls="--", lw=1.6, label="desired")
     for run, tip in zip(runs, tips):
         ax.plot(tip[:, 0], tip[:, 1], color=_color(run), lw=0.9, label=_name(run))
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("X [mm]")
-    ax.set_ylabel("Y [mm]")
-    ax.set_title("(d) position tracking in XY plane\n(seen from below: +z, down along gravity, "
-                 "points at you)", fontsize=10, y=_TITLE_Y)
-    ax.grid(alpha=0.3)
+    ax.relim()
+    ax.autoscale_view()
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    ax = fig.add_subplot(gs[1, 3:6], projection="3d")
+    ax = axes[4]
+    # an axes without data rescales to the first line it gets (Axes3D.auto_scale_xyz)
     ax.plot(ref_p[:, 0], ref_p[:, 1], ref_p[:, 2], color="black", ls="--", lw=1.6)
     for run, tip in zip(runs, tips):
         ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color=_color(run), lw=0.9)
-    ax.set_xlabel("X [mm]")
-    ax.set_ylabel("Y [mm]")
-    ax.set_zlabel("Z [mm], +z down (gravity)")
-    ax.invert_zaxis()   # the arm hangs: z points down
-    ax.set_box_aspect((1, 1, 0.6))
-    ax.set_title("(e) position tracking in XYZ", y=_TITLE_Y)
-    if title:
-        fig.suptitle(title)
+    if not ax.zaxis_inverted():
+        ax.invert_zaxis()   # the arm hangs: z points down
+
+
+#: this process's tracking figure, reused from one scenario to the next (`_tracking_again`)
+_TRACKING_FIGURE: list = []
+
+
+def _tracking_again(runs: Sequence) -> Figure:
+    """`tracking_figure(runs)` drawn into this process's previous tracking figure.
+
+    The axes keep their tick objects and text layouts from one scenario to the next (a
+    third of a figure's CPU time is making them); the lines and legends are replaced and
+    the axes rescaled, which draws the pixels a new figure would (tested). Only for
+    figures saved at once (the study's): the next call takes the figure back.
+    """
+    if not _TRACKING_FIGURE:
+        _TRACKING_FIGURE.append(_tracking_layout())
+    fig = _TRACKING_FIGURE[0]
+    for ax in fig.axes:
+        for line in list(ax.lines):
+            line.remove()
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+    _tracking_data(fig.axes, runs)
     return fig
 
 
@@ -416,7 +460,7 @@ def _scenario_png(args):
     # the title goes in the report's heading, not into the image (no duplicated titles)
     key, runs, out = args
     path = Path(out) / f"fig-{key}.png"
-    return key, _scenario_title(runs), _png(tracking_figure(runs), path)
+    return key, _scenario_title(runs), _png(_tracking_again(runs), path)
 
 
 def _boxplot_png(args):

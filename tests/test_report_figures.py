@@ -89,3 +89,43 @@ def test_png_bytes_draws_the_pixels_savefig_draws():
         assert img.size == (round(4 * FIGURE_DPI), round(3 * FIGURE_DPI))
         assert np.array_equal(pixels(new), pixels(buf.getvalue()))
         assert fig.dpi == Figure().dpi        # the figure's own dpi is left as it was
+
+
+def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
+    # the study draws each scenario into the previous scenario's figure (new lines, legends
+    # and limits, kept ticks): pixel for pixel a new figure's, whatever came before,
+    # including a diverged run (its label and far larger limits)
+    import io
+
+    from PIL import Image
+
+    from softarm import reports
+    from softarm.controllers import make_controller
+    from softarm.payloads import Payload
+    from softarm.plant import RigModel
+    from softarm.references import Circle
+    from softarm.simulation import simulate
+
+    def pixels(data):
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
+
+    nominal = RigModel.preset("nominal").arm
+    runs = {}
+    for ctrl in ("ap", "pdfl"):
+        for omega, pay in ((1.0, Payload.none()), (3.0, Payload.loose(0.5))):
+            r = simulate(make_controller(ctrl, nominal), "paper-rig", Circle(omega=omega),
+                         payload=pay, duration=3.5, seed=2)
+            runs[(ctrl, omega)] = r
+    wild = runs[("pdfl", 3.0)]
+    q = wild.q_meas.copy()
+    q[-200:] *= 40.0                                   # diverging: limits 40x larger
+    wild = dataclasses.replace(wild, q_meas=q, status=3)
+    groups = [[runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)], wild],
+              [runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)]]]
+    for g in groups:
+        buf = io.BytesIO()
+        tracking_figure(g).savefig(buf, format="png", dpi=reports.FIGURE_DPI)
+        again = reports.png_bytes(reports._tracking_again(g))
+        assert np.array_equal(pixels(again), pixels(buf.getvalue()))
+    labels = [ln.get_label() for ln in reports._TRACKING_FIGURE[0].axes[0].get_lines()]
+    assert labels == ["desired", "AP"]               # the previous scenario's lines are gone
