@@ -68,9 +68,13 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
     """
     helper = None
     if not closed_loop_cached() and (os.cpu_count() or 1) >= 2:
+        # the helper imports this very softarm (its cache is keyed on these files)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        path = os.environ.get("PYTHONPATH")
+        env = {**os.environ, "PYTHONPATH": root + (os.pathsep + path if path else "")}
         try:
             helper = subprocess.Popen(
-                [sys.executable, "-c", _helper_code(controller, payload_mode)],
+                [sys.executable, "-c", _helper_code(controller, payload_mode)], env=env,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError:
             helper = None

@@ -7,6 +7,7 @@ import time
 import numba
 import pytest
 
+import softarm
 import softarm._prewarm as prewarm
 import softarm.simulation as S
 from softarm.controllers import make_controller
@@ -44,16 +45,21 @@ def test_nothing_is_started_when_the_loop_is_cached(monkeypatch):
 
 
 def test_a_cold_cache_starts_a_helper_and_waits_for_it(monkeypatch, tmp_path):
+    # ... which imports this softarm (the numba cache is keyed on its files), from anywhere
     flag = tmp_path / "done"
     monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: False)
     monkeypatch.setattr(prewarm, "_helper_code", lambda c, p: (
-        f"import time, pathlib; time.sleep(1.0); pathlib.Path({str(flag)!r}).write_text('x')"))
+        "import time, pathlib, softarm; time.sleep(1.0); "
+        f"pathlib.Path({str(flag)!r}).write_text(softarm.__file__)"))
+    monkeypatch.delenv("PYTHONPATH", raising=False)
+    monkeypatch.chdir(tmp_path)
     setup = []
     monkeypatch.setattr(prewarm, "_compile_setup", lambda c, p: setup.append((c, p)))
     monkeypatch.setattr(prewarm.os, "cpu_count", lambda: 2)
     with prewarm.compile_in_parallel("pdfl", "rigid") as started:
         assert started and not flag.exists()      # running beside the block
     assert flag.exists()                          # waited for
+    assert flag.read_text() == softarm.__file__
     assert setup == [("pdfl", "rigid")]
 
 
