@@ -80,11 +80,13 @@ def paper(out_dir, duration, seed, jobs, rig, log_format):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
 
+    from ._prewarm import compile_in_parallel
     from .reports import orderings
     from .study import write_paper
 
     out_dir_option_check(out_dir)
-    rig_model = _load_rig_option(rig)
+    with compile_in_parallel():    # a first-ever run compiles on two cores
+        rig_model = _load_rig_option(rig)
     t0 = time.perf_counter()
     with _progress() as bar:
         # each job simulates one scenario and writes its logs and figure
@@ -149,6 +151,7 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
     A rig with [[section]] tables (or the two-section preset) runs the N-section closed loop.
     The exit status is 1 when the run diverged (after its outputs are written).
     """
+    from ._prewarm import compile_in_parallel
     from .api import load_model, track as run_track
     from .outputs import staged_dir
 
@@ -163,11 +166,14 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
         raise click.BadParameter("the one-section study tracks the circle; figure8 needs an "
                                  "N-section rig (e.g. --rig two-section)", param_hint="--path")
     out_dir_option_check(out_dir)
-    _load_rig_option(rig)
-    try:
-        arm = load_model(model)
-    except (OSError, ValueError) as exc:
-        raise click.BadParameter(str(exc), param_hint="--model") from None
+    # a first-ever run (empty numba cache) compiles on two cores; nothing otherwise
+    with compile_in_parallel(controller.lower(), "none" if payload_kg <= 0 else
+                             "loose" if loose else "rigid"):
+        _load_rig_option(rig)
+        try:
+            arm = load_model(model)
+        except (OSError, ValueError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--model") from None
     try:
         res = run_track(controller, omega=omega, payload_kg=payload_kg, loose=loose,
                         duration=duration, seed=seed, rig=rig, model=arm)

@@ -58,3 +58,74 @@ def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
     assert y.max() == pytest.approx(500.0)   # ... and the peak is still drawn
     assert np.asarray(lines[0].get_xdata())[np.argmax(y)] == run.t[2_345]
     assert not fig.get_layout_engine()       # a fixed layout, no constrained layout
+
+
+def test_png_bytes_draws_the_pixels_savefig_draws():
+    # the report's PNG writer (RGB when opaque, a faster zlib level) against matplotlib's own
+    # savefig: the same image, pixel for pixel; a figure with transparency keeps its alpha
+    import io
+
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    from softarm.reports import FIGURE_DPI, png_bytes
+
+    def pixels(data):
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
+
+    rng = np.random.default_rng(1)
+    for transparent in (False, True):
+        fig = Figure(figsize=(4, 3))
+        if transparent:
+            fig.patch.set_alpha(0.0)
+        ax = fig.add_subplot(projection="3d" if transparent else None)
+        ax.plot(*rng.standard_normal((3 if transparent else 2, 300)), color="tab:red")
+        ax.set_title("$l_1$ tracking")
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=FIGURE_DPI)
+        new = png_bytes(fig)
+        img = Image.open(io.BytesIO(new))
+        assert img.mode == ("RGBA" if transparent else "RGB")
+        assert img.size == (round(4 * FIGURE_DPI), round(3 * FIGURE_DPI))
+        assert np.array_equal(pixels(new), pixels(buf.getvalue()))
+        assert fig.dpi == Figure().dpi        # the figure's own dpi is left as it was
+
+
+def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
+    # the study draws each scenario into the previous scenario's figure (new lines, legends
+    # and limits, kept ticks): pixel for pixel a new figure's, whatever came before,
+    # including a diverged run (its label and far larger limits)
+    import io
+
+    from PIL import Image
+
+    from softarm import reports
+    from softarm.controllers import make_controller
+    from softarm.payloads import Payload
+    from softarm.plant import RigModel
+    from softarm.references import Circle
+    from softarm.simulation import simulate
+
+    def pixels(data):
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
+
+    nominal = RigModel.preset("nominal").arm
+    runs = {}
+    for ctrl in ("ap", "pdfl"):
+        for omega, pay in ((1.0, Payload.none()), (3.0, Payload.loose(0.5))):
+            r = simulate(make_controller(ctrl, nominal), "paper-rig", Circle(omega=omega),
+                         payload=pay, duration=3.5, seed=2)
+            runs[(ctrl, omega)] = r
+    wild = runs[("pdfl", 3.0)]
+    q = wild.q_meas.copy()
+    q[-200:] *= 40.0                                   # diverging: limits 40x larger
+    wild = dataclasses.replace(wild, q_meas=q, status=3)
+    groups = [[runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)], wild],
+              [runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)]]]
+    for g in groups:
+        buf = io.BytesIO()
+        tracking_figure(g).savefig(buf, format="png", dpi=reports.FIGURE_DPI)
+        again = reports.png_bytes(reports._tracking_again(g))
+        assert np.array_equal(pixels(again), pixels(buf.getvalue()))
+    labels = [ln.get_label() for ln in reports._TRACKING_FIGURE[0].axes[0].get_lines()]
+    assert labels == ["desired", "AP"]               # the previous scenario's lines are gone
