@@ -37,7 +37,7 @@ LAYERS = [
     ("rig", ["softarm.rig", "softarm.rig.base", "softarm.rig.server", "softarm.rig.udp",
              "softarm.rig.flood", "softarm.rig.sim_plant", "softarm.rig.policy",
              "softarm.rig.loop", "softarm.rig.loop.*"]),
-    ("engine", ["softarm.simulation"]),
+    ("engine", ["softarm.simulation", "softarm._prewarm"]),
     ("experiments", ["softarm.identification", "softarm.identification.*", "softarm.study",
                      "softarm.sweep", "softarm.robustness", "softarm.calibration",
                      "softarm.rig.experiment", "softarm.multisection_study"]),
