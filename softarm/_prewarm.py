@@ -25,7 +25,7 @@ import sys
 __all__ = ["compile_in_parallel", "closed_loop_cached"]
 
 #: longest wait for the helper [s] (a cold compile takes ~15 s; far more means something hangs)
-HELPER_TIMEOUT_S = 300.0
+HELPER_TIMEOUT_S = 60.0
 
 
 def closed_loop_cached() -> bool:
@@ -67,7 +67,7 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
         The payload of the run (likewise).
     """
     helper = None
-    if not closed_loop_cached() and (os.cpu_count() or 1) >= 2:
+    if not closed_loop_cached() and _usable_cores() >= 2:
         # the helper imports this very softarm (its cache is keyed on these files)
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         path = os.environ.get("PYTHONPATH")
@@ -91,6 +91,14 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
             helper.kill()
         if helper is not None:
             helper.wait()
+
+
+def _usable_cores() -> int:
+    """Cores this process may run on (a container's or taskset's limit, not the host's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _scenario(controller: str, payload_mode: str):

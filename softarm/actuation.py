@@ -100,8 +100,9 @@ class Regulator(Section):
         ``Q_ex = C P1`` while choked (``P_atm / P1 <= critical_ratio``), else
         ``C P1 sqrt(1 - ((P_atm/P1 - b) / (1 - b))^2)``, which falls to 0 as p -> 0 gauge. A
         chamber near atmospheric pressure therefore vents slowly, however far the setpoint
-        drops, while filling from the supply is not affected. Needs a lag (``time_constant >
-        0``); it also turns on the volume-aware pressure model. 0 = off (assumed value class:
+        drops, while the fill limit (`flow_max`) is not affected. Needs a lag
+        (``time_constant > 0``); it also turns on the volume-aware pressure model (so with
+        ``flow_max = 0`` the chamber's volume change then enters filling too). 0 = off (assumed value class:
         1e-9-1e-8, i.e. 0.1-1 dm^3/(s bar), for a small regulator's relief port).
     critical_ratio : float
         ISO 6358 critical pressure ratio b of the exhaust path [-] (assumed 0.3; 0 < b < 1).

@@ -576,6 +576,9 @@ def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=N
 #: indices 0-11, so a repeat never reuses another cell's noise
 SEED_STRIDE = 1000
 
+#: the loss of a candidate whose rig the rig's own validation refuses (far above any study)
+INVALID_LOSS = 100.0
+
 
 @dataclass(frozen=True)
 class _Problem:
@@ -614,7 +617,14 @@ class _Problem:
     def evaluate(self, x) -> tuple[float, dict]:
         """Loss at x and the cells of the first seed. With ``seeds > 1`` the loss is the mean
         of `study_loss` over the runs at seed offsets 0, SEED_STRIDE, ...: a verdict that only
-        some noise realisations give costs its share of the penalty."""
+        some noise realisations give costs its share of the penalty. A point whose rig is not
+        valid (a combination of values the rig refuses, each inside its bounds) costs
+        `INVALID_LOSS`, and its cells say why."""
+        try:
+            apply_free(self.base, self.free, x)
+        except ValueError as exc:
+            why = f"invalid rig: {exc}"
+            return INVALID_LOSS, {lab: (None, False, why) for lab in self.fitted + self.held_out}
         cells = self.simulate(x)
         loss = study_loss(self.observed, cells, self.fitted)
         for k in range(1, self.seeds):
@@ -628,17 +638,30 @@ def _seed_batch(problem: _Problem, items) -> list[dict]:
     return [problem.simulate(np.asarray(x, dtype=float), seed_offset=int(o)) for x, o in items]
 
 
-def seed_check(evaluations: Sequence[dict], observed: ObservedTable) -> dict:
-    """Per cell, over the runs at several seeds of the best point: how often it was stable and
-    the range of its error. ``{label: {"seeds": n, "stable": k, "min_mm", "max_mm",
-    "robust": the stability verdict is the same at every seed}}``."""
+def _diverged_at(message: str) -> float | None:
+    m = re.search(r"at t = ([0-9.]+) s", message or "")
+    return float(m.group(1)) if m else None
+
+
+#: a divergence in the last fifth of the run is reported as late (a shorter run would not see it)
+LATE_FRACTION = 0.8
+
+
+def seed_check(evaluations: Sequence[dict], duration: float) -> dict:
+    """Per cell, over the runs at several seeds of the best point: how often it was stable, the
+    range of its error and of its divergence time. ``{label: {"seeds": n, "stable": k,
+    "min_mm", "max_mm", "diverged_at_s": [...], "late": every divergence in the last fifth of
+    the run, "robust": the stability verdict is the same at every seed}}``."""
     out = {}
     for lab in evaluations[0]:
         runs = [ev[lab] for ev in evaluations]
         mms = [r[0] for r in runs if r[1]]
         k = sum(1 for r in runs if r[1])
+        times = [t for t in (_diverged_at(r[2]) for r in runs if not r[1]) if t is not None]
         out[lab] = {"seeds": len(runs), "stable": k,
                     "min_mm": min(mms) if mms else None, "max_mm": max(mms) if mms else None,
+                    "diverged_at_s": times,
+                    "late": bool(times) and min(times) > LATE_FRACTION * duration,
                     "robust": k in (0, len(runs))}
     return out
 
@@ -932,12 +955,17 @@ td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></he
             return "no seed check (check_seeds = 0)"
         n = next(iter(self.seed_check.values()))["seeds"]
         frag = self.fragile_cells
+        late = [lab for lab, c in self.seed_check.items() if c.get("late")]
+        tail = ("; diverges only late in the run (a shorter run would call it stable): "
+                + ", ".join(f"{lab} at {min(self.seed_check[lab]['diverged_at_s']):.1f}-"
+                            f"{max(self.seed_check[lab]['diverged_at_s']):.1f} s" for lab in late)
+                if late else "")
         if not frag:
-            return f"every stability verdict is the same at all {n} seeds checked"
+            return f"every stability verdict is the same at all {n} seeds checked" + tail
         return ("NOT ROBUST: the stability verdict changes with the noise seed for "
                 + ", ".join(f"{lab} (stable at {self.seed_check[lab]['stable']} of {n} seeds)"
                             for lab in frag)
-                + "; refit with seeds > 1 before trusting it")
+                + "; refit with seeds > 1 before trusting it" + tail)
 
     def _seed_html(self) -> str:
         import html as _h
@@ -1175,6 +1203,18 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     if not fitted:
         raise ValueError(f"hold-out {patterns} leaves no cell to fit")
     model = model if model is not None else RigModel.preset("nominal").arm
+    start = np.array([p.start for p in params])
+    for j, p in enumerate(params):
+        # every bound must give a rig the rig's own validation accepts (the others at their
+        # start): refused before the search, not as a worker's traceback in the middle of it
+        for v in (p.lower, p.upper):
+            x = start.copy()
+            x[j] = v
+            try:
+                apply_free(base, params, x)
+            except ValueError as exc:
+                raise ValueError(f"--free {p.name}: its bound {v:g} gives a rig that is not "
+                                 f"valid ({exc}); narrow the bounds (name=LO:HI)") from None
     problem = _Problem(obs, tuple(fitted), tuple(held), base, model, tuple(params),
                        float(duration), int(seed), int(seeds))
     bounds = [(p.lower, p.upper) for p in params]
@@ -1232,10 +1272,11 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         if check_seeds:
             best_i = int(np.argmin([r["loss"] for r in rec.records]))
             bx = rec.records[best_i]["x"]
-            items = [[bx, SEED_STRIDE * k] for k in range(1, check_seeds + 1)]
+            # seeds the search never saw: the fit used offsets 0 .. seeds - 1 (x SEED_STRIDE)
+            items = [[bx, SEED_STRIDE * (seeds - 1 + k)] for k in range(1, check_seeds + 1)]
             runs = ([r for b in engine.map(_seed_batch, problem, [[it] for it in items])
                      for r in b] if engine is not None else _seed_batch(problem, items))
-            checks = seed_check([rec.records[best_i]["cells"]] + runs, obs)
+            checks = seed_check([rec.records[best_i]["cells"]] + runs, float(duration))
         engine_info = ({"kind": engine.kind, "workers": engine.n_workers(),
                         "scheduler": engine.scheduler} if engine is not None else
                        {"kind": "process", "workers": 1, "scheduler": "process"})

@@ -97,13 +97,33 @@ class RigModel:
     limits: Limits = field(default_factory=Limits)
     name: str = "custom"
 
+    def __post_init__(self):
+        kb = self.actuator.bending_stiffness
+        if kb < 0:
+            # the elastic stiffness in elongation space, diag(K) + k_b (I - 1 1^T / 3), must
+            # stay positive definite: else the arm's bending mode pushes itself over
+            k = np.diag(np.asarray(self.arm.stiffness, dtype=float)) + kb * (
+                np.eye(3) - np.full((3, 3), 1.0 / 3.0))
+            lo = float(np.linalg.eigvalsh(k).min())
+            if not lo > 0:
+                raise ValueError(
+                    f"actuator.bending_stiffness = {kb:g} N/m makes the arm's bending stiffness "
+                    f"negative (smallest eigenvalue of diag(stiffness) + k_b (I - 11^T/3): "
+                    f"{lo:.4g} N/m, stiffness {list(self.arm.stiffness)} N/m); it must stay above "
+                    f"about -min(stiffness)")
+
     # --------------------------------------------------------------- presets and TOML
     @classmethod
     def preset(cls, name: str) -> "RigModel":
         """A preset shipped with softarm: ``nominal``, ``paper-rig`` (the digital twin, a fit to
         the paper's Table II) or ``paper-rig-idealised`` (the rig before the twin)."""
         if name not in PRESETS:
-            raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}")
+            # the presets folder also holds the multi-section rigs, which RigModel cannot load
+            multi = (isinstance(name, str) and "/" not in name
+                     and resources.files("softarm.presets").joinpath(f"{name}.toml").is_file())
+            hint = (f" ({name!r} is a multi-section rig: softarm track --rig {name}, or "
+                    "softarm study multisection)" if multi else "")
+            raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}{hint}")
         text = resources.files("softarm.presets").joinpath(f"{name}.toml").read_text()
         return cls._from_text(text, source=f"preset {name}", base=None, name=name)
 
@@ -226,7 +246,12 @@ def load_rig(spec: "str | Path | RigModel") -> RigModel:
         return RigModel.preset(spec)
     if spec.endswith(".toml") or Path(spec).exists():
         return RigModel.from_toml(spec)
-    raise ValueError(f"--rig must be a preset ({', '.join(PRESETS)}) or a .toml file (got {spec!r})")
+    hint = ""
+    if "/" not in spec and resources.files("softarm.presets").joinpath(f"{spec}.toml").is_file():
+        hint = (f"; {spec!r} is a multi-section rig: softarm track --rig {spec}, or softarm "
+                "study multisection")
+    raise ValueError(f"--rig must be a preset ({', '.join(PRESETS)}) or a .toml file (got "
+                     f"{spec!r}){hint}")
 
 
 # --------------------------------------------------------------------------- kernels

@@ -230,12 +230,55 @@ def test_seed_check_reports_the_verdicts_over_the_seeds(synthetic, tmp_path):
 
 
 def test_seed_check_flags_a_verdict_that_depends_on_the_noise():
-    a = {"PDFL-L5-3": (None, False, "unstable"), "AP-F-1": (5.0, True, "completed")}
+    late = "unstable: actuator elongation outside its physical range at t = 19.598 s"
+    a = {"PDFL-L5-3": (None, False, late), "AP-F-1": (5.0, True, "completed")}
     b = {"PDFL-L5-3": (60.0, True, "completed"), "AP-F-1": (5.5, True, "completed")}
-    chk = cal.seed_check([a, b, a], cal.paper_observed())
+    chk = cal.seed_check([a, b, a], 20.0)
     assert chk["PDFL-L5-3"] == {"seeds": 3, "stable": 1, "min_mm": 60.0, "max_mm": 60.0,
+                                "diverged_at_s": [19.598, 19.598], "late": True,
                                 "robust": False}
     assert chk["AP-F-1"]["robust"] and chk["AP-F-1"]["min_mm"] == 5.0
+    assert not chk["AP-F-1"]["late"]
+    early = {"PDFL-L5-3": (None, False, "unstable: ... at t = 6.2 s"), "AP-F-1": a["AP-F-1"]}
+    assert not cal.seed_check([early, early], 20.0)["PDFL-L5-3"]["late"]
+
+
+def test_seed_check_uses_seeds_the_search_never_saw(monkeypatch):
+    # with seeds = 2 the search simulates offsets 0 and 1000; the check must use others
+    seen = {"search": set(), "check": set()}
+    phase = ["search"]
+    real = cal._Problem.simulate
+
+    def spy(self, x, labels=None, seed_offset=0):
+        seen[phase[0]].add(seed_offset)
+        return real(self, x, labels, seed_offset)
+    monkeypatch.setattr(cal._Problem, "simulate", spy)
+    real_batch = cal._seed_batch
+
+    def batch(problem, items):
+        phase[0] = "check"
+        return real_batch(problem, items)
+    monkeypatch.setattr(cal, "_seed_batch", batch)
+    base = RigModel.preset("nominal")
+    res = cal.calibrate({"AP-F-1": 1.5}, rig=base, free=["stiffness"], budget=3,
+                        duration=4.0, seeds=2, check_seeds=2)
+    assert seen["search"] == {0, cal.SEED_STRIDE}
+    assert seen["check"] == {2 * cal.SEED_STRIDE, 3 * cal.SEED_STRIDE}
+    assert res.seed_check["AP-F-1"]["seeds"] == 3
+
+
+def test_bounds_that_give_an_invalid_rig_are_refused_before_the_search():
+    base = RigModel.preset("nominal")
+    with pytest.raises(ValueError, match="--free actuator.bending_stiffness: its bound -5000"):
+        cal.calibrate({"AP-F-1": 1.5}, rig=base, free=["actuator.bending_stiffness=-5000:0"],
+                      budget=3, duration=4.0)
+    # a combination of valid values that the rig refuses costs INVALID_LOSS, with the reason
+    free = tuple(cal.resolve_free(["stiffness=0.7:1.4", "actuator.bending_stiffness=-450:0"],
+                                  base))
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5})
+    prob = cal._Problem(obs, ("AP-F-1",), (), base, base.arm, free, 4.0, 0)
+    loss, cells = prob.evaluate([0.7, -450.0])
+    assert loss == cal.INVALID_LOSS and "bending_stiffness" in cells["AP-F-1"][2]
 
 
 def test_loss_over_several_seeds_is_the_mean_of_the_per_seed_losses():

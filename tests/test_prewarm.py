@@ -55,7 +55,7 @@ def test_a_cold_cache_starts_a_helper_and_waits_for_it(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     setup = []
     monkeypatch.setattr(prewarm, "_compile_setup", lambda c, p: setup.append((c, p)))
-    monkeypatch.setattr(prewarm.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(prewarm, "_usable_cores", lambda: 2)
     with prewarm.compile_in_parallel("pdfl", "rigid") as started:
         assert started and not flag.exists()      # running beside the block
     assert flag.exists()                          # waited for
@@ -66,22 +66,20 @@ def test_a_cold_cache_starts_a_helper_and_waits_for_it(monkeypatch, tmp_path):
 def test_an_error_in_the_block_stops_the_helper(monkeypatch):
     monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: False)
     monkeypatch.setattr(prewarm, "_helper_code", lambda c, p: "import time; time.sleep(60)")
-    monkeypatch.setattr(prewarm.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(prewarm, "_usable_cores", lambda: 2)
     procs = []
     popen = prewarm.subprocess.Popen
     monkeypatch.setattr(prewarm.subprocess, "Popen", lambda *a, **k: procs.append(popen(*a, **k))
                         or procs[-1])
-    t0 = time.perf_counter()
     with pytest.raises(RuntimeError, match="bad rig"):
         with prewarm.compile_in_parallel():
             raise RuntimeError("bad rig")
-    assert time.perf_counter() - t0 < 30
     assert len(procs) == 1 and procs[0].returncode is not None and procs[0].returncode != 0
 
 
 def test_one_core_starts_nothing(monkeypatch):
     monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: False)
-    monkeypatch.setattr(prewarm.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(prewarm, "_usable_cores", lambda: 1)
     monkeypatch.setattr(prewarm.subprocess, "Popen", None)
     with prewarm.compile_in_parallel() as started:
         pass

@@ -170,7 +170,7 @@ def test_exhaust_conductance_limits_venting_by_the_iso6358_flow(p):
     assert _rate(rig, p, p + 5e4)[0] == _rate(_rig(time_constant=tp), p, p + 5e4)[0]
 
 
-def test_exhaust_vents_slower_near_atmosphere_and_stays_continuous():
+def test_exhaust_vents_slower_near_atmosphere_and_monotonically():
     rig = _rig(exhaust_conductance=5e-10, time_constant=0.01, dead_time=0.0)
     t = np.arange(1500) * 1e-3
     pc = np.zeros((t.size, 3))
@@ -188,10 +188,27 @@ def test_exhaust_vents_slower_near_atmosphere_and_stays_continuous():
 
 
 def test_exhaust_off_is_bit_for_bit_the_flow_limited_model():
-    rig = _rig(flow_max=3.3e-3)
-    explicit = _rig(flow_max=3.3e-3, exhaust_conductance=0.0, critical_ratio=0.5)
-    for p, ps in ((1e5, 2e4), (2e4, 3e5), (4e5, 4e5)):
-        assert np.array_equal(_rate(rig, p, ps, qd=0.03), _rate(explicit, p, ps, qd=0.03))
+    # the pre-exhaust model, written out: V dP/dt = s tanh(V (p_set - p)/tau / s)
+    # - (p + P_atm) A dl/dt with s = P_atm q_max
+    qmax, tp = 3.3e-3, 0.03
+    rig = _rig(flow_max=qmax, time_constant=tp)
+    arm, act = rig.arm, rig.actuator
+    a = arm.piston_area
+    for p, ps, qd in ((1e5, 2e4, 0.03), (2e4, 3e5, -0.02), (4e5, 4e5, 0.01)):
+        v = act.dead_volume + a * arm.length0
+        s = P_ATM * qmax
+        want = (s * math.tanh(v * (ps - p) / tp / s) - (p + P_ATM) * a * qd) / v
+        got = _rate(rig, p, ps, qd=qd)
+        assert got[0] == want, (p, ps, qd)
+
+
+def test_filling_is_the_same_with_the_exhaust_on_while_the_chamber_moves():
+    # with a fill limit set, the exhaust orifice changes only venting, also at dl/dt != 0
+    off = _rig(flow_max=3.3e-3, time_constant=0.02)
+    on = _rig(flow_max=3.3e-3, time_constant=0.02, exhaust_conductance=1e-9)
+    for p, ps, qd in ((2e4, 2e5, 0.04), (1e5, 1.5e5, -0.03)):
+        assert np.array_equal(_rate(on, p, ps, qd=qd), _rate(off, p, ps, qd=qd))
+    assert not np.array_equal(_rate(on, 2e4, 0.0, qd=0.04), _rate(off, 2e4, 0.0, qd=0.04))
 
 
 def test_area_ratio_scales_each_actuators_force():
@@ -332,6 +349,17 @@ def test_rest_state_holds_a_bent_pose_against_bending_stiffness():
     assert np.max(np.abs(dx[3:6])) < 1e-9
     x0, p_lin = rest_state(base.ideal(), Payload.loose(0.2), [0.04, 0.02, 0.03])
     assert not np.allclose(p0, p_lin, rtol=1e-3)
+
+
+def test_a_bending_stiffness_that_makes_the_arm_unstable_is_refused(tmp_path):
+    base = RigModel.preset("nominal")                       # K = 538.18 N/m each
+    base.replace(actuator=Actuator(bending_stiffness=-500.0))   # still positive: accepted
+    with pytest.raises(ValueError, match="actuator.bending_stiffness = -600 N/m makes the arm"):
+        base.replace(actuator=Actuator(bending_stiffness=-600.0))
+    f = tmp_path / "bent.toml"
+    f.write_text('base = "nominal"\n[actuator]\nbending_stiffness = -800.0\n')
+    with pytest.raises(ValueError, match="bending stiffness negative"):
+        RigModel.from_toml(f)
 
 
 @pytest.mark.parametrize("table, key, value, msg", [
