@@ -18,6 +18,8 @@ the rig tables the N-section plant models::
     dead_time = 0.005
     [encoder]            # one string encoder per actuator (keys of `sensing.Encoder`)
     pulses_per_rev = 600
+    [pressure_sensor]    # one pressure monitor per regulator (keys of `sensing.PressureSensor`)
+    noise_std = 500.0
     [velocity_filter]    # the host's velocity estimate (keys of `sensing.VelocityFilter`)
     cutoff_hz = 40.0
     [limits]             # keys of `plant.Limits`, for every actuator
@@ -34,8 +36,8 @@ pressures [Pa]) and, with a loose payload, its position and velocity (3 + 3): 12
 - regulators: the command is quantised and clamped as on the one-section rig
   (`actuation.regulator_setpoint`), delayed by ``dead_time`` (rounded to control periods) and
   followed by the first-order lag ``dp/dt = (p_set - p) / time_constant`` per actuator; the
-  one-section rig's valve static errors (gain, offset, linearity, hysteresis, repeatability)
-  and flow limit are not modelled here, and a rig file that sets them is refused;
+  one-section rig's valve static errors (gain, offset, linearity, hysteresis, repeatability),
+  flow limit and exhaust are not modelled here, and a rig file that sets them is refused;
 - the N-section forward dynamics (`multisection_dynamics.forward_dynamics`, exact) with the
   Bouc–Wen rates of every section;
 - a loose payload hangs from the point at ``offset`` on the last section's end plate (the
@@ -47,8 +49,13 @@ The controller reads the string encoders (`sensing.encoder_counts` and
 `sensing.encoder_elongations` per section, with that section's actuator radius in the
 linear-ratio compensation) and the host's velocity estimate from them (the low-pass of
 `sensing.velocity_update`); ``pulses_per_rev = 0`` and ``cutoff_hz = 0`` make them ideal.
-Pressure sensors and the camera are not simulated for N sections. The loop (`closed_loop`) is
-one compiled function, allocation-free (`softarm._jit.hot` throughout).
+Every regulator has a pressure monitor, read every tick as on the one-section rig
+(`sensing.pressure_reading`: Gaussian noise of ``noise_std``, then quantisation to
+``resolution``), the noise drawn from ``seed`` as `simulation.simulate` draws it; the
+readings are logged (``MultiSectionRun.p_measured``), the controllers do not read them, so
+the noise leaves the run itself unchanged. The camera is not simulated for N sections. The
+loop (`closed_loop`) is one compiled function, allocation-free (`softarm._jit.hot`
+throughout).
 """
 
 from __future__ import annotations
@@ -73,8 +80,8 @@ from .multisection_dynamics import forward_dynamics, hysteresis_rate_into, works
 from .parameters import MAX_TOML_BYTES, Arm, parse_toml, show
 from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
-from .sensing import (Encoder, VelocityFilter, encoder_counts, encoder_elongations,
-                      velocity_gain)
+from .sensing import (Encoder, PressureSensor, VelocityFilter, encoder_counts,
+                      encoder_elongations, pressure_reading, velocity_gain)
 from .tick import Ref
 
 __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "point_state",
@@ -84,8 +91,8 @@ __all__ = ["MultiSectionRig", "MULTISECTION_PRESETS", "load_multisection_rig", "
 
 #: N-section rig presets shipped in softarm/presets/
 MULTISECTION_PRESETS = ("two-section", "two-section-nominal")
-_TABLES = {"regulator": Regulator, "encoder": Encoder, "velocity_filter": VelocityFilter,
-           "limits": Limits}
+_TABLES = {"regulator": Regulator, "encoder": Encoder, "pressure_sensor": PressureSensor,
+           "velocity_filter": VelocityFilter, "limits": Limits}
 
 
 @dataclass(frozen=True)
@@ -101,6 +108,9 @@ class MultiSectionRig:
     encoder : Encoder
         One string encoder per actuator, all alike (each section's own actuator radius in
         the linear-ratio compensation).
+    pressure_sensor : PressureSensor
+        One pressure monitor per regulator, all alike (read every tick, logged; the
+        controllers do not use it).
     velocity_filter : VelocityFilter
         The host's velocity estimate from the encoder readings (0 Hz: the true velocity).
     limits : Limits
@@ -111,6 +121,7 @@ class MultiSectionRig:
     arm: MultiSectionArm = field(default_factory=lambda: MultiSectionArm((Arm(), Arm())))
     regulator: Regulator = field(default_factory=Regulator)
     encoder: Encoder = field(default_factory=Encoder)
+    pressure_sensor: PressureSensor = field(default_factory=PressureSensor)
     velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
     limits: Limits = field(default_factory=Limits)
     name: str = "custom"
@@ -119,11 +130,11 @@ class MultiSectionRig:
         if not isinstance(self.arm, MultiSectionArm):
             raise TypeError(f"arm must be a MultiSectionArm (got {type(self.arm).__name__})")
         reg = self.regulator
-        if reg.has_static_errors or reg.flow_max > 0:
+        if reg.has_static_errors or reg.flow_max > 0 or reg.exhaust_conductance > 0:
             raise ValueError(
                 "the N-section rig models the regulators' quantisation, range, dead time and "
                 "lag only: set regulator gain_error, offset, linearity, hysteresis, "
-                "repeatability and flow_max to 0")
+                "repeatability, flow_max and exhaust_conductance to 0")
 
     @property
     def n_sections(self) -> int:
@@ -431,8 +442,12 @@ MSPlant = namedtuple("MSPlant", ["arm", "reg", "pay", "limits"])
 #: nominal model (N, N_PARAMS) and prange = (p_lo, p_hi) [Pa], the commanded pressure range
 MSCtrl = namedtuple("MSCtrl", ["kind", "params", "model", "prange"])
 #: the loop's logs, one row per control period: true q (K, 3N) [m], measured q (K, 3N) [m],
-#: tip position (K, 3) [m], forces tau (K, 3N) [N], commanded pressures p (K, 3N) [Pa]
-MSLog = namedtuple("MSLog", ["q", "qm", "tip", "tau", "p"])
+#: tip position (K, 3) [m], forces tau (K, 3N) [N], commanded pressures p (K, 3N) [Pa],
+#: pressure-sensor readings pm (K, 3N) [Pa]
+MSLog = namedtuple("MSLog", ["q", "qm", "tip", "tau", "p", "pm"])
+#: the pressure monitors of the loop: resolution [Pa] (0 = none) and this run's noise
+#: (K, 3N) [Pa], one row per control period (drawn by the caller from the seed)
+MSPres = namedtuple("MSPres", ["resolution", "noise"])
 #: the loop's scratch: (`ctrl_workspace_n`, `plant_workspace_n`, `loop_workspace`)
 MSWork = namedtuple("MSWork", ["ctrl", "plant", "loop"])
 
@@ -445,7 +460,7 @@ def loop_workspace(n: int, delay_ticks: int) -> LoopWork:
 
 
 @hot
-def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
+def closed_loop(plant, enc, alpha, pres, ctrl, cfg, ref, x, cstate, log, work):
     """Run the N-section closed loop for ref.q.shape[0] control periods of dt [s].
 
     plant an `MSPlant` (the rig: sections, regulators, payload, limits), ctrl an `MSCtrl`,
@@ -455,11 +470,14 @@ def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
 
     Each period: the controller (`controller_step_n` of ctrl.kind on the nominal model) reads
     the encoders (enc = `Encoder.vector`, resolution 0 = ideal) and the velocity estimate
-    (alpha = (dt, gain), gain 0 = the true velocity); its forces become pressures with the
+    (alpha = (dt, gain), gain 0 = the true velocity); the pressure monitors (pres an `MSPres`)
+    read the regulated pressures (`sensing.pressure_reading` per section, the one-section
+    kernel), logged only: no controller reads them; its forces become pressures with the
     nominal areas, clipped to ctrl.prange (counted); the regulators quantise and clamp them
     (`regulator_setpoint`), delay them by the dead time (the delay line of work.loop, one row
     per period plus one) and the plant advances by nsub RK4 steps. Logs (before the step): the
-    true q, the measured q, the tip position, the forces and the commanded pressures.
+    true q, the measured q, the tip position, the forces, the commanded and the measured
+    pressures.
     Returns (ticks run, saturated commands, status): status 0 = done, 1 = left the elongation
     range, 2 = Bouc–Wen runaway, 3 = non-finite state.
     """
@@ -469,6 +487,8 @@ def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
     dt, nsub = cfg
     qr, qdr, qddr = ref.q, ref.qd, ref.qdd
     log_q, log_qm, log_tip, log_tau, log_p = log.q, log.qm, log.tip, log.tau, log.p
+    log_pm = log.pm
+    pres_res, noise = pres.resolution, pres.noise
     cwork, pwork, lw = work.ctrl, work.plant, work.loop
     n = P.shape[0]
     m = 3 * n
@@ -502,6 +522,10 @@ def closed_loop(plant, enc, alpha, ctrl, cfg, ref, x, cstate, log, work):
                 else:
                     qdm[i] += alpha[1] * ((qm[i] - qprev[i]) / alpha[0] - qdm[i])
                 qprev[i] = qm[i]
+        # the regulators' pressure monitors (as `tick.sense` reads the one-section rig's)
+        for j in range(n):
+            pressure_reading(x[3 * m + 3 * j:3 * m + 3 * j + 3], noise[k, 3 * j:3 * j + 3],
+                             pres_res, log_pm[k, 3 * j:3 * j + 3])
         status = 0
         for i in range(m):
             xi = x[i]
@@ -606,6 +630,9 @@ class MultiSectionRun:
     tip, tip_ref : (K, 3) [m] tip position of the rig and of the reference (FK of q_ref on the
         nominal model)
     tau, p_cmd : (K, 3N) [N], [Pa] controller forces and commanded pressures
+    p_measured : (K, 3N) [Pa]
+        The regulators' pressure-monitor readings (noise and quantisation of the rig's
+        ``pressure_sensor``, seeded), at the start of each period.
     saturated : int
         Commands clipped to the pressure range.
     status : str
@@ -623,6 +650,7 @@ class MultiSectionRun:
     tip_ref: np.ndarray
     tau: np.ndarray
     p_cmd: np.ndarray
+    p_measured: np.ndarray
     saturated: int
     status: str
     loop_cpu_s: float
@@ -655,7 +683,7 @@ _STATUS = {0: "done", 1: "left the elongation range", 2: "Bouc-Wen hysteresis ru
 
 def simulate_multisection(rig, controller, path, duration: float, *, dt: float = 1e-3,
                           substeps: int = 1, payload: Payload | None = None,
-                          ramp: float = 2.0, p0=None) -> MultiSectionRun:
+                          ramp: float = 2.0, p0=None, seed: int = 0) -> MultiSectionRun:
     """Closed-loop run of an N-section rig tracking a task-space path.
 
     Parameters
@@ -678,6 +706,11 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
         Duration of the blend from rest onto the path [s].
     p0 : float or (3N,) float, optional
         Pressures [Pa] the rig rests under at t = 0 (default the regulators' minimum).
+    seed : int
+        Seeds the pressure-sensor noise (``numpy.random.default_rng(seed)``, (K, 3N) normals
+        of ``pressure_sensor.noise_std``, as `simulation.simulate` draws its (K, 3)); the
+        same seed gives the same run. The controllers read the encoders, not the pressures,
+        so the seed changes only ``p_measured``.
     """
     from .multisection_references import multisection_reference
 
@@ -696,6 +729,8 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     pay = Payload.none() if payload is None else payload
     if not isinstance(pay, Payload):
         raise TypeError(f"payload must be a Payload (got {type(pay).__name__})")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0 (got {seed!r})")
     n, m = rig.n_sections, 3 * rig.n_sections
     x = rest_state(rig, p0, payload=pay)
     ticks = int(round(duration / dt))
@@ -704,13 +739,17 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     delay = int(round(rig.regulator.dead_time / dt))
     cstate = controller.initial_state()
     log = MSLog(np.zeros((ticks, m)), np.zeros((ticks, m)), np.zeros((ticks, 3)),
-                np.zeros((ticks, m)), np.zeros((ticks, m)))
+                np.zeros((ticks, m)), np.zeros((ticks, m)), np.zeros((ticks, m)))
+    rng = np.random.default_rng(int(seed))
+    ps = rig.pressure_sensor
+    pres = MSPres(float(ps.resolution),
+                  np.ascontiguousarray(rng.normal(0.0, ps.noise_std, (ticks, m))))
     alpha = np.array([dt, velocity_gain(dt, rig.velocity_filter.cutoff_hz)])
     plant = MSPlant(rig.arm.vector, rig.regulator.vector, pay.vector, rig.limits_vector)
     ctrl = MSCtrl(controller.kind, controller.params, controller.model.vector,
                   np.array([float(controller.p_range[0]), float(controller.p_range[1])]))
     work = MSWork(ctrl_workspace_n(n), plant_workspace_n(n), loop_workspace(n, delay))
-    args = (plant, rig.encoder.vector, alpha, ctrl, (float(dt), int(substeps)),
+    args = (plant, rig.encoder.vector, alpha, pres, ctrl, (float(dt), int(substeps)),
             Ref(ref.q, ref.qd, ref.qdd), x, cstate, log, work)
     c0, w0 = time.process_time(), time.perf_counter()
     done, nsat, status = closed_loop(*args)
@@ -718,12 +757,13 @@ def simulate_multisection(rig, controller, path, duration: float, *, dt: float =
     sl = slice(0, done)
     return MultiSectionRun(
         t=t[sl], q=log.q[sl], q_measured=log.qm[sl], q_ref=ref.q[sl], tip=log.tip[sl],
-        tip_ref=ref.p[sl], tau=log.tau[sl], p_cmd=log.p[sl], saturated=int(nsat),
+        tip_ref=ref.p[sl], tau=log.tau[sl], p_cmd=log.p[sl], p_measured=log.pm[sl],
+        saturated=int(nsat),
         status=_STATUS[status],
         loop_cpu_s=cpu, loop_wall_s=wall,
         meta={"dt": dt, "ramp": ramp, "substeps": substeps, "rig": rig.name,
               "controller": controller.describe(), "path": path.describe(),
-              "payload": pay.to_dict(), "dead_time_ticks": delay,
+              "payload": pay.to_dict(), "dead_time_ticks": delay, "seed": int(seed),
               "final_state": x.copy(), "controller_state": cstate.copy()})
 
 
