@@ -17,8 +17,9 @@ self-contained ``report.html``.
 Errors are the paper's: per-sample L2 norms after the transient (the 2 s start ramp + 1 s);
 the task-space error uses the forward kinematics of the encoder-measured elongations on the
 controllers' model, as the paper does (``mean_task_true_mm``: the rig's true tip).
-The N-section rig has no random element (no sensor noise, the payload starts at rest): the
-seed is recorded in the outputs and changes nothing.
+Run i of a study takes seed + i; the seed drives the rig's pressure-sensor noise (the
+payload starts at rest), which the controllers do not read: it changes the logged
+``p_meas`` columns, not the tracking.
 """
 
 from __future__ import annotations
@@ -175,7 +176,7 @@ class MSResult:
         Forward kinematics of the encoder-measured elongations on the controllers' model
         (what the task-space error is computed from, as in the paper).
     seed : int
-        Recorded (the N-section rig has no random element).
+        The run's seed (its pressure-sensor noise).
     rig : dict
         The rig (`MultiSectionRig.to_dict`).
     """
@@ -224,7 +225,8 @@ class MSResult:
 
         Columns: ``t``, then per quantity 3N columns named by section, ``<name>_s<j>_<i>``
         (section j = 1..N from the base, actuator i = 1..3): ``q`` measured elongations [m]
-        (encoders), ``q_ref`` [m], ``q_true`` [m], ``tau`` [N], ``p_cmd`` [Pa]; and
+        (encoders), ``q_ref`` [m], ``q_true`` [m], ``tau`` [N], ``p_cmd`` [Pa], ``p_meas``
+        [Pa] (pressure-sensor readings); and
         ``tip_x/y/z`` (FK of the measured q on the model), ``tip_true_x/y/z``,
         ``tip_ref_x/y/z`` [m], ``saturated`` (0/1). The one-section canonical columns
         (``q_1`` ...) are not written: a one-section tool cannot mistake the log for its own.
@@ -235,7 +237,7 @@ class MSResult:
         cols, units = {}, {}
         for name, arr, unit in (("q", r.q_measured, "m"), ("q_ref", r.q_ref, "m"),
                                 ("q_true", r.q, "m"), ("tau", r.tau, "N"),
-                                ("p_cmd", r.p_cmd, "Pa")):
+                                ("p_cmd", r.p_cmd, "Pa"), ("p_meas", r.p_measured, "Pa")):
             for j in range(self.n_sections):
                 for i in range(3):
                     key = f"{name}_s{j + 1}_{i + 1}"
@@ -300,13 +302,14 @@ def ms_metrics(result: MSResult, transient: float = TRANSIENT_S) -> dict:
 
 def run_scenario(sc: MSScenario, rig: MultiSectionRig, model, duration: float,
                  seed: int = 0) -> MSResult:
-    """Simulate one scenario: the controller (Table I gains) on `model`, the plant `rig`."""
+    """Simulate one scenario: the controller (Table I gains) on `model`, the plant `rig`,
+    its pressure-sensor noise from `seed`."""
     from .controllers.multisection import make_multisection_controller
     from .multisection_references import tip_positions
 
     ctrl = make_multisection_controller(sc.controller, model)
     run = simulate_multisection(rig, ctrl, make_path(sc.path, sc.omega), duration,
-                                payload=sc.payload, ramp=_RAMP_S)
+                                payload=sc.payload, ramp=_RAMP_S, seed=int(seed))
     tip_meas = tip_positions(model, run.q_measured) if run.t.size else np.zeros((0, 3))
     return MSResult(sc, run, tip_meas, int(seed), rig.to_dict())
 
@@ -345,7 +348,7 @@ def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="
     duration : float
         Simulated seconds per run [s], more than the 3 s transient, at most 600.
     seed : int
-        Base seed: run i records seed + i (the N-section rig has no random element).
+        Base seed: run i takes seed + i (its pressure-sensor noise).
     jobs : int
         Worker processes (forked after the first job has compiled the kernels).
     out_dir : str or Path, optional
@@ -670,7 +673,8 @@ def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -
              for k in sec_names]
     sheader = (["parameter"] + [f"rig section {j + 1}" for j in range(len(rig["sections"]))]
                + [f"model section {j + 1}" for j in range(len(model))])
-    parts = [(t, k, v) for t in ("regulator", "encoder", "velocity_filter", "limits")
+    parts = [(t, k, v) for t in ("regulator", "encoder", "pressure_sensor", "velocity_filter",
+                                 "limits")
              for k, v in (rig.get(t) or {}).items()]
     ctrl = {}
     for r in results:
@@ -697,7 +701,8 @@ how the two controllers compare on that model, not on a built arm. The reference
 even-strain inverse kinematics of the controllers' model. Errors are per-sample L2 norms after
 the {TRANSIENT_S:g} s transient; the task-space error uses the forward kinematics of the
 encoder-measured elongations ("true": the rig's own tip). The base frame has +z down along
-gravity. The N-section rig has no random element; the seed is recorded only.</p>
+gravity. The seed drives the pressure-sensor noise only (the controllers read the
+encoders).</p>
 <h2>Errors</h2>{table}
 <h2>What the runs show</h2>
 <table><tr><th>claim</th><th class=text>result</th><th class=text>evidence (mean task error,
@@ -781,7 +786,7 @@ def study_multisection(*, duration: float = 20.0, seed: int = 0, jobs: int = 1,
     duration : float
         Simulated seconds per run [s], more than the 3 s transient, at most 600.
     seed : int
-        Base seed (recorded: the N-section rig has no random element).
+        Base seed: run i takes seed + i (its pressure-sensor noise).
     jobs : int
         Worker processes.
     rig : str, Path or MultiSectionRig

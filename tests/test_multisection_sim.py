@@ -14,7 +14,8 @@ from softarm.multisection_sim import (MultiSectionRig, load_multisection_rig, pl
 from softarm.payloads import Payload
 from softarm.plant import plant_rhs, plant_workspace
 from softarm.references import Circle
-from softarm.sensing import Encoder, VelocityFilter, encoder_counts, encoder_elongations
+from softarm.sensing import (Encoder, PressureSensor, VelocityFilter, encoder_counts,
+                             encoder_elongations, pressure_reading)
 
 RIG = MultiSectionRig.preset("two-section")
 NOMINAL = MultiSectionRig.preset("two-section-nominal")
@@ -32,6 +33,11 @@ def test_presets_and_round_trip(tmp_path):
     assert back.arm.sections == RIG.arm.sections
     assert back.regulator == RIG.regulator and back.limits == RIG.limits
     assert back.encoder == RIG.encoder and back.velocity_filter == RIG.velocity_filter
+    assert back.pressure_sensor == RIG.pressure_sensor
+    assert RIG.pressure_sensor == PressureSensor(noise_std=500.0, resolution=0.5e6 / 4096)
+    assert NOMINAL.pressure_sensor == PressureSensor(noise_std=0.0, resolution=0.0)
+    # a file without the table gets the one-section rig's default monitor
+    assert _rig("[[section]]\n").pressure_sensor == PressureSensor()
     assert RIG.encoder.pulses_per_rev == 600 and NOMINAL.encoder.pulses_per_rev == 0
     assert load_multisection_rig(str(path)).arm.sections == RIG.arm.sections
     assert load_multisection_rig("two-section-nominal").arm.sections[0] == Arm.paper()
@@ -61,6 +67,12 @@ def test_sections_take_missing_keys_from_the_paper_section():
     ("section = 3\n", r"section must be an array of tables"),
     ("[[section]]\n[regulator]\ntime_constant = -1.0\n", r"r.toml \[regulator\].*time_constant"),
     ("[[section]]\n[regulator]\nhysteresis = 0.5\n", r"r.toml: the N-section rig models"),
+    ("[[section]]\n[regulator]\nflow_max = 1e-3\n", r"r.toml: the N-section rig models.*flow_max"),
+    ("[[section]]\n[regulator]\nexhaust_conductance = 1e-9\n",
+     r"r.toml: the N-section rig models.*exhaust_conductance to 0"),
+    ("[[section]]\n[pressure_sensor]\nnoise_std = -1.0\n", r"r.toml \[pressure_sensor\].*noise_std"),
+    ("[[section]]\n[pressure_sensor]\nresolution = 'fine'\n",
+     r"r.toml \[pressure_sensor\].*resolution"),
     ("[[section]]\n[limits]\nelongation_max = -0.1\n", r"r.toml \[limits\].*elongation"),
 ])
 def test_rig_file_errors_name_the_section_and_key(text, match):
@@ -260,3 +272,63 @@ def test_the_plant_and_loop_are_hot_kernels():
     from softarm.multisection_sim import chain_poses
     for kernel in (chain_poses, point_state, plant_rhs_n, rk4_step_n, closed_loop):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
+
+
+# ------------------------------------------------------------------ pressure sensors
+def _held(sensor):
+    """The two-section rig with a 1 s dead time and the given monitor: for the first second the
+    regulators hold the rest pressures exactly (the delay line starts full of them and the lag
+    has nothing to follow), whatever the controller commands."""
+    reg = Regulator(dead_time=1.0, time_constant=0.03)
+    return MultiSectionRig(arm=RIG.arm, regulator=reg, encoder=RIG.encoder,
+                           pressure_sensor=sensor, velocity_filter=RIG.velocity_filter,
+                           limits=RIG.limits, name="held")
+
+
+P_HELD = 30333.0          # [Pa], off the quantisation grids below
+
+
+@pytest.mark.parametrize("std,res", [(500.0, 0.0), (0.0, 1000.0), (1000.0, 1000.0)])
+def test_pressure_sensor_noise_and_resolution_on_a_held_pressure(std, res):
+    rig = _held(PressureSensor(noise_std=std, resolution=res))
+    run = simulate_multisection(rig, MultiSectionPDFL(NOMINAL.arm), Circle(height=0.33), 0.99,
+                                ramp=1.0, p0=P_HELD, seed=3)
+    assert run.stable and run.p_measured.shape == (990, 6)
+    err = run.p_measured - P_HELD
+    if res > 0:       # every reading on the grid
+        np.testing.assert_allclose(run.p_measured / res, np.round(run.p_measured / res),
+                                   rtol=0, atol=1e-9)
+    if std == 0.0:    # no noise: the quantised pressure itself, every tick
+        assert np.all(run.p_measured == round(P_HELD / res) * res)
+        return
+    # 5940 samples: the std within 4 % (its standard error is ~1 %), the mean within 4 sigma;
+    # quantising adds res^2 / 12 to the variance (Sheppard; accurate for std >= res)
+    want = np.sqrt(std ** 2 + res ** 2 / 12.0)
+    assert np.std(err) == pytest.approx(want, rel=0.04)
+    assert abs(np.mean(err)) < 4.0 * want / np.sqrt(err.size)
+    # sections are independent: no correlation between two actuators' noise
+    assert abs(np.corrcoef(err[:, 0], err[:, 3])[0, 1]) < 0.1
+    # the readings are the one-section kernel on numpy.random.default_rng(seed)'s normals
+    noise = np.random.default_rng(3).normal(0.0, std, (990, 6))
+    want_k = np.empty(3)
+    for k in (0, 500, 989):
+        for j in range(2):
+            pressure_reading(np.full(3, P_HELD), noise[k, 3 * j:3 * j + 3], res, want_k)
+            np.testing.assert_array_equal(run.p_measured[k, 3 * j:3 * j + 3], want_k)
+
+
+def test_pressure_noise_is_seeded_and_leaves_the_run_unchanged():
+    ctrl = MultiSectionAP(NOMINAL.arm)
+    path = FigureEight3D(height=0.33, omega=3.0)
+    runs = [simulate_multisection(RIG, ctrl, path, 0.6, payload=Payload.loose(0.2), ramp=0.5,
+                                  seed=s) for s in (11, 11, 12)]
+    a, b, c = runs
+    assert all(r.stable for r in runs) and a.meta["seed"] == 11
+    np.testing.assert_array_equal(a.p_measured, b.p_measured)       # same seed, same run
+    assert np.mean(a.p_measured != c.p_measured) > 0.9              # another seed, other noise
+    for f in ("q", "q_measured", "tip", "tau", "p_cmd"):            # controllers read encoders
+        np.testing.assert_array_equal(getattr(a, f), getattr(c, f))
+    # the readings follow the true pressures: within a few noise std + a grid step
+    assert np.max(np.abs(a.p_measured - c.p_measured)) < 2 * (6 * 500.0 + 123.0)
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        simulate_multisection(RIG, ctrl, path, 0.1, seed=-1)

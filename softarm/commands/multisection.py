@@ -108,7 +108,7 @@ def study() -> None:
               type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--duration", default=20.0, show_default=True, type=DURATION, help=DURATION_HELP)
 @click.option("--seed", default=0, show_default=True, type=SEED,
-              help="Base seed (recorded: the N-section rig has no random element).")
+              help="Base seed: run i takes seed + i for its pressure-sensor noise.")
 @click.option("--jobs", default=2, show_default=True, type=click.IntRange(min=1),
               help="Worker processes.")
 @click.option("--rig", "rig", default="two-section", show_default=True,
