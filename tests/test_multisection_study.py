@@ -51,6 +51,11 @@ def test_track_two_section_figure8_outputs(tmp_path):
     log = ExperimentLog.read(out / "runs" / "AP-8-L5-3.parquet")
     assert log.meta["source"] == "simulated" and log.meta["extra"]["n_sections"] == 2
     assert log.meta["units"]["q_s2_3"] == "m" and log.meta["units"]["p_cmd_s1_1"] == "Pa"
+    assert log.meta["units"]["p_meas_s2_3"] == "Pa" and log.meta["seed"] == 0
+    # the pressure monitors' readings: on the preset's 12-bit grid, noisy about the pressures
+    pm = _q(log, "p_meas")
+    np.testing.assert_allclose(pm / (0.5e6 / 4096), np.round(pm / (0.5e6 / 4096)), atol=1e-9)
+    assert pm.shape == (4000, 6) and np.all(np.isfinite(pm))
     assert "q_1" not in log.data.columns          # not mistaken for a one-section log
     assert len(log) == 4000 and np.allclose(np.diff(log.t), 1e-3)
     # the measured tip column is the forward kinematics of the measured elongations on the
@@ -222,3 +227,26 @@ def test_exports_are_the_classes_and_lazy():
     code = ("import sys, softarm; assert 'numba' not in sys.modules; "
             "softarm.MultiSectionPDFL; assert 'softarm.controllers.multisection' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_run_logs_carry_the_seeded_pressure_readings():
+    """run_scenarios gives run i the seed seed + i; its log's p_meas columns are the run's
+    readings, next to p_cmd, and the seed is the log's."""
+    from softarm.multisection_study import run_scenario, run_scenarios
+
+    rig = MultiSectionRig.preset("two-section")
+    scs = [MSScenario("ap", "circle", 1.0), MSScenario("pdfl", "circle", 1.0)]
+    res = run_scenarios(scs, rig=rig, model=NOMINAL.arm, duration=3.1, seed=40)
+    assert [r.seed for r in res] == [40, 41]
+    again = run_scenario(scs[1], rig, NOMINAL.arm, 3.1, seed=41)
+    np.testing.assert_array_equal(again.run.p_measured, res[1].run.p_measured)
+    other = run_scenario(scs[1], rig, NOMINAL.arm, 3.1, seed=42)
+    assert np.mean(other.run.p_measured != res[1].run.p_measured) > 0.9
+    np.testing.assert_array_equal(other.run.q, res[1].run.q)
+    log = res[1].to_log()
+    assert log.meta["seed"] == 41 and log.meta["units"]["p_meas_s1_2"] == "Pa"
+    cols = list(log.data.columns)
+    assert [c for c in cols if c.startswith("p_meas_")] == [
+        f"p_meas_s{j}_{i}" for j in (1, 2) for i in (1, 2, 3)]
+    assert cols.index("p_meas_s1_1") == cols.index("p_cmd_s2_3") + 1
+    np.testing.assert_array_equal(_q(log, "p_meas"), res[1].run.p_measured)
