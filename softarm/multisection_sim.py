@@ -77,7 +77,7 @@ from .indices import P_AEFF, P_G
 from .kinematics import point_jacobian_into, shape_scalars, z_of_q
 from .multisection import MultiSectionArm
 from .multisection_dynamics import forward_dynamics, hysteresis_rate_into, workspace
-from .parameters import MAX_TOML_BYTES, Arm, parse_toml, show
+from .parameters import Arm, parse_toml, read_toml, show
 from .payloads import MODE_LOOSE, MODE_NONE, Payload
 from .plant import Limits
 from .sensing import (Encoder, PressureSensor, VelocityFilter, encoder_counts,
@@ -161,20 +161,15 @@ class MultiSectionRig:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"rig file {path} does not exist")
-        try:
-            size = path.stat().st_size
-            if size > MAX_TOML_BYTES:
-                raise ValueError(f"{path}: {size} bytes is too large for a rig file "
-                                 f"(at most {MAX_TOML_BYTES})")
-            raw = path.read_bytes()
-        except OSError as exc:
-            raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
-        return cls.from_text(raw, source=str(path), name=path.stem)
+        return cls._from_data(read_toml(path), source=str(path), name=path.stem)
 
     @classmethod
     def from_text(cls, text, source: str = "rig", name: str = "custom") -> "MultiSectionRig":
         """Parse rig TOML text (bytes or str); `source` names it in errors."""
-        data = parse_toml(text, source)
+        return cls._from_data(parse_toml(text, source), source=source, name=name)
+
+    @classmethod
+    def _from_data(cls, data: dict, source: str, name: str) -> "MultiSectionRig":
         data.pop("softarm_version", None)
         name = data.pop("name", name)
         if not (isinstance(name, str) and 0 < len(name) <= 100 and name.isprintable()):

@@ -560,14 +560,19 @@ class _TickLog:
             if missed:
                 self.missed[j] = 1
             if prev is not None:
-                self.rig_t[j] = prev.t
-                self.rig_seq[j] = prev.seq
-                self.status[j] = int(prev.status)
-                self.p_meas[j] = prev.pressure
-                self.counts[j] = prev.counts
-                self.q[j] = q_prev
-                if prev.p_applied is not None:
-                    self.p_app[j] = prev.p_applied
+                self.put_sample(j, prev, q_prev)
+
+    def put_sample(self, j: int, s: Sample, q) -> None:
+        """Row slot j gets the rig's sample s (time, sequence, status, pressures, counts, the
+        applied pressures if the rig reports them) and the elongations q computed from it."""
+        self.rig_t[j] = s.t
+        self.rig_seq[j] = s.seq
+        self.status[j] = int(s.status)
+        self.p_meas[j] = s.pressure
+        self.counts[j] = s.counts
+        self.q[j] = q
+        if s.p_applied is not None:
+            self.p_app[j] = s.p_applied
 
     def commit(self, upto: int) -> None:
         """Rows before ``upto`` are final (they are streamed in idle time)."""
@@ -782,14 +787,7 @@ class _Ticks:
         j = log.slot(i)
         log.t_wake[j] = (wake - self.sched.t0) * 1e-9
         log.lateness[j] = lateness * 1e-3
-        log.rig_t[j] = s.t
-        log.rig_seq[j] = s.seq
-        log.status[j] = int(s.status)
-        log.p_meas[j] = s.pressure
-        log.counts[j] = s.counts
-        log.q[j] = qv
-        if s.p_applied is not None:
-            log.p_app[j] = s.p_applied
+        log.put_sample(j, s, qv)
         log.p_cmd[j] = self.last_cmd
         if self.get_extra is not None:
             log.extra[j] = self.last_extra
