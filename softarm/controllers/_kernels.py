@@ -18,11 +18,12 @@ FEEDFORWARD_KIND = 2
 
 
 def ctrl_workspace():
-    """Scratch for the controller kernels: (unused, M, G, (3, 3), seven (3,) vectors).
+    """Scratch for the one-section controller kernels: (unused, M (3, 3), G (3,), seven (3,)
+    vectors).
 
     Plain Python (called once per run; not compiled, which saves a first run ~0.3 s)."""
-    return (np.zeros(0), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
-            np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    return (np.zeros(0), np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3),
+            np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
 
 
 @hot

@@ -2,7 +2,9 @@
 
 The same laws as `laws.pdfl_step` and `laws.ap_step` (written out and argued in `pdfl` and
 `adaptive_passivity`), on the stacked 3N coordinates of a `MultiSectionArm`, with the model
-terms of `softarm.multisection_dynamics`::
+terms of `softarm.multisection_dynamics`. The equations are written once, in `laws`
+(`laws.pdfl_law`, `laws.ap_errors`, `laws.ap_law`, generic over N): the kernels here evaluate
+the coupled N-section terms and run them, as the one-section kernels do with N = 1::
 
     PDFL:  tau = M (qdd_d - k_d edot - k_p e) + C(q, qd) qd + D qd + K q + G
     AP:    v = qd_d - Lambda e,  a = qdd_d - Lambda edot,  r = qd - v
@@ -11,10 +13,9 @@ terms of `softarm.multisection_dynamics`::
 
 with e = q - q_d, M, C, G the full coupled N-section terms and K, D the per-actuator
 stiffness and damping of every section. The kernels are `softarm._jit.hot` (allocation-free:
-the scratch comes from `ctrl_workspace_n`) and every floating-point operation is done in the
-order of the one-section kernels, so for N = 1 the torques and the updated estimates are bit
-for bit those of `PDFL` and `AdaptivePassivity` (tested with ``np.array_equal``); the
-N-section model terms are bit for bit `Arm`'s for N = 1 too.
+the scratch comes from `ctrl_workspace_n`). The laws being the same code and the N-section
+model terms bit for bit `Arm`'s for N = 1, the torques and the updated estimates for N = 1
+are bit for bit those of `PDFL` and `AdaptivePassivity` (tested with ``np.array_equal``).
 
 The Python classes mirror `PDFL` and `AdaptivePassivity` (same options, same ``params``
 packing, same ``initial_state`` / ``step`` / ``pressures`` / ``gains`` / ``describe``) with
@@ -27,13 +28,13 @@ import numpy as np
 
 from .._jit import hot
 from ..actuation import force_to_pressure
-from ..indices import P_AEFF, P_D, P_K
+from ..indices import P_AEFF
 from ..multisection import MultiSectionArm
 from ..multisection_dynamics import mass_gravity_into, velocity_product_into, workspace
 from ..parameters import Arm
 from .adaptive_passivity import AdaptivePassivity
 from .base import DEFAULT_P_RANGE, CompiledController
-from .laws import AP_KIND, PDFL_KIND
+from .laws import AP_KIND, PDFL_KIND, ap_errors, ap_law, c_times_v_points, pdfl_law
 from .pdfl import PDFL
 
 __all__ = ["MultiSectionPDFL", "MultiSectionAP", "make_multisection_controller",
@@ -43,82 +44,43 @@ __all__ = ["MultiSectionPDFL", "MultiSectionAP", "make_multisection_controller",
 
 def ctrl_workspace_n(n: int):
     """Scratch for the N-section laws: (dynamics work (n, NWORK), mz (3n, 3n), M (3n, 3n),
-    G (3n,), eight (3n,) vectors)."""
+    G (3n,), seven (3n,) vectors)."""
     m = 3 * n
     mw, mz = workspace(n)
     return (mw, mz, np.zeros((m, m)), np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m),
-            np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m))
+            np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m))
 
 
 @hot
 def pdfl_step_n(params, P, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Eq. 12 on 3N coordinates. params = (k_p, k_d, use_coriolis) (as `laws.pdfl_step`)."""
-    kp, kd, use_c = params[0], params[1], params[2]
+    """Eq. 12 on 3N coordinates (`laws.pdfl_law` on the coupled N-section terms). params =
+    (k_p, k_d, use_coriolis) (as `laws.pdfl_step`); work from `ctrl_workspace_n`."""
     mw, mz, mq, gq, tp, cqd = work[0], work[1], work[2], work[3], work[4], work[5]
-    m = 3 * P.shape[0]
     mass_gravity_into(P, q, mw, mz, mq, gq)
-    if use_c != 0.0:
+    if params[2] != 0.0:
         velocity_product_into(P, q, qd, mw, cqd)                 # C(q, qd) qd
     else:
-        for i in range(m):
+        for i in range(3 * P.shape[0]):
             cqd[i] = 0.0
-    for i in range(m):
-        e = q[i] - qr[i]
-        ed = qd[i] - qdr[i]
-        tp[i] = qddr[i] - kd * ed - kp * e                      # tau'
-    for i in range(m):
-        j, k = i // 3, i % 3
-        acc = mq[i, 0] * tp[0]                                  # alpha tau', left to right
-        for c in range(1, m):
-            acc += mq[i, c] * tp[c]
-        acc += cqd[i] + P[j, P_D + k] * qd[i] + P[j, P_K + k] * q[i] + gq[i]  # beta
-        tau[i] = acc
+    pdfl_law(params, P, q, qd, qr, qdr, qddr, mq, gq, cqd, tp, tau)
 
 
 @hot
 def ap_step_n(params, P, state, t, dt, q, qd, qr, qdr, qddr, tau, work):
-    """Eqs. 13-17 on 3N coordinates. params as `laws.ap_step` (Lambda, k_g, Gamma_K,
-    Gamma_D, use_coriolis, sigma, use_bounds, K_lo, K_hi, D_lo, D_hi); state = thetahat (6N,)
-    = (Khat_1..3N, Dhat_1..3N)."""
-    lam, kg, gk, gd, use_c, sigma = params[0], params[1], params[2], params[3], params[4], params[5]
+    """Eqs. 13-17 on 3N coordinates (`laws.ap_errors`, `laws.ap_law` on the coupled
+    N-section terms). params as `laws.ap_step` (Lambda, k_g, Gamma_K, Gamma_D,
+    use_coriolis, sigma, use_bounds, K_lo, K_hi, D_lo, D_hi); state = thetahat (6N,) =
+    (Khat_1..3N, Dhat_1..3N); work from `ctrl_workspace_n`."""
     mw, mz, mq, gq = work[0], work[1], work[2], work[3]
-    v, a, r, cv = work[4], work[5], work[6], work[7]
-    wp, wm, hp, hm = work[8], work[9], work[10], work[11]
-    m = 3 * P.shape[0]
+    v, a, r = work[4], work[5], work[6]
+    wp, wm, hp, hm = work[7], work[8], work[9], work[10]
     mass_gravity_into(P, q, mw, mz, mq, gq)
-    for i in range(m):
-        e = q[i] - qr[i]
-        ed = qd[i] - qdr[i]
-        v[i] = qdr[i] - lam * e
-        a[i] = qddr[i] - lam * ed
-        r[i] = qd[i] - v[i]
-    if use_c != 0.0:
-        # C(q, qd) v = (c(qd + v) - c(qd - v)) / 4, c(w) = C(q, w) w: the Christoffel symbols
-        # are symmetric in their velocity indices (as `laws._c_times_v`)
-        for i in range(m):
-            wp[i] = qd[i] + v[i]
-            wm[i] = qd[i] - v[i]
+    ap_errors(params[0], q, qd, qr, qdr, qddr, v, a, r)
+    if params[4] != 0.0:
+        c_times_v_points(qd, v, wp, wm)
         velocity_product_into(P, q, wp, mw, hp)
         velocity_product_into(P, q, wm, mw, hm)
-        for i in range(m):
-            cv[i] = 0.25 * (hp[i] - hm[i])
-    for i in range(m):
-        acc = mq[i, 0] * a[0]
-        for c in range(1, m):
-            acc += mq[i, c] * a[c]
-        acc = acc + gq[i] - kg * r[i]
-        acc += state[i] * q[i] + state[m + i] * v[i]              # Y thetahat
-        if use_c != 0.0:
-            acc += cv[i]
-        tau[i] = acc
-    # adaptation law (Eq. 16), explicit Euler over the period
-    for i in range(m):
-        state[i] -= dt / gk * (q[i] * r[i] + sigma * state[i])
-        state[m + i] -= dt / gd * (v[i] * r[i] + sigma * state[m + i])
-    if params[6] != 0.0:
-        for i in range(m):
-            state[i] = min(max(state[i], params[7]), params[8])
-            state[m + i] = min(max(state[m + i], params[9]), params[10])
+    ap_law(params, state, dt, q, mq, gq, v, a, r, hp, hm, tau)
 
 
 @hot
