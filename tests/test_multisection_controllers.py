@@ -151,3 +151,20 @@ def test_the_laws_are_hot_kernels():
     from softarm.controllers.multisection import ap_step_n, controller_step_n, pdfl_step_n
     for kernel in (pdfl_step_n, ap_step_n, controller_step_n):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
+
+
+def test_one_section_and_n_sections_run_the_same_law_code():
+    """Issue 13: a one-section arm is N = 1, not a separate code path. The equations (Eq. 12,
+    Eqs. 13-17) are the inlined kernels of `laws`, which the one-section and the N-section
+    kernels both call; neither writes a law of its own (no loop of its own over the
+    coordinates beyond zeroing C qd)."""
+    from softarm.controllers import laws
+    from softarm.controllers.multisection import ap_step_n, pdfl_step_n
+    for body in (laws.pdfl_law, laws.ap_errors, laws.ap_law, laws.c_times_v_points):
+        assert body.targetoptions.get("inline") == "always", body.py_func.__name__
+    for kernel in (laws.pdfl_step, pdfl_step_n):
+        assert "pdfl_law" in kernel.py_func.__code__.co_names, kernel.py_func.__name__
+    for kernel in (laws.ap_step, ap_step_n):
+        names = kernel.py_func.__code__.co_names
+        assert {"ap_errors", "ap_law", "c_times_v_points"} <= set(names), names
+        assert "range" not in names, kernel.py_func.__name__
