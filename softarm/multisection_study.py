@@ -404,6 +404,8 @@ def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="
         for t in tasks[1:]:
             collect(_group_job(t))
     else:
+        from ._forking import fresh_fonts_after_fork
+        fresh_fonts_after_fork()
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as pool:
             for done in pool.map(_group_job, tasks[1:]):
                 collect(done)

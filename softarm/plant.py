@@ -107,10 +107,9 @@ class RigModel:
             lo = float(np.linalg.eigvalsh(k).min())
             if not lo > 0:
                 raise ValueError(
-                    f"actuator.bending_stiffness = {kb:g} N/m makes the arm's bending stiffness "
-                    f"negative (smallest eigenvalue of diag(stiffness) + k_b (I - 11^T/3): "
-                    f"{lo:.4g} N/m, stiffness {list(self.arm.stiffness)} N/m); it must stay above "
-                    f"about -min(stiffness)")
+                    f"impossible rig: actuator.bending_stiffness = {kb:g} N/m with stiffness "
+                    f"{[round(v, 6) for v in self.arm.stiffness]} N/m makes the bending "
+                    f"stiffness negative ({lo:.4g} N/m); keep it above -min(stiffness)")
 
     # --------------------------------------------------------------- presets and TOML
     @classmethod

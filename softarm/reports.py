@@ -25,6 +25,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from ._forking import fresh_fonts_after_fork, on_fork
 from ._version import __version__
 from .metrics import error_series
 
@@ -171,6 +172,16 @@ def _tracking_data(axes, runs: Sequence) -> None:
 
 #: this process's tracking figure, reused from one scenario to the next (`_tracking_again`)
 _TRACKING_FIGURE: list = []
+
+
+def _forget_figures() -> None:
+    """In a forked child: no figure or renderer drawn by the parent (see `softarm._forking`)."""
+    global _CANVAS
+    _TRACKING_FIGURE.clear()
+    _CANVAS = None
+
+
+on_fork(_forget_figures)
 
 
 def _tracking_again(runs: Sequence) -> Figure:
@@ -508,6 +519,7 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
         (out / "runs").mkdir(exist_ok=True)
         run_tasks = [(r, out / "runs", log_format) for r in results]
     if jobs > 1 and (fig_tasks or run_tasks):
+        fresh_fonts_after_fork()
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as pool:
             box_f = pool.submit(_boxplot_png, (results, out, metrics))
             figs = list(pool.map(_scenario_png, fig_tasks))

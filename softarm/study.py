@@ -102,6 +102,8 @@ def _fork_map(fn, args, jobs):
     _FORKED_ARGS = list(args)
     try:
         ctx = mp.get_context("fork")
+        from ._forking import fresh_fonts_after_fork
+        fresh_fonts_after_fork()
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
             yield from pool.map(_forked, [(i, fn) for i in range(len(_FORKED_ARGS))])
     finally:

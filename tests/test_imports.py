@@ -22,7 +22,7 @@ MAX_POSITIONAL = 12
 #: layers, lowest first; a module may import its own layer or lower ones only. The first
 #: pattern that matches a module decides (fnmatch on the dotted name).
 LAYERS = [
-    ("base", ["softarm._version", "softarm._jit", "softarm._series", "softarm.indices",
+    ("base", ["softarm._version", "softarm._forking", "softarm._jit", "softarm._series", "softarm.indices",
               "softarm.limits", "softarm.table2", "softarm.tracker", "softarm.viewer",
               "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.rig.protocol",
               "softarm.rig.realtime"]),

@@ -129,3 +129,34 @@ def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
         assert np.array_equal(pixels(again), pixels(buf.getvalue()))
     labels = [ln.get_label() for ln in reports._TRACKING_FIGURE[0].axes[0].get_lines()]
     assert labels == ["desired", "AP"]               # the previous scenario's lines are gone
+
+
+def _font_state_in_child(_):
+    import matplotlib.font_manager as fm
+    from softarm import reports
+    return fm._get_font.cache_info().currsize, len(reports._TRACKING_FIGURE), reports._CANVAS
+
+
+def test_forked_workers_open_their_own_fonts():
+    """A forked worker must not use the parent's cached FT2Font objects: their font files'
+    descriptors (and seek positions) are shared with the parent and the other workers, and two
+    workers drawing at once read each other's glyphs ("FT_Load_Glyph ... invalid outline",
+    seen in the test session, whose parent process had drawn figures before forking)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    import matplotlib.font_manager as fm
+    from matplotlib.figure import Figure
+
+    from softarm import reports
+    from softarm._forking import fresh_fonts_after_fork
+
+    fig = Figure()
+    fig.text(0.5, 0.5, r"$l_1$ tracking")
+    reports.png_bytes(fig)                       # the parent has fonts and a renderer cached
+    assert fm._get_font.cache_info().currsize > 0 and reports._CANVAS is not None
+    fresh_fonts_after_fork()
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("fork")) as pool:
+        fonts, figures, canvas = pool.submit(_font_state_in_child, 0).result()
+    assert fonts == 0 and figures == 0 and canvas is None
+    assert fm._get_font.cache_info().currsize > 0          # the parent keeps its own

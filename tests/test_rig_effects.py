@@ -354,11 +354,11 @@ def test_rest_state_holds_a_bent_pose_against_bending_stiffness():
 def test_a_bending_stiffness_that_makes_the_arm_unstable_is_refused(tmp_path):
     base = RigModel.preset("nominal")                       # K = 538.18 N/m each
     base.replace(actuator=Actuator(bending_stiffness=-500.0))   # still positive: accepted
-    with pytest.raises(ValueError, match="actuator.bending_stiffness = -600 N/m makes the arm"):
+    with pytest.raises(ValueError, match="actuator.bending_stiffness = -600 N/m with stiffness"):
         base.replace(actuator=Actuator(bending_stiffness=-600.0))
     f = tmp_path / "bent.toml"
     f.write_text('base = "nominal"\n[actuator]\nbending_stiffness = -800.0\n')
-    with pytest.raises(ValueError, match="bending stiffness negative"):
+    with pytest.raises(ValueError, match="bending stiffness negative|makes the bending"):
         RigModel.from_toml(f)
 
 

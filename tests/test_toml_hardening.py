@@ -54,9 +54,12 @@ def test_bad_rig_values_name_the_field(tmp_path, text, field):
 
 
 @pytest.mark.parametrize("text, words", [
-    ("stiffness = 0\n", "no static equilibrium"),
+    # over paper-rig (bending stiffness -92 N/m) no stiffness is also a negative bending one
+    ("stiffness = 0\n", "stiffness negative"),
     ("piston_area = 0.5\n", "no static equilibrium"),
-    ("stiffness = [1e-3, 1e-3, 1e-3]\nmass = 900\n", "no static equilibrium"),
+    ("stiffness = [1e-3, 1e-3, 1e-3]\nmass = 900\n", "stiffness negative"),
+    ("stiffness = [1e-3, 1e-3, 1e-3]\nmass = 900\n[actuator]\nbending_stiffness = 0\n",
+     "no static equilibrium"),
 ])
 def test_impossible_rig_is_refused_with_the_reason(tmp_path, text, words):
     f = tmp_path / "impossible.toml"
@@ -118,7 +121,8 @@ def test_commands_refuse_an_impossible_rig_naming_the_file(tmp_path, monkeypatch
                                                    if args[0] in ("track", "robustness", "paper")
                                                    else [])])
     assert r.exit_code == 2, (r.output, r.exception)
-    assert "impossible.toml" in r.output and "no static equilibrium" in r.output
+    assert "impossible.toml" in r.output and "impossible rig" in r.output
+    assert "stiffness" in r.output
     assert "Traceback" not in r.output
 
 

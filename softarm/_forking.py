@@ -1,0 +1,49 @@
+"""Fork safety for the worker pools that draw figures (study, report, multi-section study).
+
+A forked child inherits its parent's open font files: matplotlib's cached ``FT2Font``
+objects read their font through file objects whose descriptors the child *shares* with the
+parent and with its sibling workers, seek position included. Two workers drawing text at once
+then read each other's glyph bytes (FreeType: "FT_Load_Glyph ... invalid outline"). This
+happens whenever the parent drew any text before forking -- a notebook that plotted, a test
+session. `fresh_fonts_after_fork` makes every forked child forget those objects (matplotlib's
+font, mathtext and text-metric caches, and the figure and renderer caches modules register
+with `on_fork`), so each worker opens its own font files.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_RESETS: list = []
+_REGISTERED = False
+
+
+def on_fork(reset) -> None:
+    """Call `reset()` in every forked child (a module's own cached figures, renderers)."""
+    if reset not in _RESETS:
+        _RESETS.append(reset)
+
+
+def _in_child() -> None:
+    fm = sys.modules.get("matplotlib.font_manager")
+    if fm is not None and hasattr(fm, "_get_font"):
+        fm._get_font.cache_clear()
+    mt = sys.modules.get("matplotlib.mathtext")
+    if mt is not None and hasattr(getattr(mt, "MathTextParser", None), "_parse_cached"):
+        mt.MathTextParser._parse_cached.cache_clear()
+    txt = sys.modules.get("matplotlib.text")
+    for name in ("_get_text_metrics_with_cache_impl",):
+        f = getattr(txt, name, None) if txt is not None else None
+        if f is not None and hasattr(f, "cache_clear"):
+            f.cache_clear()
+    for reset in _RESETS:
+        reset()
+
+
+def fresh_fonts_after_fork() -> None:
+    """Register (once) the child-side reset; call before forking a pool that draws."""
+    global _REGISTERED
+    if not _REGISTERED and hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=_in_child)
+        _REGISTERED = True
