@@ -36,6 +36,7 @@ from .parameters import Arm
 from .payloads import Payload
 
 __all__ = ["animate", "Scene", "AnimationError", "AnimationInfo", "arm_geometry",
+           "multisection_geometry",
            "frame_indices", "SUFFIXES"]
 
 #: output formats by file suffix
@@ -366,6 +367,63 @@ def arm_geometry(arm: Arm, q, *, n_backbone: int = 21, n_disks: int = 5,
     disks = dpos[:, :, None] + _rotate(drot[:, :, None], circle[None, None])
     return {"xi": xi, "backbone": pos, "actuators": act, "disks": disks,
             "tip_frame": frames[:, -1]}
+
+
+def multisection_geometry(arm, q, *, n_backbone: int = 21, n_disks: int = 5,
+                          n_circle: int = 36, disk_radius=None) -> dict[str, np.ndarray]:
+    """Points of a drawn N-section arm (`MultiSectionArm`) for many poses, sections chained.
+
+    Each section is drawn by `arm_geometry` in its own base frame, then carried into the arm's
+    base frame by the pose of its base, the end plate of the section before it (section 1
+    sits on the arm's base): base_j = T_1(q_1, 1) ... T_{j-1}(q_{j-1}, 1), as
+    `MultiSectionArm.transform` chains them.
+
+    Parameters
+    ----------
+    arm : MultiSectionArm
+        The sections (each one's L0 and r).
+    q : (F, 3N) float
+        Stacked elongations [m], one pose per row (section 1 first).
+    n_backbone, n_disks, n_circle : int
+        Per section, as `arm_geometry`.
+    disk_radius : float or sequence of float, optional
+        Disk radius [m], one for all sections or one per section (default
+        `DISK_RADIUS_FACTOR` x each section's actuator radius).
+
+    Returns
+    -------
+    dict
+        ``xi`` (B,); ``backbone`` (F, N, B, 3) [m]; ``actuators`` (F, N, 3, B, 3) [m];
+        ``disks`` (F, N, n_disks, n_circle + 1, 3) [m]; ``bases`` (F, N, 4, 4), the pose of
+        each section's base plate; ``tip_frame`` (F, 4, 4), the last end plate's pose.
+    """
+    secs = tuple(arm.sections)
+    n = len(secs)
+    q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+    if q.ndim != 2 or q.shape[1] != 3 * n:
+        raise ValueError(f"q must have shape (F, {3 * n}) [m] for {n} sections "
+                         f"(got {q.shape})")
+    radii = [disk_radius] * n if disk_radius is None or np.ndim(disk_radius) == 0 \
+        else list(disk_radius)
+    if len(radii) != n:
+        raise ValueError(f"disk_radius must be one value or {n} values [m] (got {len(radii)})")
+    f = q.shape[0]
+    base = np.broadcast_to(np.eye(4), (f, 4, 4)).copy()
+    out = {"backbone": [], "actuators": [], "disks": [], "bases": []}
+    for j, sec in enumerate(secs):
+        g = arm_geometry(sec, q[:, 3 * j:3 * j + 3], n_backbone=n_backbone, n_disks=n_disks,
+                         n_circle=n_circle, disk_radius=radii[j])
+        rot, pos = base[:, :3, :3], base[:, :3, 3]
+        out["bases"].append(base)
+        out["backbone"].append(pos[:, None] + _rotate(rot[:, None], g["backbone"]))
+        out["actuators"].append(pos[:, None, None]
+                                + _rotate(rot[:, None, None], g["actuators"]))
+        out["disks"].append(pos[:, None, None] + _rotate(rot[:, None, None], g["disks"]))
+        base = base @ g["tip_frame"]       # as MultiSectionArm.transform: t = t @ T_j(q_j, 1)
+        out["xi"] = g["xi"]
+    return {"xi": out["xi"], **{k: np.stack(out[k], axis=1) for k in
+                                ("backbone", "actuators", "disks", "bases")},
+            "tip_frame": base}
 
 
 def _rotate(rot, v):

@@ -584,6 +584,85 @@ def boxplot_figure(results: Sequence[MSResult], transient: float = TRANSIENT_S):
     return fig
 
 
+# --------------------------------------------------------------------------- the 3-D replay
+def viewer_group(key: str, runs: Sequence[MSResult], *, max_frames: int | None = None,
+                 fps: float | None = None) -> dict | None:
+    """One scenario's group of the report's 3-D replay (AP and PDFL side by side), in the
+    format of `softarm.reports.viewer_group` that ``softarm/viewer/viewer.js`` reads, for N
+    sections: per run ``sections`` = N and ``pts`` (n, N * VIEWER_NXI, 4, 3), section by
+    section from the base, each section's backbone with its three actuators
+    (`softarm.animate.multisection_geometry` of the rig's sections, the encoder-measured
+    elongations, as the one-section replay draws); ``actuator_radius_mm`` and
+    ``disk_radius_mm`` per section. Decimated as the one-section replay
+    (`softarm.reports.VIEWER_MAX_FRAMES`, `VIEWER_FPS`). The N-section simulator does not
+    log the loose payload's position: it is drawn hanging at rest below its attachment
+    point. None when no run has samples.
+    """
+    import matplotlib.colors
+
+    from .animate import frame_indices, multisection_geometry
+    from .multisection import MultiSectionArm
+    from .parameters import Arm
+    from .reports import VIEWER_FPS, VIEWER_MAX_FRAMES, VIEWER_NXI, _int16_b64
+
+    max_frames = VIEWER_MAX_FRAMES if max_frames is None else max_frames
+    fps = VIEWER_FPS if fps is None else fps
+    runs = [r for r in runs if r.run.t.size > 0]
+    if not runs:
+        return None
+    span = max(float(r.run.t[-1] - r.run.t[0]) for r in runs)
+    step = max(1.0 / fps, span / max(1, max_frames - 1))
+    specs = []
+    for r in runs:
+        arm = MultiSectionArm(tuple(Arm.from_dict(dict(s), source=f"{r.label}: rig section")
+                                    for s in r.rig["sections"]))
+        n = arm.n_sections
+        idx, _ = frame_indices(r.run.t, fps=1.0 / step)
+        geo = multisection_geometry(arm, r.run.q_measured[idx], n_backbone=VIEWER_NXI,
+                                    n_disks=5)
+        pts = np.concatenate([geo["backbone"][:, :, :, None],
+                              geo["actuators"].transpose(0, 1, 3, 2, 4)], axis=3)
+        err = r.errors()
+        spec = {"label": r.label, "controller": r.label.split("-")[0],
+                "color": matplotlib.colors.to_hex(_color(r)), "n": int(idx.size),
+                "sections": n,
+                "pts": _int16_b64(pts.reshape(idx.size, n * VIEWER_NXI, 4, 3), 1e-4),
+                "actuator_radius_mm": [s.actuator_radius * 1e3 for s in arm.sections],
+                "disk_radius_mm": [float(np.linalg.norm(geo["disks"][0, j, 0, 0]
+                                                        - geo["backbone"][0, j, 0])) * 1e3
+                                   for j in range(n)],
+                "payload_kg": float(r.scenario.payload_kg), "stable": bool(r.stable),
+                "message": str(r.message),
+                "des": _int16_b64(r.run.tip_ref[idx], 1e-4),
+                "err": _int16_b64(np.stack([err["task"][idx], err["actuator"][idx]], axis=1),
+                                  1e-5),
+                "pay": None}
+        pay = r.scenario.payload
+        if pay.mode != "none" and pay.mass > 0:
+            attach = np.einsum("fij,j->fi", geo["tip_frame"],
+                               np.r_[np.asarray(pay.offset, float), 1.0])[:, :3]
+            g = np.asarray(arm.sections[0].gravity, float)
+            gn = float(np.linalg.norm(g))
+            down = g / gn if gn > 0 else np.array([0.0, 0.0, 1.0])
+            stretch = pay.mass * gn / pay.string_stiffness if pay.string_stiffness > 0 else 0.0
+            spec["pay"] = _int16_b64(np.stack(
+                [attach, attach + down * (pay.string_length + stretch)], axis=1), 1e-4)
+        specs.append(spec)
+    return {"key": key, "title": _scenario_title(runs[0]), "step": step, "runs": specs}
+
+
+def viewer_data(results: Sequence[MSResult]) -> dict:
+    """The report's replay data: one `viewer_group` per scenario, in the order of the runs."""
+    from .reports import VIEWER_NXI
+
+    by_key: dict[str, list] = {}
+    for r in results:
+        by_key.setdefault(r.scenario.key, []).append(r)
+    groups = [g for g in (viewer_group(k, rs) for k, rs in by_key.items()) if g is not None]
+    return {"nxi": VIEWER_NXI, "disks": list(range(0, VIEWER_NXI, (VIEWER_NXI - 1) // 4)),
+            "groups": groups}
+
+
 # --------------------------------------------------------------------------- outputs
 def _b64(path: Path) -> str:
     import base64
@@ -656,8 +735,14 @@ def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -
     by_key = {}
     for r in results:
         by_key.setdefault(r.scenario.key, []).append(r)
+    from .viewer import asset
+
+    data = viewer_data(results)
+    index = {g["key"]: i for i, g in enumerate(data["groups"])}
     figs = "".join(
-        f"<h3 id='scenario-{esc(k)}'>{esc(_scenario_title(by_key[k][0]))}</h3><figure><img "
+        f"<h3 id='scenario-{esc(k)}'>{esc(_scenario_title(by_key[k][0]))}</h3>"
+        + (f"<div class='softarm-viewer' data-group='{index[k]}'></div>" if k in index else "")
+        + "<figure><img "
         f"alt='tracking figure {esc(k)}' src='data:image/png;base64,{_b64(out / f'fig-{k}.png')}'>"
         "<figcaption>Elongations of every actuator of every section (measured, AP red, PDFL "
         "blue) against the dashed reference, then the tip (forward kinematics of the measured "
@@ -688,9 +773,10 @@ def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -
               + _table(("controller", "class", "gains", "pressure range [Pa]"),
                        [[k, *v] for k, v in ctrl.items()], "Controllers"))
     box_b64 = _b64(out / "boxplot.png")
+    payload_json = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     doc = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>softarm: {esc(title)}</title>
-<link rel="icon" href="data:,"><style>{_CSS}</style></head><body>
+<link rel="icon" href="data:,"><style>{_CSS}{asset("viewer.css")}</style></head><body>
 <h1>{esc(title)}</h1>
 <p>softarm {esc(__version__)}: AP (red) and PDFL (blue), Table I gains, on the simulated
 {first.n_sections}-section rig <code>{esc(str(rig.get('name')))}</code>, each controller on its
@@ -712,8 +798,17 @@ mm)</th></tr>{check_rows}</table>
 src='data:image/png;base64,{box_b64}'><figcaption>Per run, the spread of the per-sample L2
 error after the transient, in actuator space (all 3N elongations, top) and task space
 (bottom); boxes: quartiles, whiskers 1.5 IQR, outliers not drawn.</figcaption></figure>
-<h2>The runs</h2>{figs}
+<h2>The runs: 3-D replay and tracking figures</h2>
+<p>For each scenario, a replay of the arm as the log recorded it (the encoder-measured
+elongations drawn on the rig's sections, chained: each section's base is the end plate of the
+one before it; backbone black, actuators orange/green/purple, disks grey, tip trail in the
+controller's colour, desired path dashed, the desired tip ×), the runs side by side on one
+time slider, then the tracking figure. The N-section simulator does not log the loose
+payload's position: the payload (brown) is drawn hanging at rest below its attachment
+point.</p>{figs}
 <h2>Parameters used</h2><div class=params>{params}</div>
+<script type="application/json" id="softarm-viewer-data">{payload_json}</script>
+<script>{asset("viewer.js")}</script>
 </body></html>"""
     path = out / "report.html"
     path.write_text(doc, encoding="utf-8")

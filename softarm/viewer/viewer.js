@@ -4,8 +4,10 @@
  * point was computed in Python with softarm's own PCC forward kinematics; this file only
  * projects and draws them. Per run and frame: nxi backbone points, each with the three
  * actuator points around it (little-endian int16, 0.1 mm); the disks are rebuilt from these
- * (the actuators give the disk's frame). Base frame: +z points down along gravity, so the
- * canvas' downward y is +z when the view is level.
+ * (the actuators give the disk's frame). An N-section arm (spec.sections = N, default 1)
+ * has N * nxi points per frame, section by section from the base, and its actuator and disk
+ * radii per section (a number or a list of N). Base frame: +z points down along gravity, so
+ * the canvas' downward y is +z when the view is level.
  *
  * No network, no dependencies. Licence: MIT, as softarm.
  */
@@ -32,20 +34,24 @@
     return e;
   }
 
+  function perSection(v, s) { return Array.isArray(v) ? v[s] : v; }
+
   function Run(spec, nxi) {
     this.spec = spec;
     this.n = spec.n;
     this.nxi = nxi;
-    this.pts = decode(spec.pts, 0.1);                 // (n, nxi, 4, 3) [mm]
+    this.nsec = spec.sections || 1;
+    this.npt = nxi * this.nsec;                       // backbone points of all sections
+    this.pts = decode(spec.pts, 0.1);                 // (n, nsec * nxi, 4, 3) [mm]
     this.des = spec.des ? decode(spec.des, 0.1) : null;   // (n, 3) [mm]
     this.pay = spec.pay ? decode(spec.pay, 0.1) : null;   // (n, 2, 3): attachment, payload
     this.err = spec.err ? decode(spec.err, 0.01) : null;  // (n, 2): task, actuator [mm]
   }
   Run.prototype.point = function (k, j, m) {          // frame k, backbone index j, m = 0 backbone, 1..3 actuators
-    var o = ((k * this.nxi + j) * 4 + m) * 3;
+    var o = ((k * this.npt + j) * 4 + m) * 3;
     return [this.pts[o], this.pts[o + 1], this.pts[o + 2]];
   };
-  Run.prototype.tip = function (k) { return this.point(k, this.nxi - 1, 0); };
+  Run.prototype.tip = function (k) { return this.point(k, this.npt - 1, 0); };
 
   function Group(root, spec, data) {
     var self = this;
@@ -76,8 +82,9 @@
           rad = Math.max(rad, Math.sqrt(a[i] * a[i] + a[i + 1] * a[i + 1] + dz * dz));
         }
       });
-      var rd = r.spec.disk_radius_mm;
-      rad = Math.max(rad, rd + Math.abs(self.center[2]));
+      for (var s = 0; s < r.nsec; s++) {
+        rad = Math.max(rad, perSection(r.spec.disk_radius_mm, s) + Math.abs(self.center[2]));
+      }
     });
     this.radius = rad * 1.08;
 
@@ -254,9 +261,12 @@
     ctx.globalAlpha = 1;
 
     // disks, rebuilt from the backbone point and two actuator points (the disk's frame)
-    var rad = r.spec.actuator_radius_mm, rd = r.spec.disk_radius_mm;
     ctx.strokeStyle = "#595959";
-    this.diskIdx.forEach(function (j, n) {
+    for (var sec = 0; sec < r.nsec; sec++) {
+    var rad = perSection(r.spec.actuator_radius_mm, sec), rd = perSection(r.spec.disk_radius_mm, sec);
+    var j0 = sec * r.nxi;
+    this.diskIdx.forEach(function (jd, n) {
+      var j = j0 + jd;
       var c = r.point(k, j, 0), a1 = r.point(k, j, 1), a2 = r.point(k, j, 2);
       var e1 = [(a1[0] - c[0]) / rad, (a1[1] - c[1]) / rad, (a1[2] - c[2]) / rad];
       var q2 = [(a2[0] - c[0]) / rad, (a2[1] - c[1]) / rad, (a2[2] - c[2]) / rad];
@@ -266,19 +276,23 @@
         var ang = 2 * Math.PI * s / 36, cs = Math.cos(ang) * rd, sn = Math.sin(ang) * rd;
         ring.push(P([c[0] + cs * e1[0] + sn * e2[0], c[1] + cs * e1[1] + sn * e2[1], c[2] + cs * e1[2] + sn * e2[2]]));
       }
-      ctx.lineWidth = (n === 0 ? 2.6 : 1.4) * dpr;
+      ctx.lineWidth = (n === 0 && jd === 0 && sec === 0 ? 2.6 : 1.4) * dpr;
       polyline(ctx, ring);
     });
-    // actuators and backbone
-    for (var m = 1; m <= 3; m++) {
-      var line = [];
-      for (var j = 0; j < r.nxi; j++) { line.push(P(r.point(k, j, m))); }
-      ctx.strokeStyle = ACT_COLORS[m - 1];
-      ctx.lineWidth = 2.4 * dpr;
-      polyline(ctx, line);
+    }
+    // actuators and backbone, section by section (each section's actuators end at its plate)
+    for (var sc = 0; sc < r.nsec; sc++) {
+      var b0 = sc * r.nxi;
+      for (var m = 1; m <= 3; m++) {
+        var line = [];
+        for (var j = 0; j < r.nxi; j++) { line.push(P(r.point(k, b0 + j, m))); }
+        ctx.strokeStyle = ACT_COLORS[m - 1];
+        ctx.lineWidth = 2.4 * dpr;
+        polyline(ctx, line);
+      }
     }
     var bb = [];
-    for (var jj = 0; jj < r.nxi; jj++) { bb.push(P(r.point(k, jj, 0))); }
+    for (var jj = 0; jj < r.npt; jj++) { bb.push(P(r.point(k, jj, 0))); }
     ctx.strokeStyle = "#000000";
     ctx.lineWidth = 3.2 * dpr;
     polyline(ctx, bb);
