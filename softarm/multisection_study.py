@@ -596,7 +596,7 @@ def viewer_group(key: str, runs: Sequence[MSResult], *, max_frames: int | None =
     ``disk_radius_mm`` per section. Decimated as the one-section replay
     (`softarm.reports.VIEWER_MAX_FRAMES`, `VIEWER_FPS`). The N-section simulator does not
     log the loose payload's position: it is drawn hanging at rest below its attachment
-    point. None when no run has samples.
+    point. None when no run has samples and a rig (`MSResult.rig`).
     """
     import matplotlib.colors
 
@@ -607,7 +607,8 @@ def viewer_group(key: str, runs: Sequence[MSResult], *, max_frames: int | None =
 
     max_frames = VIEWER_MAX_FRAMES if max_frames is None else max_frames
     fps = VIEWER_FPS if fps is None else fps
-    runs = [r for r in runs if r.run.t.size > 0]
+    # a result built without its rig (MSResult.rig empty) has nothing to draw the arm with
+    runs = [r for r in runs if r.run.t.size > 0 and (r.rig or {}).get("sections")]
     if not runs:
         return None
     span = max(float(r.run.t[-1] - r.run.t[0]) for r in runs)

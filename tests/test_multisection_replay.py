@@ -5,6 +5,7 @@ flags it reuses); Playwright drives it and never downloads a browser of its own.
 """
 
 import base64
+import dataclasses
 import json
 import re
 
@@ -128,6 +129,14 @@ def test_replay_data_is_the_chained_kinematics_decimated(study):
     np.testing.assert_allclose(pay[:, 1] - attach[:, :3], np.tile([0, 0, drop], (run["n"], 1)),
                                atol=1e-4 + 1e-3 * drop)
     assert data["groups"][1]["runs"][0]["pay"] is None  # no payload, none drawn
+
+
+def test_runs_without_samples_or_rig_have_no_replay(study):
+    results, _ = study
+    no_rig = [dataclasses.replace(r, rig={}) for r in results[:2]]
+    assert viewer_data(no_rig)["groups"] == []
+    assert viewer_data(results[:1] + no_rig[1:])["groups"][0]["runs"][0]["label"] == \
+        results[0].label
 
 
 def test_report_holds_the_replay_of_every_scenario(study):
