@@ -304,6 +304,32 @@ def test_serve_prints_port_and_exits_cleanly_on_sigterm():
     assert "terminated (SIGTERM)" in out
 
 
+def test_sigterm_inside_the_plants_tick_still_stops_the_server():
+    """The signal handler raises in the main thread wherever it is; arriving inside the tick's
+    plant call (whose `except Exception` turns plant errors into a vented FAULT) it was
+    swallowed and the server ran on -- seen as a flaky 10 s timeout of the test above under
+    load. Here the plant itself sends the SIGTERM from inside `read`, every time."""
+    code = (
+        "import os, signal\n"
+        "from softarm.rig.server import serve, LoopbackPlant\n"
+        "class P(LoopbackPlant):\n"
+        "    n = 0\n"
+        "    def read(self):\n"
+        "        P.n += 1\n"
+        "        if P.n == 200:\n"
+        "            os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        return super().read()\n"
+        "serve(P(), port=0)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "terminated (SIGTERM)" in out and "FAULT" not in out
+
+
 class _Overdrive:
     """A policy that asks for more than the rig's range on every 10th tick."""
 

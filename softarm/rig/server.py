@@ -900,8 +900,10 @@ def spawn_server(
 # --- CLI entry point -----------------------------------------------------------------------
 
 
-class _Terminate(Exception):
-    pass
+class _Terminate(BaseException):
+    """SIGTERM, raised in the main thread wherever it is. A BaseException: the tick's
+    ``except Exception`` (a plant error vents and latches FAULT) must not swallow it, or a
+    SIGTERM arriving mid-tick would leave the rig running, latched in FAULT."""
 
 
 @contextlib.contextmanager
