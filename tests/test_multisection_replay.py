@@ -20,7 +20,7 @@ from softarm.multisection_study import (MSScenario, MultiSectionStudy, run_scena
 from softarm.parameters import Arm
 from softarm.reports import VIEWER_MAX_FRAMES, VIEWER_NXI
 
-from test_report_browser import CHROMIUM_FLAGS, _chromium
+from test_report_browser import _chromium, headless_page
 
 RIG = MultiSectionRig.preset("two-section")
 
@@ -157,39 +157,24 @@ def test_report_holds_the_replay_of_every_scenario(study):
 @pytest.mark.skipif(_chromium() is None, reason="no chromium binary (apt-get install chromium; "
                                                 "`.ci/run` does it)")
 def test_multisection_report_in_headless_chromium(study, tmp_path):
-    from playwright.sync_api import sync_playwright
-
     _, report = study
-    problems, requests = [], []
-    with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=_chromium(), headless=True,
-            args=CHROMIUM_FLAGS, viewport={"width": 1400, "height": 1000})
-        try:
-            page = ctx.new_page()
-            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
-                    if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
-            page.on("request", lambda r: requests.append(r.url))
-            page.goto(report.as_uri(), wait_until="load")
-            page.wait_for_function("window.softarmViewers && window.softarmViewers.length == 2")
-            ink = """() => Array.from(document.querySelectorAll('.sv-canvas')).map(c => {
-                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                let n = 0;
-                for (let i = 0; i < d.length; i += 4) {
-                  if (d[i] < 200 || d[i + 1] < 200 || d[i + 2] < 200) n++; }
-                return n / (d.length / 4); })"""
-            canvases = page.evaluate(ink)
-            assert len(canvases) == 4                   # 2 scenarios x (AP, PDFL)
-            assert min(canvases) > 0.005, f"a viewer canvas is blank: ink {canvases}"
-            caption0 = page.locator(".sv-caption").first.inner_text()
-            page.evaluate("""() => { const s = document.querySelector('.sv-slider');
-                s.value = String(Math.round(0.8 * s.max));
-                s.dispatchEvent(new Event('input', {bubbles: true})); }""")
-            assert page.locator(".sv-caption").first.inner_text() != caption0
-            assert "task error" in caption0
-            page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
-        finally:
-            ctx.close()
+    with headless_page(report, tmp_path, "window.softarmViewers && "
+                       "window.softarmViewers.length == 2") as (page, problems, requests):
+        ink = """() => Array.from(document.querySelectorAll('.sv-canvas')).map(c => {
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) {
+              if (d[i] < 200 || d[i + 1] < 200 || d[i + 2] < 200) n++; }
+            return n / (d.length / 4); })"""
+        canvases = page.evaluate(ink)
+        assert len(canvases) == 4                   # 2 scenarios x (AP, PDFL)
+        assert min(canvases) > 0.005, f"a viewer canvas is blank: ink {canvases}"
+        caption0 = page.locator(".sv-caption").first.inner_text()
+        page.evaluate("""() => { const s = document.querySelector('.sv-slider');
+            s.value = String(Math.round(0.8 * s.max));
+            s.dispatchEvent(new Event('input', {bubbles: true})); }""")
+        assert page.locator(".sv-caption").first.inner_text() != caption0
+        assert "task error" in caption0
+        page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
     assert not problems, problems
     assert all(u.startswith(("file:", "data:")) for u in requests), requests

@@ -5,6 +5,7 @@ missing); Playwright drives it and never downloads a browser of its own.
 """
 
 import base64
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -27,6 +28,30 @@ def _chromium() -> str | None:
         if path:
             return path
     return "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+
+
+@contextlib.contextmanager
+def headless_page(report, tmp_path, ready: str):
+    """The report opened in headless Chromium, once `ready` (a JS expression) holds: yields
+    (page, problems, requests) -- console errors and page errors, every URL requested."""
+    from playwright.sync_api import sync_playwright
+
+    problems, requests = [], []
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=_chromium(), headless=True,
+            args=CHROMIUM_FLAGS, viewport={"width": 1400, "height": 1000})
+        try:
+            page = ctx.new_page()
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.on("request", lambda r: requests.append(r.url))
+            page.goto(report.as_uri(), wait_until="load")
+            page.wait_for_function(ready)
+            yield page, problems, requests
+        finally:
+            ctx.close()
 
 
 @pytest.fixture(scope="module")
@@ -74,73 +99,57 @@ def test_viewer_data_stays_small_for_long_runs(study):
 @pytest.mark.skipif(_chromium() is None, reason="no chromium binary (apt-get install chromium; "
                                                 "`.ci/run` does it)")
 def test_report_in_headless_chromium(study, tmp_path):
-    from playwright.sync_api import sync_playwright
-
     _, report = study
-    problems, requests = [], []
-    with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=_chromium(), headless=True,
-            args=CHROMIUM_FLAGS, viewport={"width": 1400, "height": 1000})
-        try:
-            page = ctx.new_page()
-            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
-                    if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
-            page.on("request", lambda r: requests.append(r.url))
-            page.goto(report.as_uri(), wait_until="load")
-            page.wait_for_function("window.softarmViewers && window.softarmViewers.length > 0")
+    with headless_page(report, tmp_path, "window.softarmViewers && "
+                       "window.softarmViewers.length > 0") as (page, problems, requests):
+        images = page.evaluate("""() => Array.from(document.images).map(
+            i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])""")
+        assert len(images) == 2                     # boxplot + one tracking figure
+        for alt, complete, w, h in images:
+            assert complete and w > 0 and h > 0, f"image {alt!r} did not decode"
 
-            images = page.evaluate("""() => Array.from(document.images).map(
-                i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])""")
-            assert len(images) == 2                     # boxplot + one tracking figure
-            for alt, complete, w, h in images:
-                assert complete and w > 0 and h > 0, f"image {alt!r} did not decode"
+        ink = """(sel) => Array.from(document.querySelectorAll(sel)).map(c => {
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) {
+              if (d[i] < 200 || d[i + 1] < 200 || d[i + 2] < 200) n++; }
+            return n / (d.length / 4); })"""
+        # pixels stay in the page (shipping them to Python is slow): snapshot, then diff
+        snapshot = """() => { window.__px = Array.from(document.querySelectorAll(
+            '.sv-canvas')).map(c => c.getContext('2d').getImageData(
+            0, 0, c.width, c.height).data.slice()); }"""
+        changed = """() => Array.from(document.querySelectorAll('.sv-canvas')).map((c, j) => {
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            const b = window.__px[j];
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) {
+              if (Math.abs(d[i] - b[i]) + Math.abs(d[i + 1] - b[i + 1])
+                  + Math.abs(d[i + 2] - b[i + 2]) > 30) n++; }
+            return n / (d.length / 4); })"""
+        canvases = page.evaluate(ink, ".sv-canvas")
+        assert len(canvases) == 2                   # AP and PDFL side by side
+        assert min(canvases) > 0.005, f"a viewer canvas is blank: ink {canvases}"
 
-            ink = """(sel) => Array.from(document.querySelectorAll(sel)).map(c => {
-                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                let n = 0;
-                for (let i = 0; i < d.length; i += 4) {
-                  if (d[i] < 200 || d[i + 1] < 200 || d[i + 2] < 200) n++; }
-                return n / (d.length / 4); })"""
-            # pixels stay in the page (shipping them to Python is slow): snapshot, then diff
-            snapshot = """() => { window.__px = Array.from(document.querySelectorAll(
-                '.sv-canvas')).map(c => c.getContext('2d').getImageData(
-                0, 0, c.width, c.height).data.slice()); }"""
-            changed = """() => Array.from(document.querySelectorAll('.sv-canvas')).map((c, j) => {
-                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                const b = window.__px[j];
-                let n = 0;
-                for (let i = 0; i < d.length; i += 4) {
-                  if (Math.abs(d[i] - b[i]) + Math.abs(d[i + 1] - b[i + 1])
-                      + Math.abs(d[i + 2] - b[i + 2]) > 30) n++; }
-                return n / (d.length / 4); })"""
-            canvases = page.evaluate(ink, ".sv-canvas")
-            assert len(canvases) == 2                   # AP and PDFL side by side
-            assert min(canvases) > 0.005, f"a viewer canvas is blank: ink {canvases}"
+        page.evaluate(snapshot)
+        caption0 = page.locator(".sv-caption").first.inner_text()
+        page.evaluate("""() => { const s = document.querySelector('.sv-slider');
+            s.value = String(Math.round(0.8 * s.max));
+            s.dispatchEvent(new Event('input', {bubbles: true})); }""")
+        moved = page.evaluate(changed)
+        assert min(moved) > 0.001, f"moving the slider did not move the arm: {moved}"
+        assert page.locator(".sv-caption").first.inner_text() != caption0
 
-            page.evaluate(snapshot)
-            caption0 = page.locator(".sv-caption").first.inner_text()
-            page.evaluate("""() => { const s = document.querySelector('.sv-slider');
-                s.value = String(Math.round(0.8 * s.max));
-                s.dispatchEvent(new Event('input', {bubbles: true})); }""")
-            moved = page.evaluate(changed)
-            assert min(moved) > 0.001, f"moving the slider did not move the arm: {moved}"
-            assert page.locator(".sv-caption").first.inner_text() != caption0
+        # play advances the time, pause stops it
+        page.evaluate("""() => { const s = document.querySelector('.sv-slider');
+            s.value = '0'; s.dispatchEvent(new Event('input')); }""")
+        page.locator(".sv-play").first.click()
+        page.wait_for_function("document.querySelector('.sv-slider').value > 3")
+        page.locator(".sv-play").first.click()
+        v1 = page.evaluate("document.querySelector('.sv-slider').value")
+        page.wait_for_timeout(200)
+        assert page.evaluate("document.querySelector('.sv-slider').value") == v1
 
-            # play advances the time, pause stops it
-            page.evaluate("""() => { const s = document.querySelector('.sv-slider');
-                s.value = '0'; s.dispatchEvent(new Event('input')); }""")
-            page.locator(".sv-play").first.click()
-            page.wait_for_function("document.querySelector('.sv-slider').value > 3")
-            page.locator(".sv-play").first.click()
-            v1 = page.evaluate("document.querySelector('.sv-slider').value")
-            page.wait_for_timeout(200)
-            assert page.evaluate("document.querySelector('.sv-slider').value") == v1
-
-            page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
-        finally:
-            ctx.close()
+        page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
     assert not problems, problems
     # self-contained: nothing but the file itself (and inline data: URLs) is fetched
     assert all(u.startswith(("file:", "data:")) for u in requests), requests
