@@ -594,11 +594,12 @@ class _Problem:
     seed: int
     seeds: int = 1
 
-    def simulate(self, x, labels=None, seed_offset: int = 0) -> dict[str, tuple]:
+    def simulate(self, x, labels=None, seed_offset: int = 0, rig=None) -> dict[str, tuple]:
         """``{label: (mean_task_mm or None, stable, message)}`` of the rig at x.
 
-        seed_offset shifts every run's seed (0: the numbers of `softarm paper --seed S`)."""
-        rig = apply_free(self.base, self.free, x)
+        seed_offset shifts every run's seed (0: the numbers of `softarm paper --seed S`); `rig`
+        is the rig at x if the caller has built it already."""
+        rig = apply_free(self.base, self.free, x) if rig is None else rig
         scen = {s.label: (i, s) for i, s in enumerate(paper_scenarios())}
         out = {}
         for lab in (labels if labels is not None else self.fitted + self.held_out):
@@ -621,14 +622,14 @@ class _Problem:
         valid (a combination of values the rig refuses, each inside its bounds) costs
         `INVALID_LOSS`, and its cells say why."""
         try:
-            apply_free(self.base, self.free, x)
+            rig = apply_free(self.base, self.free, x)
         except ValueError as exc:
             why = f"invalid rig: {exc}"
             return INVALID_LOSS, {lab: (None, False, why) for lab in self.fitted + self.held_out}
-        cells = self.simulate(x)
+        cells = self.simulate(x, rig=rig)
         loss = study_loss(self.observed, cells, self.fitted)
         for k in range(1, self.seeds):
-            more = self.simulate(x, self.fitted, seed_offset=SEED_STRIDE * k)
+            more = self.simulate(x, self.fitted, seed_offset=SEED_STRIDE * k, rig=rig)
             loss += study_loss(self.observed, more, self.fitted)
         return loss / self.seeds, cells
 

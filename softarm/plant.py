@@ -117,12 +117,8 @@ class RigModel:
         """A preset shipped with softarm: ``nominal``, ``paper-rig`` (the digital twin, a fit to
         the paper's Table II) or ``paper-rig-idealised`` (the rig before the twin)."""
         if name not in PRESETS:
-            # the presets folder also holds the multi-section rigs, which RigModel cannot load
-            multi = (isinstance(name, str) and "/" not in name
-                     and resources.files("softarm.presets").joinpath(f"{name}.toml").is_file())
-            hint = (f" ({name!r} is a multi-section rig: softarm track --rig {name}, or "
-                    "softarm study multisection)" if multi else "")
-            raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}{hint}")
+            raise ValueError(f"unknown rig preset {name!r}; presets: {', '.join(PRESETS)}"
+                             f"{_multisection_hint(name)}")
         text = resources.files("softarm.presets").joinpath(f"{name}.toml").read_text()
         return cls._from_text(text, source=f"preset {name}", base=None, name=name)
 
@@ -245,12 +241,18 @@ def load_rig(spec: "str | Path | RigModel") -> RigModel:
         return RigModel.preset(spec)
     if spec.endswith(".toml") or Path(spec).exists():
         return RigModel.from_toml(spec)
-    hint = ""
-    if "/" not in spec and resources.files("softarm.presets").joinpath(f"{spec}.toml").is_file():
-        hint = (f"; {spec!r} is a multi-section rig: softarm track --rig {spec}, or softarm "
-                "study multisection")
     raise ValueError(f"--rig must be a preset ({', '.join(PRESETS)}) or a .toml file (got "
-                     f"{spec!r}){hint}")
+                     f"{spec!r}){_multisection_hint(spec)}")
+
+
+def _multisection_hint(name) -> str:
+    """The presets folder also holds the multi-section rigs, which RigModel cannot load: name
+    the commands that take one."""
+    if not (isinstance(name, str) and name.isprintable() and "/" not in name
+            and resources.files("softarm.presets").joinpath(f"{name}.toml").is_file()):
+        return ""
+    return (f"; {name!r} is a multi-section rig: softarm track --rig {name}, or softarm study "
+            "multisection")
 
 
 # --------------------------------------------------------------------------- kernels

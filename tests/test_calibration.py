@@ -249,9 +249,9 @@ def test_seed_check_uses_seeds_the_search_never_saw(monkeypatch):
     phase = ["search"]
     real = cal._Problem.simulate
 
-    def spy(self, x, labels=None, seed_offset=0):
+    def spy(self, x, labels=None, seed_offset=0, rig=None):
         seen[phase[0]].add(seed_offset)
-        return real(self, x, labels, seed_offset)
+        return real(self, x, labels, seed_offset, rig)
     monkeypatch.setattr(cal._Problem, "simulate", spy)
     real_batch = cal._seed_batch
 

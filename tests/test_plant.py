@@ -51,3 +51,14 @@ def test_bad_rig_files_name_the_problem(tmp_path, text, message):
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown rig preset"):
         RigModel.preset("nope")
+
+
+def test_a_multi_section_preset_given_to_a_one_section_command_names_the_commands():
+    from softarm.plant import load_rig
+    with pytest.raises(ValueError, match="'two-section' is a multi-section rig: softarm track"):
+        load_rig("two-section")
+    with pytest.raises(ValueError, match="multi-section rig"):
+        RigModel.preset("two-section")
+    with pytest.raises(ValueError) as info:
+        load_rig("nonsense")
+    assert "multi-section" not in str(info.value)
