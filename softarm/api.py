@@ -200,7 +200,7 @@ class StudyResult:
         return boxplot_figure(self.runs)
 
     def save(self, directory, *, jobs: int = 1, save_runs: bool = True,
-             log_format: str = "parquet") -> dict:
+             log_format: str = "parquet", log_precision: str | None = None) -> dict:
         """Write what ``softarm paper`` writes into `directory` (created if needed).
 
         Files: ``fig-<scenario>.png``, ``boxplot.png``, ``table.md``, ``table.csv``,
@@ -217,6 +217,9 @@ class StudyResult:
             Also write every run's log.
         log_format : {"parquet", "csv"}
             Format of the run logs (docs/log-format.md).
+        log_precision : {"float32", "float64"} or None
+            Precision of their float columns but ``t``: None is float32 for Parquet, float64
+            for CSV (`softarm.logs.study_log_precision`).
 
         Returns
         -------
@@ -224,13 +227,12 @@ class StudyResult:
             Name -> Path of every file written.
         """
         from .reports import write_study
-        from .logs import LOG_FORMATS
+        from .logs import study_log_precision
 
-        if log_format not in LOG_FORMATS:
-            raise ValueError(f"log_format must be one of {', '.join(LOG_FORMATS)} (got "
-                             f"{log_format!r})")
+        log_precision = study_log_precision(log_format, log_precision)
         return write_study(self.runs, directory, settings=self.settings, jobs=_check_jobs(jobs),
-                           save_runs=save_runs, log_format=log_format)
+                           save_runs=save_runs, log_format=log_format,
+                           log_precision=log_precision)
 
 
 class _OneRun:

@@ -48,7 +48,7 @@ UNITS = {
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
     "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
     "paper_warm_cpu_s": "s CPU (all processes) of that run",
-    "paper_output_mb": "MB written by that run",
+    "paper_output_mb": "MB (1e6 bytes) written by that run (default: float32 Parquet logs)",
     "identify_60s_wall_s": "s wall, identification from 60 s of 1 kHz data (compiled)",
     "identify_60s_cpu_s": "s CPU (all threads) of that identification",
     "identify_60s_nfev": "model simulations (function evaluations) of that fit",

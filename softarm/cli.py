@@ -55,7 +55,11 @@ def bench(as_json: bool, quick: bool, only: tuple[str, ...]) -> None:
 
 
 def _log_format_option(f):
-    """``--log-format parquet|csv`` of the commands that write run logs (docs/log-format.md)."""
+    """``--log-format parquet|csv`` and ``--log-precision float32|float64`` of the commands
+    that write run logs (docs/log-format.md)."""
+    from .commands._options import LOG_PRECISION_OPTION
+
+    f = LOG_PRECISION_OPTION(f)
     return click.option("--log-format", "log_format", type=click.Choice(["parquet", "csv"]),
                         default="parquet", show_default=True,
                         help="Run logs as one Parquet file each, or CSV + JSON sidecar.")(f)
@@ -76,14 +80,16 @@ def _simulation_error(exc: Exception, rig: str) -> click.ClickException:
 @click.option("--rig", "rig", default="paper-rig", show_default=True,
               help="Truth plant: a preset (paper-rig = the calibrated twin, paper-rig-idealised, nominal) or a TOML file.")
 @_log_format_option
-def paper(out_dir, duration, seed, jobs, rig, log_format):
+def paper(out_dir, duration, seed, jobs, rig, log_format, log_precision):
     """Reproduce the paper's study: 12 runs, figures, boxplot, Table II, HTML report."""
     import time
 
     from ._prewarm import compile_in_parallel
+    from .commands._options import log_precision_check
     from .reports import orderings
     from .study import write_paper
 
+    log_precision = log_precision_check(log_format, log_precision)
     out_dir_option_check(out_dir)
     with compile_in_parallel():    # a first-ever run compiles on two cores
         rig_model = _load_rig_option(rig)
@@ -94,6 +100,7 @@ def paper(out_dir, duration, seed, jobs, rig, log_format):
         try:
             results, written, _ = write_paper(out_dir, duration=duration, seed=seed, jobs=jobs,
                                               rig=rig_model, log_format=log_format,
+                                              log_precision=log_precision,
                                               progress=lambda r: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
@@ -145,7 +152,7 @@ def _print_summary(results, metrics=None):
               show_default=True, help="Tip path; figure8 (3-D) needs an N-section rig.")
 @_log_format_option
 def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_dir,
-          path, log_format):
+          path, log_format, log_precision):
     """Run one tracking scenario of the study with the same outputs as `softarm paper`.
 
     A rig with [[section]] tables (or the two-section preset) runs the N-section closed loop.
@@ -153,7 +160,10 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
     """
     from ._prewarm import compile_in_parallel
     from .api import load_model, track as run_track
+    from .commands._options import log_precision_check
     from .outputs import staged_dir
+
+    log_precision = log_precision_check(log_format, log_precision)
 
     from .multisection_study import is_multisection_rig
     if is_multisection_rig(rig):
@@ -161,7 +171,7 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
         return track_multisection(controller=controller, path=path, omega=omega,
                                   payload_kg=payload_kg, loose=loose, duration=duration,
                                   seed=seed, rig=rig, model=model, out_dir=out_dir,
-                                  log_format=log_format)
+                                  log_format=log_format, log_precision=log_precision)
     if path != "circle":
         raise click.BadParameter("the one-section study tracks the circle; figure8 needs an "
                                  "N-section rig (e.g. --rig two-section)", param_hint="--path")
@@ -181,7 +191,7 @@ def track(controller, omega, payload_kg, loose, duration, seed, rig, model, out_
         raise click.ClickException(str(exc)) from None
     res.settings["model"] = model
     with staged_dir(out_dir, "softarm track") as stage:
-        written = res.save(stage, log_format=log_format)
+        written = res.save(stage, log_format=log_format, log_precision=log_precision)
     results = res.runs
     _print_summary(results)
     click.echo(f"wrote {len(written)} files to {out_dir}/")

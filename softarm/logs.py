@@ -9,11 +9,14 @@ A log is stored in one of two ways (:data:`LOG_FORMATS`; the file suffix says wh
     time, a free ``extra`` dict). Blank cells are legal only in the tracker columns (the camera
     runs at ~16 Hz while the log runs at 1 kHz) and in extra columns.
 ``NAME.parquet``
-    The same table as one Parquet file (float64 / int64 columns, zstd-compressed) whose schema
-    metadata holds the same metadata under the key :data:`PARQUET_META_KEY`: one
-    self-contained file, a third of the CSV's size and written ~100x faster.
+    The same table as one Parquet file (zstd-compressed) whose schema metadata holds the same
+    metadata under the key :data:`PARQUET_META_KEY`: one self-contained file, written ~100x
+    faster than the CSV. Its float columns other than ``t`` are stored as float64 (bit for
+    bit) or, with ``precision="float32"`` (:data:`LOG_PRECISIONS`), as float32: 40 % of the
+    float64 file's size, and still ~1000x finer than the rig's sensors resolve (see
+    ``docs/log-format.md``). ``t`` stays float64 and integer columns stay exact.
 
-Both store float64 values bit for bit.
+CSV stores float64 values bit for bit. The metadata's ``precision`` says which was written.
 
 The reader also imports logs recorded by other software: a ``mapping`` renames their columns onto
 canonical ones and ``units`` (or ``name [unit]`` headers, or ``name_unit`` suffixes) declares
@@ -50,6 +53,8 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "LOG_FORMATS",
+    "LOG_PRECISIONS",
+    "study_log_precision",
     "PARQUET_META_KEY",
     "find_log",
     "log_stem",
@@ -68,6 +73,9 @@ FORMAT_VERSION = 1
 #: On-disk formats of a log (:meth:`ExperimentLog.write`); a file's suffix says which.
 LOG_FORMATS = ("parquet", "csv")
 _SUFFIX_FORMAT = {".csv": "csv", ".parquet": "parquet"}
+#: Storage precisions of a log's float columns other than ``t`` (:meth:`ExperimentLog.write`);
+#: float32 only for Parquet, CSV is always float64.
+LOG_PRECISIONS = ("float32", "float64")
 #: Key of the metadata (the sidecar's JSON object, UTF-8) in a Parquet log's schema metadata.
 PARQUET_META_KEY = "softarm-log"
 
@@ -379,8 +387,9 @@ class ExperimentLog:
         Returns
         -------
         ExperimentLog
-            Canonical columns converted to SI (float64; ``counts_*`` int64), extras passed
-            through (numeric where every cell is a number, else text).
+            Canonical columns converted to SI (float64; ``counts_*`` int64; a float32 Parquet
+            log's values widened exactly, ``meta["precision"]`` says ``"float32"``), extras
+            passed through (numeric where every cell is a number, else text).
 
         Raises
         ------
@@ -393,7 +402,8 @@ class ExperimentLog:
 
     # ---- output ----------------------------------------------------------------------------
 
-    def write(self, path: str | Path, format: str | None = None) -> tuple[Path, Path | None]:
+    def write(self, path: str | Path, format: str | None = None, *,
+              precision: str = "float64") -> tuple[Path, Path | None]:
         """Write the log: ``NAME.csv`` and its sidecar ``NAME.json``, or ``NAME.parquet``.
 
         Parameters
@@ -403,6 +413,10 @@ class ExperimentLog:
         format : {"csv", "parquet"}, optional
             The on-disk format (:data:`LOG_FORMATS`). Default: from the suffix of ``path``
             (CSV for a bare ``NAME``). A suffix that names the other format is an error.
+        precision : {"float64", "float32"}
+            Storage type of the float columns other than ``t`` (:data:`LOG_PRECISIONS`);
+            float32 only for Parquet. ``t`` is always float64, integer and boolean columns keep
+            their type. Recorded in the metadata as ``precision``.
 
         Returns
         -------
@@ -412,13 +426,19 @@ class ExperimentLog:
         Raises
         ------
         ValueError
-            If ``format`` is unknown or contradicts the suffix of ``path``.
+            If ``format`` or ``precision`` is unknown, ``format`` contradicts the suffix of
+            ``path``, or float32 is asked for a CSV log.
 
         Notes
         -----
         CSV: floats are written at shortest round-trip precision (by Arrow's C++ formatter), so
         :meth:`read` returns the same float64 values bit for bit; NaN (no tracker sample) is a
-        blank cell. Parquet stores the float64 and int64 values themselves.
+        blank cell. Parquet stores the values themselves: float64 bit for bit, or each float
+        column but ``t`` rounded to the nearest float32 (relative error <= 2**-24 = 6e-8;
+        :meth:`read` returns them widened to float64, exactly the float32 values). float32
+        suits signals with fewer than ~7 significant digits of content (every measured and
+        simulated signal of the rig); an extra column such as an absolute timestamp is not
+        one: write such a log as float64.
         """
         path = Path(path)
         suffix_format = _SUFFIX_FORMAT.get(path.suffix)
@@ -429,6 +449,12 @@ class ExperimentLog:
                              f" {format!r}")
         if suffix_format is not None and suffix_format != format:
             raise ValueError(f"{path}: the suffix says {suffix_format}, format= says {format}")
+        if precision not in LOG_PRECISIONS:
+            raise ValueError(f"log precision must be one of {', '.join(LOG_PRECISIONS)}, got"
+                             f" {precision!r}")
+        if format == "csv" and precision != "float64":
+            raise ValueError(f"{path}: a CSV log is always float64 (bit-exact text); float32"
+                             " is for Parquet logs")
         ext = ".parquet" if format == "parquet" else ".csv"
         if path.suffix in ("", ".json"):
             path = path.with_suffix(ext)
@@ -436,8 +462,9 @@ class ExperimentLog:
             path = path.with_name(path.name + ext)   # the reader knows Parquet by its suffix
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = _complete_meta(dict(self.meta), self.data, str(path))
+        meta["precision"] = precision   # what this file stores, whatever the log was read from
         if format == "parquet":
-            _write_parquet(self.data, meta, path)
+            _write_parquet(self.data, meta, path, precision)
             return path, None
         json_path = path.with_suffix(".json")
         _write_csv(self.data, path)
@@ -556,6 +583,40 @@ def _resolve(path: Path) -> tuple[Path, Path | None, str]:
     return csv_path, json_path, "csv"
 
 
+def study_log_precision(log_format: str, log_precision: str | None = None) -> str:
+    """The storage precision of a study's run logs (``softarm paper``, ``track``, ``study``).
+
+    Parameters
+    ----------
+    log_format : {"parquet", "csv"}
+    log_precision : {"float32", "float64"} or None
+        None: float32 for Parquet (the study outputs' default; docs/log-format.md says why it
+        loses nothing the rig resolves), float64 for CSV.
+
+    Returns
+    -------
+    str
+        ``"float32"`` or ``"float64"``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown format or precision, or float32 with CSV.
+    """
+    if log_format not in LOG_FORMATS:
+        raise ValueError(f"log format must be one of {', '.join(LOG_FORMATS)}, got"
+                         f" {log_format!r}")
+    if log_precision is None:
+        return "float32" if log_format == "parquet" else "float64"
+    if log_precision not in LOG_PRECISIONS:
+        raise ValueError(f"log precision must be one of {', '.join(LOG_PRECISIONS)}, got"
+                         f" {log_precision!r}")
+    if log_format == "csv" and log_precision != "float64":
+        raise ValueError("--log-precision float32 needs --log-format parquet: CSV logs are"
+                         " always float64 (bit-exact text)")
+    return log_precision
+
+
 def find_log(path: str | Path) -> Path | None:
     """The data file of the log ``path`` names, or None when there is none.
 
@@ -613,42 +674,52 @@ def _write_csv(data: "pd.DataFrame", path: Path) -> None:
                                                       quoting_style="none"))
 
 
-#: zstd level of Parquet logs: level 3 is within 2 % of level 9's size at a third of its time
+#: zstd level of Parquet logs. Measured on the 12 runs of `softarm paper` (float32 / float64
+#: totals): level 3 14.5 / 34.4 MB, level 9 14.1 / 34.1 MB (3 % / 1 % smaller) at 3x the
+#: write time, level 1 14.7 / 34.7 MB; see docs/log-format.md.
 _PARQUET_ZSTD_LEVEL = 3
 
 
-def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path) -> None:
+def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path,
+                   precision: str = "float64") -> None:
     """The table as Parquet with the metadata (JSON) in the schema metadata.
 
-    Columns with few distinct values (quantised pressure readings, counts, flags) are
+    Float columns with few distinct values (quantised pressure readings, flags) are
     dictionary-encoded; the other float columns use byte-stream-split, which lets zstd
-    compress the sign/exponent bytes of smooth signals (a third smaller than plain).
+    compress the sign/exponent bytes of smooth signals (a third smaller than plain); integer
+    columns (encoder counts) use delta encoding, small steps between samples. With
+    ``precision="float32"`` the float columns other than ``t`` are cast to float32.
     Written to a temporary name and renamed, so a reader never sees half a file.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    arrays, dictionary, split = [], [], []
+    arrays, dictionary, encoding = [], [], {}
     n = len(data)
     for c in data.columns:
         values = data[c].to_numpy()
         name = str(c)
-        if values.dtype.kind == "O":
+        kind = values.dtype.kind
+        if kind == "O":
             arrays.append(pa.array(values, from_pandas=True))
             dictionary.append(name)
             continue
+        if kind == "f" and precision == "float32" and name != "t":
+            values = values.astype(np.float32)   # round to nearest (IEEE), NaN stays NaN
         arrays.append(pa.array(values))
-        if values.dtype.kind in "iufb" and np.unique(values).size <= max(n // 4, 1):
+        if kind in "iu":
+            encoding[name] = "DELTA_BINARY_PACKED"   # counts: 6x smaller than a dictionary
+        elif kind in "fb" and np.unique(values).size <= max(n // 4, 1):
             dictionary.append(name)
-        elif values.dtype.kind == "f":
-            split.append(name)
+        elif kind == "f":
+            encoding[name] = "BYTE_STREAM_SPLIT"
     table = pa.table(arrays, names=[str(c) for c in data.columns])
     table = table.replace_schema_metadata(
         {PARQUET_META_KEY: json.dumps(meta, default=_json_default)})
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(table, tmp, compression="zstd", compression_level=_PARQUET_ZSTD_LEVEL,
-                       use_dictionary=dictionary or False, use_byte_stream_split=split or False)
+                       use_dictionary=dictionary or False, column_encoding=encoding or None)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)   # a failed write leaves no half file behind
@@ -896,6 +967,10 @@ class _Reader:
                                  f" {type(meta['extra']).__name__}")
         if "complete" in meta and not isinstance(meta["complete"], bool):
             raise LogFormatError(f"{where}: 'complete' must be true or false")
+        if "precision" in meta and meta["precision"] not in LOG_PRECISIONS:
+            raise LogFormatError(f"{where}: 'precision' must be one of"
+                                 f" {', '.join(map(repr, LOG_PRECISIONS))}, got"
+                                 f" {meta['precision']!r}")
         if meta.get("sample_rate_hz") is not None:
             _check_rate_value(meta["sample_rate_hz"], where)
         return meta
@@ -1113,7 +1188,9 @@ class _Reader:
             arr = table.column(j)
             g = CANONICAL_COLUMNS.get(col.name)
             if g is None:
-                out[col.name] = arr.to_numpy()
+                values = arr.to_numpy()
+                # a float32 log's extra columns come back as float64, as its canonical ones
+                out[col.name] = values.astype(np.float64) if values.dtype.kind == "f" else values
                 continue
             kind = arr.type
             if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):

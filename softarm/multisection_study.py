@@ -259,11 +259,16 @@ class MSResult:
                 "extra": meta_extra}
         return ExperimentLog.from_arrays(r.t, meta=meta, **cols)
 
-    def save(self, directory, log_format: str = "parquet") -> dict:
-        """Write ``<label>.parquet`` (or ``.csv`` + ``.json``) and ``<label>-metrics.json``."""
+    def save(self, directory, log_format: str = "parquet",
+             log_precision: str | None = None) -> dict:
+        """Write ``<label>.parquet`` (or ``.csv`` + ``.json``) and ``<label>-metrics.json``;
+        `log_precision` as `softarm.logs.study_log_precision` (None: float32 Parquet)."""
+        from .logs import study_log_precision
+
+        precision = study_log_precision(log_format, log_precision)
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        log, side = self.to_log().write(d / self.label, format=log_format)
+        log, side = self.to_log().write(d / self.label, format=log_format, precision=precision)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, **self.metrics()}, indent=2))
         out = {"log": log, "metrics": mpath}
@@ -316,11 +321,11 @@ def run_scenario(sc: MSScenario, rig: MultiSectionRig, model, duration: float,
 
 def _group_job(args):
     """One scenario's runs (AP and PDFL): simulate, write their logs and the figure."""
-    key, scs, rig, model, duration, seed0, out, log_format = args
+    key, scs, rig, model, duration, seed0, out, log_format, log_precision = args
     results = [run_scenario(sc, rig, model, duration, seed0 + i) for i, sc in scs]
     if out is not None:
         for r in results:
-            r.save(Path(out) / "runs", log_format=log_format)
+            r.save(Path(out) / "runs", log_format=log_format, log_precision=log_precision)
         fig = tracking_figure(results)
         fig.savefig(Path(out) / f"fig-{key}.png", dpi=_dpi())
     return [(i, r) for (i, _), r in zip(scs, results)]
@@ -333,7 +338,8 @@ def _dpi() -> int:
 
 def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="nominal",
                   duration: float = 20.0, seed: int = 0, jobs: int = 1, out_dir=None,
-                  log_format: str = "parquet", progress=None) -> list[MSResult]:
+                  log_format: str = "parquet", log_precision: str | None = None,
+                  progress=None) -> list[MSResult]:
     """Run the scenarios; with `out_dir`, also write each run's log and metrics (``runs/``)
     and each scenario's tracking figure there, in the same (forked) worker processes.
 
@@ -355,6 +361,9 @@ def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="
         Existing output folder; None writes nothing.
     log_format : {"parquet", "csv"}
         Format of the run logs.
+    log_precision : {"float32", "float64"} or None
+        Precision of their float columns but ``t`` (`softarm.logs.study_log_precision`):
+        None is float32 for Parquet, float64 for CSV.
     progress : callable, optional
         Called with each finished `MSResult`.
 
@@ -372,6 +381,9 @@ def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="
     import os
     from concurrent.futures import ProcessPoolExecutor
 
+    from .logs import study_log_precision
+
+    log_precision = study_log_precision(log_format, log_precision)   # checked before work
     rig = load_multisection_rig(rig)
     model = load_multisection_model(model, rig) if not hasattr(model, "n_sections") else model
     if model.n_sections != rig.n_sections:
@@ -386,7 +398,7 @@ def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="
         groups.setdefault(sc.key, []).append((i, sc))
     if out_dir is not None:
         (Path(out_dir) / "runs").mkdir(parents=True, exist_ok=True)
-    tasks = [(key, g, rig, model, float(duration), int(seed), out_dir, log_format)
+    tasks = [(key, g, rig, model, float(duration), int(seed), out_dir, log_format, log_precision)
              for key, g in groups.items()]
     results: list = [None] * len(scenarios)
 
@@ -848,7 +860,8 @@ class MultiSectionStudy:
         """(claim, holds, evidence) on the mean task-space errors (`findings`)."""
         return findings(self.results)
 
-    def save(self, out_dir, log_format: str = "parquet") -> dict:
+    def save(self, out_dir, log_format: str = "parquet",
+             log_precision: str | None = None) -> dict:
         """Write what ``softarm study multisection --out out_dir`` writes: ``runs/`` (logs and
         metrics), ``fig-<key>.png``, ``boxplot.png``, ``table.csv``, ``table.md``,
         ``study.json``, ``report.html``. The folder is replaced as a whole
@@ -861,7 +874,8 @@ class MultiSectionStudy:
             groups.setdefault(r.scenario.key, []).append(r)
         with staged_dir(out_dir, "softarm study multisection") as stage:
             for r in self.results:
-                r.save(Path(stage) / "runs", log_format=log_format)
+                r.save(Path(stage) / "runs", log_format=log_format,
+                       log_precision=log_precision)
             for key, runs in groups.items():
                 tracking_figure(runs).savefig(Path(stage) / f"fig-{key}.png", dpi=_dpi())
             written = write_outputs(self.results, stage, settings=self.settings,

@@ -449,8 +449,9 @@ def _scenario_groups(results):
 def _save_run(args):
     r, d, *fmt = args
     # a result's own default format unless one is asked for (a rig run's log is its own CSV)
-    if fmt and fmt[0] is not None:
-        r.save(d, log_format=fmt[0])
+    fmt, precision = (list(fmt) + [None, None])[:2]
+    if fmt is not None:
+        r.save(d, log_format=fmt, **({} if precision is None else {"log_precision": precision}))
     else:
         r.save(d)
     return r.label
@@ -482,8 +483,8 @@ def _boxplot_png(args):
 
 def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
                 jobs: int = 1, save_runs: bool = True, log_format: str | None = None,
-                figures: Sequence | None = None, viewer_groups: Mapping | None = None,
-                metrics: Sequence | None = None) -> dict:
+                log_precision: str | None = None, figures: Sequence | None = None,
+                viewer_groups: Mapping | None = None, metrics: Sequence | None = None) -> dict:
     """Write figures, table and report for a study; returns the paths written.
 
     Files: ``fig-<scenario>.png`` per scenario (AP red, PDFL blue, desired black),
@@ -496,6 +497,9 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     ----------
     log_format : {"parquet", "csv"}, optional
         Format of the run logs; default: each result's own (`TrackingResult.save`: Parquet).
+    log_precision : {"float32", "float64"}, optional
+        Precision of the run logs' float columns (with `log_format`;
+        `softarm.logs.study_log_precision`): default float32 for Parquet, float64 for CSV.
     figures : sequence of (key, title, base64 PNG), optional
         Tracking figures already written to ``out_dir`` (by `softarm.study.run_study_outputs`,
         in the simulation workers); then they are not rendered again.
@@ -517,7 +521,7 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     run_tasks = []
     if save_runs:
         (out / "runs").mkdir(exist_ok=True)
-        run_tasks = [(r, out / "runs", log_format) for r in results]
+        run_tasks = [(r, out / "runs", log_format, log_precision) for r in results]
     if jobs > 1 and (fig_tasks or run_tasks):
         fresh_fonts_after_fork()
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as pool:

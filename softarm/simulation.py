@@ -256,18 +256,23 @@ class TrackingResult(_RunStatus):
             return {}
         return {f"payload_pos_{i + 1}": self.payload_pos[:, i] for i in range(3)}
 
-    def save(self, directory, log_format: str = "parquet") -> dict:
+    def save(self, directory, log_format: str = "parquet",
+             log_precision: str | None = None) -> dict:
         """Write the log (``<label>.parquet``, or ``<label>.csv`` + ``<label>.json`` with
         ``log_format="csv"``; see docs/log-format.md) and ``<label>-metrics.json``.
+        `log_precision`: as `softarm.logs.study_log_precision` (None: float32 Parquet).
 
         Returns the paths written: ``log``, ``metrics`` and, for CSV, ``csv`` and ``json``.
         """
         import json
         from pathlib import Path
 
+        from .logs import study_log_precision
+
+        precision = study_log_precision(log_format, log_precision)
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        log, side = self.to_log().write(d / self.label, format=log_format)
+        log, side = self.to_log().write(d / self.label, format=log_format, precision=precision)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, "status": self.message,
                                      **self.metrics()}, indent=2, default=_json_default))

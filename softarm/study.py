@@ -211,21 +211,22 @@ def _group_job(args):
 
     from .reports import _save_run, _scenario_png, viewer_group
 
-    key, tasks, done, out, log_format = args
+    key, tasks, done, out, log_format, log_precision = args
     t0 = time.process_time()
     indexed = [(i, done[i] if i in done else _job(t)) for i, t in tasks]
     sim_cpu = time.process_time() - t0
     runs = [r for _, r in indexed]
     if log_format is not None:
         for r in runs:
-            _save_run((r, out / "runs", log_format))
+            _save_run((r, out / "runs", log_format, log_precision))
     fig = _scenario_png((key, runs, out))
     return indexed, fig, viewer_group(key, runs), sim_cpu
 
 
 def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: Arm | None = None,
                       duration: float = 20.0, seed: int = 0, jobs: int = 1, progress=None,
-                      log_format: str | None = "parquet", **sim_options) -> StudyOutputs:
+                      log_format: str | None = "parquet", log_precision: str | None = None,
+                      **sim_options) -> StudyOutputs:
     """Run the scenarios and, in the same worker processes, write their logs and figures.
 
     Each scenario's runs (AP and PDFL of one speed and payload) go to one job, which
@@ -242,6 +243,10 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
         Existing output folder (e.g. the staging folder of `softarm.outputs.staged_dir`).
     log_format : {"parquet", "csv"} or None
         Format of the run logs; None writes none.
+    log_precision : {"float32", "float64"} or None
+        Precision of the logs' float columns but ``t`` (`softarm.logs.study_log_precision`):
+        None is float32 for Parquet, float64 for CSV. The results (and so every metric and
+        table) are the float64 values in memory, whichever is stored.
 
     Returns
     -------
@@ -251,10 +256,8 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
     from pathlib import Path
 
     if log_format is not None:
-        from .logs import LOG_FORMATS
-        if log_format not in LOG_FORMATS:
-            raise ValueError(f"log format must be one of {', '.join(LOG_FORMATS)}, got "
-                             f"{log_format!r}")
+        from .logs import study_log_precision
+        log_precision = study_log_precision(log_format, log_precision)   # checked before work
     out = Path(out_dir)
     if log_format is not None:
         (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -274,7 +277,7 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
     if progress:
         progress(first)
     _preload(first)
-    args = [(key, g, {0: first} if g[0][0] == 0 else {}, out, log_format)
+    args = [(key, g, {0: first} if g[0][0] == 0 else {}, out, log_format, log_precision)
             for key, g in groups.items()]
     jobs = max(1, min(int(jobs), len(args), os.cpu_count() or 1))
     results: list = [None] * len(tasks)
@@ -303,8 +306,8 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
 
 
 def write_paper(out_dir, *, duration: float = 20.0, seed: int = 0, jobs: int = 2,
-                rig="paper-rig", log_format: str = "parquet", progress=None,
-                command: str = "softarm paper"):
+                rig="paper-rig", log_format: str = "parquet", log_precision: str | None = None,
+                progress=None, command: str = "softarm paper"):
     """`softarm paper`'s work: the 12 runs, their logs, figures, tables and report in `out_dir`.
 
     The folder is written whole or not at all (`softarm.outputs.staged_dir`).
@@ -326,7 +329,8 @@ def write_paper(out_dir, *, duration: float = 20.0, seed: int = 0, jobs: int = 2
     settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name, "jobs": jobs}
     with staged_dir(out_dir, command) as stage:
         outs = run_study_outputs(paper_scenarios(), stage, rig=rig_model, duration=duration,
-                                 seed=seed, jobs=jobs, progress=progress, log_format=log_format)
+                                 seed=seed, jobs=jobs, progress=progress, log_format=log_format,
+                                 log_precision=log_precision)
         written = write_study(outs.results, stage, settings=settings, save_runs=False,
                               figures=outs.figures, viewer_groups=outs.viewer_groups)
     final = Path(out_dir)
@@ -335,7 +339,7 @@ def write_paper(out_dir, *, duration: float = 20.0, seed: int = 0, jobs: int = 2
 
 
 def paper_cost(*, duration: float = 20.0, seed: int = 0, jobs: int = 2, rig="paper-rig",
-               log_format: str = "parquet") -> dict:
+               log_format: str = "parquet", log_precision: str | None = None) -> dict:
     """Run `softarm paper`'s pipeline (`write_paper`) into a temporary folder and measure it.
 
     For `softarm bench`. Call it in a process that has already imported softarm and
@@ -364,7 +368,7 @@ def paper_cost(*, duration: float = 20.0, seed: int = 0, jobs: int = 2, rig="pap
         out = tmp / "paper-out"
         c0, w0 = cpu(), time.perf_counter()
         _, _, outs = write_paper(out, duration=duration, seed=seed, jobs=jobs, rig=rig,
-                                 log_format=log_format)
+                                 log_format=log_format, log_precision=log_precision)
         wall, cpu_s = time.perf_counter() - w0, cpu() - c0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     finally:

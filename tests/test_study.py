@@ -67,8 +67,10 @@ def test_track_command_one_scenario(tmp_path):
     assert (out / "fig-R2-3.png").exists() and (out / "runs" / "PDFL-R2-3.parquet").exists()
 
 
-def test_track_logs_in_either_format_hold_the_simulated_values_bit_for_bit(tmp_path):
-    """--log-format csv and parquet store the same values and metadata as the run itself."""
+def test_track_logs_in_either_format_hold_the_simulated_values(tmp_path):
+    """--log-format csv and parquet --log-precision float64 store the same values as the run
+    itself, bit for bit; the default (float32 Parquet) stores each float column but t rounded
+    to float32 (exactly np.float32 of the value), t and the integer counts exact."""
     import numpy as np
 
     from softarm.logs import ExperimentLog
@@ -76,30 +78,57 @@ def test_track_logs_in_either_format_hold_the_simulated_values_bit_for_bit(tmp_p
 
     args = ["track", "--controller", "ap", "--omega", "3", "--payload", "0.2", "--duration",
             "3.5", "--seed", "4"]
+    variants = {"csv": ["--log-format", "csv"],
+                "float64": ["--log-format", "parquet", "--log-precision", "float64"],
+                "default": []}
     logs = {}
-    for fmt in ("csv", "parquet"):
-        out = tmp_path / fmt
-        result = CliRunner().invoke(main, args + ["--out", str(out), "--log-format", fmt])
+    for name, extra in variants.items():
+        out = tmp_path / name
+        result = CliRunner().invoke(main, args + ["--out", str(out)] + extra)
         assert result.exit_code == 0, result.output
         files = sorted(p.name for p in (out / "runs").iterdir())
+        fmt = "csv" if name == "csv" else "parquet"
         expected = (["AP-L2-3-metrics.json", "AP-L2-3.csv", "AP-L2-3.json"] if fmt == "csv"
                     else ["AP-L2-3-metrics.json", "AP-L2-3.parquet"])
         assert files == expected
-        logs[fmt] = ExperimentLog.read(out / "runs" / f"AP-L2-3.{fmt}")
+        logs[name] = ExperimentLog.read(out / "runs" / f"AP-L2-3.{fmt}")
+    assert {k: log.meta["precision"] for k, log in logs.items()} == {
+        "csv": "float64", "float64": "float64", "default": "float32"}
     direct = run_study([Scenario("ap", 3.0, 0.2)], duration=3.5, seed=4)[0].to_log()
-    for fmt, log in logs.items():
-        assert list(log.data.columns) == list(direct.data.columns), fmt
+    for name, log in logs.items():
+        assert list(log.data.columns) == list(direct.data.columns), name
         for c in direct.data.columns:
             a, b = direct.data[c].to_numpy(), log.data[c].to_numpy()
-            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (fmt, c)
+            if name == "default" and c != "t" and a.dtype.kind == "f":
+                a = a.astype(np.float32).astype(np.float64)   # IEEE round to nearest, widened
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (name, c)
+
         # the metadata round-trips too (but for the creation, wall and CPU times of the runs)
         def meta(m):
-            return {**{k: v for k, v in m.items() if k != "created"},
+            return {**{k: v for k, v in m.items() if k not in ("created", "precision")},
                     "extra": {k: v for k, v in m["extra"].items()
                               if k not in ("wall_time_s", "cpu_time_s")}}
         assert meta(log.meta) == meta(logs["csv"].meta)
         assert log.meta["extra"]["controller"]["name"] == "AP"
-    assert np.isfinite(logs["parquet"].q).all()
+    # float32 really rounds (the test above is not vacuous), within its 2**-24 relative step
+    q, q32 = direct.q, logs["default"].q
+    assert not np.array_equal(q, q32)
+    assert np.all(np.abs(q32 - q) <= 2.0**-24 * np.abs(q))
+    assert np.isfinite(logs["default"].q).all()
+
+
+def test_track_log_precision_is_a_checked_choice(tmp_path):
+    """A bad --log-precision is refused by click, naming the option and the choices; float32
+    with CSV is a usage error naming both options; nothing is written either way."""
+    out = tmp_path / "t"
+    result = CliRunner().invoke(main, ["track", "--log-precision", "float16", "--out", str(out)])
+    assert result.exit_code == 2
+    assert "--log-precision" in result.output and "'float32', 'float64'" in result.output
+    result = CliRunner().invoke(main, ["track", "--log-precision", "float32", "--log-format",
+                                       "csv", "--out", str(out)])
+    assert result.exit_code == 2
+    assert "--log-precision float32 needs --log-format parquet" in result.output
+    assert not out.exists()
 
 
 def test_track_rejects_an_unknown_log_format(tmp_path):

@@ -175,3 +175,24 @@ def load_rig_option(value, hint: str = "--rig"):
         return load_rig(value)
     except (OSError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint=hint) from None
+
+
+#: ``--log-precision`` of the commands that write run logs (docs/log-format.md, "Precision")
+LOG_PRECISION_OPTION = click.option(
+    "--log-precision", "log_precision", type=click.Choice(["float32", "float64"]),
+    default=None, show_default="float32 for Parquet, float64 for CSV",
+    help="Storage type of the run logs' float columns but t (t stays float64, counts "
+         "integers). float32 is ~1000x finer than the rig's encoder and pressure sensor "
+         "resolve; the tables and metrics come from the float64 run either way. CSV is "
+         "always float64.")
+
+
+def log_precision_check(log_format: str, log_precision: "str | None") -> str:
+    """The run logs' precision (`softarm.logs.study_log_precision`), or a usage error
+    naming the options when float32 is asked of CSV."""
+    from ..logs import study_log_precision
+
+    try:
+        return study_log_precision(log_format, log_precision)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None

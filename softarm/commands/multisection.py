@@ -8,7 +8,8 @@ from pathlib import Path
 
 import click
 
-from ._options import DURATION, DURATION_HELP, SEED, out_dir_option_check
+from ._options import (DURATION, DURATION_HELP, LOG_PRECISION_OPTION, SEED, log_precision_check,
+                       out_dir_option_check)
 
 __all__ = ["track_multisection", "study", "multisection"]
 
@@ -51,7 +52,7 @@ def _summary(results, title: str) -> None:
 
 
 def _write(scenarios, out_dir, *, rig_model, arm, duration, seed, jobs, log_format,
-           settings, title, command, progress=None):
+           settings, title, command, progress=None, log_precision=None):
     from ..multisection_study import run_scenarios, write_outputs
     from ..outputs import staged_dir
 
@@ -59,7 +60,8 @@ def _write(scenarios, out_dir, *, rig_model, arm, duration, seed, jobs, log_form
         try:
             results = run_scenarios(scenarios, rig=rig_model, model=arm, duration=duration,
                                     seed=seed, jobs=jobs, out_dir=stage,
-                                    log_format=log_format, progress=progress)
+                                    log_format=log_format, log_precision=log_precision,
+                                    progress=progress)
         except ValueError as exc:
             raise click.ClickException(f"cannot simulate on rig {rig_model.name!r}: "
                                        f"{exc}") from None
@@ -70,7 +72,7 @@ def _write(scenarios, out_dir, *, rig_model, arm, duration, seed, jobs, log_form
 
 def track_multisection(*, controller: str, path: str, omega: float, payload_kg: float,
                        loose: bool, duration: float, seed: int, rig: str, model: str,
-                       out_dir: str, log_format: str) -> None:
+                       out_dir: str, log_format: str, log_precision: str | None = None) -> None:
     """``softarm track`` on an N-section rig: one run, the outputs of a one-section track
     (run log with 3N columns per quantity, metrics, tracking figure, table, report).
 
@@ -87,7 +89,8 @@ def track_multisection(*, controller: str, path: str, omega: float, payload_kg: 
     settings = {"duration_s": duration, "seed": seed, "rig": rig_model.name,
                 "model": model_text, "sections": rig_model.n_sections, "path": path}
     results, n = _write([sc], out_dir, rig_model=rig_model, arm=arm, duration=duration,
-                        seed=seed, jobs=1, log_format=log_format, settings=settings,
+                        seed=seed, jobs=1, log_format=log_format,
+                        log_precision=log_precision, settings=settings,
                         title=f"{rig_model.n_sections}-section tracking run {sc.label}",
                         command="softarm track")
     _summary(results, "mean L2 error after the transient [mm] (task: FK of the measured "
@@ -120,11 +123,13 @@ def study() -> None:
 @click.option("--log-format", "log_format", type=click.Choice(["parquet", "csv"]),
               default="parquet", show_default=True,
               help="Run logs as one Parquet file each, or CSV + JSON sidecar.")
-def multisection(out_dir, duration, seed, jobs, rig, model, log_format):
+@LOG_PRECISION_OPTION
+def multisection(out_dir, duration, seed, jobs, rig, model, log_format, log_precision):
     """AP against PDFL on a two-section arm: figure-eight and circle, 1 and 3 rad/s, free and
     with a loose 0.5 kg payload (16 runs); table, boxplot, tracking figures, HTML report."""
     from ..multisection_study import findings, multisection_scenarios
 
+    log_precision = log_precision_check(log_format, log_precision)
     out_dir_option_check(out_dir)
     rig_model, arm, model_text = _load(rig, model)
     scenarios = multisection_scenarios()
@@ -137,6 +142,7 @@ def multisection(out_dir, duration, seed, jobs, rig, model, log_format):
         task = bar.add_task("simulating, logs and figures", total=len(scenarios))
         results, n = _write(scenarios, out_dir, rig_model=rig_model, arm=arm,
                             duration=duration, seed=seed, jobs=jobs, log_format=log_format,
+                            log_precision=log_precision,
                             settings=settings,
                             title=f"AP vs PDFL on the {rig_model.n_sections}-section arm",
                             command="softarm study multisection",
