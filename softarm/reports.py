@@ -566,9 +566,39 @@ VIEWER_FPS = 30.0
 
 
 def _int16_b64(x: np.ndarray, unit: float) -> str:
-    """Little-endian int16 of x / unit (clipped to the int16 range), base64-encoded."""
-    v = np.clip(np.round(np.nan_to_num(np.asarray(x, float) / unit)), -32767, 32767)
-    return base64.b64encode(v.astype("<i2").tobytes()).decode("ascii")
+    """The replay encoding of ``x`` (shape (n, ...), n frames) in steps of `unit`, base64.
+
+    Values are rounded to int16 multiples of `unit` (clipped to +-32767, NaN as 0), then
+    delta-coded along the frames (frame 0 as is, each next frame minus the one before, per
+    value), zigzag-mapped to non-negative integers and written as LEB128 varints (7 bits a
+    byte, high bit = more follows). Consecutive frames are close, so most values take one
+    byte instead of two; lossless for the int16 values (`_replay_decode`, ``viewer.js``).
+    """
+    x = np.asarray(x, float)
+    v = np.clip(np.round(np.nan_to_num(x / unit)), -32767, 32767).astype(np.int32)
+    v = v.reshape(v.shape[0], -1) if v.ndim else v.reshape(1, 1)
+    d = np.diff(v, axis=0, prepend=np.zeros((1, v.shape[1]), np.int32)).ravel()
+    z = ((d << 1) ^ (d >> 31)).astype(np.uint32)   # zigzag: 0, -1, 1, -2 -> 0, 1, 2, 3
+    more1, more2 = z >= 1 << 7, z >= 1 << 14       # |delta| < 2**16: at most 3 bytes
+    b = np.stack([(z & 0x7F) | (more1 << 7), ((z >> 7) & 0x7F) | (more2 << 7), z >> 14],
+                 axis=1).astype(np.uint8)
+    keep = np.stack([np.ones_like(more1), more1, more2], axis=1)
+    return base64.b64encode(b[keep].tobytes()).decode("ascii")
+
+
+def _replay_decode(b64: str, unit: float, n: int) -> np.ndarray:
+    """Inverse of `_int16_b64`: the values (float, in the unit of ``unit``'s scale: value *
+    unit), shape (n, m) for n frames (as ``viewer.js`` decodes them)."""
+    raw = np.frombuffer(base64.b64decode(b64), np.uint8).astype(np.int64)
+    ends = np.flatnonzero(raw < 0x80)             # the last byte of each varint
+    starts = np.r_[0, ends[:-1] + 1]
+    z = np.zeros(ends.size, np.int64)
+    for k in range(3):
+        at = starts + k
+        ok = at <= ends
+        z[ok] |= (raw[at[ok]] & 0x7F) << (7 * k)
+    d = (z >> 1) ^ -(z & 1)
+    return np.cumsum(d.reshape(n, -1), axis=0).astype(float) * unit
 
 
 def viewer_data(results: Sequence, *, max_frames: int = VIEWER_MAX_FRAMES,
@@ -579,8 +609,9 @@ def viewer_data(results: Sequence, *, max_frames: int = VIEWER_MAX_FRAMES,
     Each group's frames are ``step = max(1 / fps, duration / max_frames)`` seconds apart.
     Per run and frame: ``VIEWER_NXI`` backbone points with the three actuator points around
     each (``pts``, (n, nxi, 4, 3)), the desired tip (``des``, (n, 3)), the payload's
-    attachment point and position (``pay``, (n, 2, 3)), all int16 in 0.1 mm; the task and
-    actuator errors (``err``, (n, 2)) int16 in 0.01 mm; base64 strings (see ``viewer.js``).
+    attachment point and position (``pay``, (n, 2, 3)), all in 0.1 mm steps; the task and
+    actuator errors (``err``, (n, 2)) in 0.01 mm steps; int16 values, delta-coded along
+    the frames as varints, base64 strings (`_int16_b64`, ``viewer.js``).
     """
     groups = []
     for key, runs in _scenario_groups(results).items():

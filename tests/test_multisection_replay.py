@@ -4,7 +4,6 @@ The browser test needs a Chromium binary, as tests/test_report_browser.py (whose
 flags it reuses); Playwright drives it and never downloads a browser of its own.
 """
 
-import base64
 import dataclasses
 import json
 import re
@@ -91,8 +90,9 @@ def study(tmp_path_factory):
     return results, written["report.html"]
 
 
-def _decode(b64, unit):
-    return np.frombuffer(base64.b64decode(b64), "<i2").astype(float) * unit
+def _decode(b64, unit, n):
+    from softarm.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
+    return _replay_decode(b64, unit, n).ravel()
 
 
 def test_replay_data_is_the_chained_kinematics_decimated(study):
@@ -105,7 +105,7 @@ def test_replay_data_is_the_chained_kinematics_decimated(study):
     run, res = data["groups"][0]["runs"][0], results[0]
     idx, _ = frame_indices(res.run.t, fps=30.0)
     assert run["n"] == idx.size <= VIEWER_MAX_FRAMES and run["sections"] == 2
-    pts = _decode(run["pts"], 1e-4).reshape(run["n"], 2, VIEWER_NXI, 4, 3)
+    pts = _decode(run["pts"], 1e-4, run["n"]).reshape(run["n"], 2, VIEWER_NXI, 4, 3)
     geo = multisection_geometry(RIG.arm, res.run.q_measured[idx], n_backbone=VIEWER_NXI)
     # int16 in 0.1 mm: the round trip is exact to half a unit
     assert np.max(np.abs(pts[:, :, :, 0] - geo["backbone"])) <= 0.5e-4 + 1e-12
@@ -116,11 +116,11 @@ def test_replay_data_is_the_chained_kinematics_decimated(study):
     fk = np.array([RIG.arm.tip_position(q) for q in res.run.q_measured[idx]])
     np.testing.assert_allclose(pts[:, -1, -1, 0], fk, atol=0.5e-4 + 1e-12)
     assert np.max(np.abs(pts[:, -1, -1, 0] - res.run.tip[idx])) < 1e-3
-    des = _decode(run["des"], 1e-4).reshape(run["n"], 3)
+    des = _decode(run["des"], 1e-4, run["n"]).reshape(run["n"], 3)
     np.testing.assert_allclose(des, res.run.tip_ref[idx], atol=0.5e-4 + 1e-12)
-    err = _decode(run["err"], 1e-5).reshape(run["n"], 2)
+    err = _decode(run["err"], 1e-5, run["n"]).reshape(run["n"], 2)
     np.testing.assert_allclose(err[:, 0], res.errors()["task"][idx], atol=0.5e-5 + 1e-12)
-    pay = _decode(run["pay"], 1e-4).reshape(run["n"], 2, 3)
+    pay = _decode(run["pay"], 1e-4, run["n"]).reshape(run["n"], 2, 3)
     sp = res.scenario.payload
     attach = geo["tip_frame"] @ np.r_[sp.offset, 1.0]        # the point on the end plate
     np.testing.assert_allclose(pay[:, 0], attach[:, :3], atol=0.5e-4 + 1e-12)

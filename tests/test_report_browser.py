@@ -4,7 +4,6 @@ The browser test needs a Chromium binary (``.ci/run`` installs Debian's ``chromi
 missing); Playwright drives it and never downloads a browser of its own.
 """
 
-import base64
 import contextlib
 import dataclasses
 import os
@@ -62,8 +61,9 @@ def study(tmp_path_factory):
     return results, written["report.html"]
 
 
-def _decode(b64, unit):
-    return np.frombuffer(base64.b64decode(b64), "<i2").astype(float) * unit
+def _decode(b64, unit, n):
+    from softarm.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
+    return _replay_decode(b64, unit, n).ravel()
 
 
 def test_viewer_data_is_the_kinematics_decimated(study):
@@ -77,14 +77,32 @@ def test_viewer_data_is_the_kinematics_decimated(study):
     assert run["n"] == idx.size <= VIEWER_MAX_FRAMES
     assert group["step"] == pytest.approx(1 / 30)       # 4 s: the 30 fps cap applies
     geo = arm_geometry(scene.arm, scene.q[idx], n_backbone=VIEWER_NXI)
-    pts = _decode(run["pts"], 1e-4).reshape(run["n"], VIEWER_NXI, 4, 3)
+    pts = _decode(run["pts"], 1e-4, run["n"]).reshape(run["n"], VIEWER_NXI, 4, 3)
     # int16 in 0.1 mm: the round trip is exact to half a unit
     assert np.max(np.abs(pts[:, :, 0] - geo["backbone"])) <= 0.5e-4 + 1e-12
     assert np.max(np.abs(pts[:, :, 1:] - geo["actuators"].transpose(0, 2, 1, 3))) <= 0.5e-4 + 1e-12
-    err = _decode(run["err"], 1e-5).reshape(run["n"], 2)
+    err = _decode(run["err"], 1e-5, run["n"]).reshape(run["n"], 2)
     np.testing.assert_allclose(err[:, 0], scene.errors()["task"][idx], atol=0.5e-5 + 1e-12)
-    pay = _decode(run["pay"], 1e-4).reshape(run["n"], 2, 3)
+    pay = _decode(run["pay"], 1e-4, run["n"]).reshape(run["n"], 2, 3)
     np.testing.assert_allclose(pay[:, 1], results[0].payload_pos[idx], atol=0.5e-4 + 1e-12)
+
+
+def test_replay_encoding_is_lossless_for_the_int16_values_and_smaller():
+    """`_int16_b64` (delta-coded zigzag varints) decodes to round(x / unit) exactly, clipped
+    to +-32767, NaN as 0, including the largest jumps between frames (3-byte varints)."""
+    import base64
+
+    from softarm.reports import _int16_b64, _replay_decode
+
+    rng = np.random.default_rng(5)
+    x = np.cumsum(rng.normal(0, 2e-4, (300, 9, 4, 3)), axis=0)     # a smooth motion [m]
+    x[7, 0, 0, 0], x[8, 0, 0, 0], x[9, 1, 2, 0] = 9.0, -9.0, np.nan  # clipped jumps, NaN
+    want = np.clip(np.round(np.nan_to_num(x / 1e-4)), -32767, 32767).reshape(300, -1)
+    b64 = _int16_b64(x, 1e-4)
+    assert np.array_equal(np.round(_replay_decode(b64, 1e-4, 300) / 1e-4), want)
+    assert np.array_equal(np.round(_replay_decode(_int16_b64(x[:1], 1e-4), 1e-4, 1) / 1e-4),
+                          want[:1])
+    assert len(base64.b64decode(b64)) < 0.65 * want.size * 2    # int16 would take 2 bytes
 
 
 def test_viewer_data_stays_small_for_long_runs(study):
@@ -148,6 +166,17 @@ def test_report_in_headless_chromium(study, tmp_path):
         v1 = page.evaluate("document.querySelector('.sv-slider').value")
         page.wait_for_timeout(200)
         assert page.evaluate("document.querySelector('.sv-slider').value") == v1
+
+        # viewer.js decodes the replay data to exactly what Python encoded (0.1 mm, 0.01 mm)
+        results, _ = study
+        data = viewer_data(results)
+        for j, spec in enumerate(data["groups"][0]["runs"]):
+            for key, unit in (("pts", 1e-4), ("des", 1e-4), ("pay", 1e-4), ("err", 1e-5)):
+                js = np.asarray(page.evaluate(
+                    f"Array.from(window.softarmViewers[0].runs[{j}].{key})"))
+                py = _decode(spec[key], unit, spec["n"]) * 1e3          # [mm], as viewer.js
+                assert js.shape == py.shape and js.size > 0, key
+                np.testing.assert_allclose(js, py, rtol=2.0**-23, atol=1e-9, err_msg=key)
 
         page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
     assert not problems, problems

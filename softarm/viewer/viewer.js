@@ -3,7 +3,8 @@
  * Data: the JSON in <script id="softarm-viewer-data">, written by softarm.reports. Every
  * point was computed in Python with softarm's own PCC forward kinematics; this file only
  * projects and draws them. Per run and frame: nxi backbone points, each with the three
- * actuator points around it (little-endian int16, 0.1 mm); the disks are rebuilt from these
+ * actuator points around it (int16 in 0.1 mm, delta-coded along the frames as zigzag varints:
+ * `decode`); the disks are rebuilt from these
  * (the actuators give the disk's frame). An N-section arm (spec.sections = N, default 1)
  * has N * nxi points per frame, section by section from the base, and its actuator and disk
  * radii per section (a number or a list of N). Base frame: +z points down along gravity, so
@@ -17,12 +18,19 @@
   var ACT_COLORS = ["#ff7f0e", "#2ca02c", "#9467bd"];
   var SPEEDS = [0.25, 0.5, 1, 2];
 
-  function decode(b64, scale) {
-    var bin = atob(b64), n = bin.length >> 1, out = new Float32Array(n);
-    for (var i = 0; i < n; i++) {
-      var v = bin.charCodeAt(2 * i) | (bin.charCodeAt(2 * i + 1) << 8);
-      if (v >= 32768) { v -= 65536; }
-      out[i] = v * scale;
+  // inverse of softarm.reports._int16_b64: base64 of zigzag LEB128 varints, the int16 values
+  // delta-coded along the n frames; returns value * scale, (n, m) flattened
+  function decode(b64, scale, n) {
+    var bin = atob(b64), len = bin.length, vals = new Int32Array(len), count = 0;
+    for (var i = 0; i < len;) {
+      var z = 0, shift = 0, b;
+      do { b = bin.charCodeAt(i++); z |= (b & 0x7f) << shift; shift += 7; } while (b & 0x80);
+      vals[count++] = (z >>> 1) ^ -(z & 1);
+    }
+    var m = count / n, out = new Float32Array(count);
+    for (var k = 0; k < count; k++) {
+      if (k >= m) { vals[k] += vals[k - m]; }
+      out[k] = vals[k] * scale;
     }
     return out;
   }
@@ -42,10 +50,10 @@
     this.nxi = nxi;
     this.nsec = spec.sections || 1;
     this.npt = nxi * this.nsec;                       // backbone points of all sections
-    this.pts = decode(spec.pts, 0.1);                 // (n, nsec * nxi, 4, 3) [mm]
-    this.des = spec.des ? decode(spec.des, 0.1) : null;   // (n, 3) [mm]
-    this.pay = spec.pay ? decode(spec.pay, 0.1) : null;   // (n, 2, 3): attachment, payload
-    this.err = spec.err ? decode(spec.err, 0.01) : null;  // (n, 2): task, actuator [mm]
+    this.pts = decode(spec.pts, 0.1, this.n);                 // (n, nsec * nxi, 4, 3) [mm]
+    this.des = spec.des ? decode(spec.des, 0.1, this.n) : null;   // (n, 3) [mm]
+    this.pay = spec.pay ? decode(spec.pay, 0.1, this.n) : null;   // (n, 2, 3): attachment, payload
+    this.err = spec.err ? decode(spec.err, 0.01, this.n) : null;  // (n, 2): task, actuator [mm]
   }
   Run.prototype.point = function (k, j, m) {          // frame k, backbone index j, m = 0 backbone, 1..3 actuators
     var o = ((k * this.npt + j) * 4 + m) * 3;
