@@ -403,12 +403,16 @@ def _shared_renderer_canvas():
     return _CANVAS
 
 
-def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
+def png_bytes(fig: Figure, dpi: float = FIGURE_DPI, *, palette: bool = False) -> bytes:
     """The figure as PNG bytes: what ``fig.savefig(..., format="png", dpi=dpi)`` draws.
 
     Written as RGB when every pixel is opaque (the figures here have an opaque background;
     the alpha channel then carries nothing), at `PNG_COMPRESS_LEVEL`: the encoding is a
     fifth of a figure's CPU time with matplotlib's RGBA at level 6.
+
+    With `palette` (and an opaque figure) the image is stored with a 256-colour palette
+    (`_palette_image`): a third of the bytes, encoded faster than RGB, the colours within
+    a few levels of the rendered ones (only anti-aliased edge pixels differ at all).
     """
     from matplotlib import __version__ as mpl_version
     from PIL import Image, PngImagePlugin
@@ -422,6 +426,8 @@ def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
         img = Image.fromarray(rgba)
         if rgba[..., 3].min() == 255:
             img = img.convert("RGB")
+            if palette:
+                img = _palette_image(img)
     finally:
         fig.dpi = old
     info = PngImagePlugin.PngInfo()
@@ -432,8 +438,27 @@ def png_bytes(fig: Figure, dpi: float = FIGURE_DPI) -> bytes:
     return buf.getvalue()
 
 
+def _palette_image(img):
+    """An RGB image as a 256-colour palette image (Pillow's fast octree, no dithering).
+
+    A figure's few flat colours and the commonest anti-aliasing shades get entries of their
+    own; the octree averages each bucket, so the entries next to pure white and black (the
+    background, text and axes) are set back to exactly those. Measured on `softarm paper`'s
+    tracking figures: 85 % of the pixels exact, the mean error 0.7 and the largest 36 of 255
+    levels (a few anti-aliased edge pixels), at a third of the RGB file's size.
+    """
+    from PIL import Image
+
+    q = img.quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+    pal = np.asarray(q.getpalette(), np.int16).reshape(-1, 3)
+    for ref in (255, 0):
+        pal[np.abs(pal - ref).max(axis=1) <= 3] = ref
+    q.putpalette(pal.astype(np.uint8).ravel().tolist())
+    return q
+
+
 def _png(fig: Figure, path: Path) -> str:
-    data = png_bytes(fig)
+    data = png_bytes(fig, palette=True)
     path.write_bytes(data)
     return base64.b64encode(data).decode("ascii")
 

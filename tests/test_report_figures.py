@@ -91,6 +91,36 @@ def test_png_bytes_draws_the_pixels_savefig_draws():
         assert fig.dpi == Figure().dpi        # the figure's own dpi is left as it was
 
 
+def test_palette_png_stays_within_a_few_levels_of_the_rendered_pixels():
+    # the study's figure files (palette=True): a palette image whose background, text and
+    # axes are exact and whose other pixels are close to matplotlib's render, in fewer bytes
+    import io
+
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    from softarm.reports import COLORS, png_bytes
+
+    rng = np.random.default_rng(3)
+    fig = Figure(figsize=(6, 4))
+    ax = fig.add_subplot()
+    for c in COLORS.values():
+        ax.plot(np.cumsum(rng.standard_normal(2000)), color=c, lw=1)
+    ax.plot(np.sin(np.linspace(0, 20, 2000)) * 30, "k--")
+    ax.set_title("$l_1$ tracking")
+    ax.grid(True, alpha=0.3)
+    rgb, pal = png_bytes(fig), png_bytes(fig, palette=True)
+    assert Image.open(io.BytesIO(pal)).mode == "P"
+    a = np.asarray(Image.open(io.BytesIO(rgb)).convert("RGB"), int)
+    b = np.asarray(Image.open(io.BytesIO(pal)).convert("RGB"), int)
+    err = np.abs(a - b).max(axis=2)
+    white, black = (a == 255).all(axis=2), (a == 0).all(axis=2)
+    assert white.mean() > 0.5 and black.any()
+    assert np.all(b[white] == 255) and np.all(b[black] == 0)
+    assert err.mean() < 2.0 and np.mean(err > 16) < 0.01 and err.max() < 96
+    assert len(pal) < 0.6 * len(rgb)
+
+
 def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
     # the study draws each scenario into the previous scenario's figure (new lines, legends
     # and limits, kept ticks): pixel for pixel a new figure's, whatever came before,
