@@ -675,8 +675,9 @@ def _write_csv(data: "pd.DataFrame", path: Path) -> None:
 
 
 #: zstd level of Parquet logs. Measured on the 12 runs of `softarm paper` (float32 / float64
-#: totals): level 3 14.5 / 34.4 MB, level 9 14.1 / 34.1 MB (3 % / 1 % smaller) at 3x the
-#: write time, level 1 14.7 / 34.7 MB; see docs/log-format.md.
+#: totals, write CPU): level 1 13.96 / 33.96 MB, level 3 13.72 / 33.60 MB (0.21 / 0.30 s),
+#: level 9 13.40 / 33.43 MB (2 % / 0.5 % smaller for 1.5x the CPU), level 19 12.6 / 32.4 MB
+#: at 18-30x the CPU; see docs/log-format.md.
 _PARQUET_ZSTD_LEVEL = 3
 
 
