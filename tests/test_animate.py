@@ -32,7 +32,9 @@ def run():
 @pytest.fixture(scope="module")
 def log_path(run, tmp_path_factory):
     d = tmp_path_factory.mktemp("log")
-    return run.save(d)["log"]   # the default Parquet log: `softarm animate` reads it as CSV
+    # a float64 Parquet log (the study default is float32): the errors below are compared
+    # with the in-memory run's to 1e-15; `softarm animate` reads Parquet as it reads CSV
+    return run.save(d, log_precision="float64")["log"]
 
 
 # --------------------------------------------------------------------------- geometry

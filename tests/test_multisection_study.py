@@ -41,8 +41,10 @@ def _q(log: ExperimentLog, name: str, n: int = 2) -> np.ndarray:
 # ------------------------------------------------------------------ track
 def test_track_two_section_figure8_outputs(tmp_path):
     out = tmp_path / "t"
+    # float64 logs: the metrics are recomputed from the log's columns to 1e-12 below
     res = _invoke(["track", "--rig", "two-section", "--path", "figure8", "--payload", "0.5",
-                   "--omega", "3", "--duration", "4", "--out", str(out)])
+                   "--omega", "3", "--duration", "4", "--out", str(out),
+                   "--log-precision", "float64"])
     assert res.exit_code == 0, res.output
     assert "AP-8-L5-3" in res.output
     for name in ("report.html", "table.csv", "table.md", "study.json", "boxplot.png",
@@ -140,7 +142,7 @@ def test_scenarios():
 def test_study_multisection_short(tmp_path):
     out = tmp_path / "s"
     res = _invoke(["study", "multisection", "--out", str(out), "--duration", "3.5",
-                   "--jobs", "2", "--seed", "7"])
+                   "--jobs", "2", "--seed", "7", "--log-precision", "float64"])
     assert res.exit_code == 0, res.output
     table = pd.read_csv(out / "table.csv")
     labels = [s.label for s in multisection_scenarios()]
