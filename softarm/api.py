@@ -251,8 +251,10 @@ class TrackResult(_OneRun, StudyResult):
     """One tracking run (`track`): a one-run study whose table is the run's ticks.
 
     ``save`` writes what ``softarm track`` writes (the study's files for one run);
-    ``to_pandas`` gives one row per control tick (`TrackingResult.to_pandas`, SI units);
-    ``plot`` the paper's tracking figure; ``animate`` a video of the run.
+    ``to_pandas`` gives one row per control tick (`TrackingResult.to_pandas`, SI units, the
+    columns' units in ``df.attrs["units"]``); ``plot`` the paper's tracking figure;
+    ``animate`` a video of the run. ``run`` is the run itself, a
+    `softarm.results.TimeResponse` (signals by name: ``result.run["q_meas"]``).
     """
 
     @property
@@ -958,7 +960,8 @@ class RigRunResult(TrackResult):
     """A tracking run recorded on a rig (`rig_run`): a `TrackResult` plus the loop's timing.
 
     ``run`` is a `softarm.rig.experiment.RigTrackingResult` (the rig cannot report the truth:
-    ``q``, ``tip_true`` ... are NaN). ``save`` writes what ``softarm run`` writes.
+    it has no ``q``, ``tip_true`` ... signals, and asking for one raises
+    `softarm.results.MissingSignalError`). ``save`` writes what ``softarm run`` writes.
     """
 
     @property

@@ -12,20 +12,28 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tracking_metrics", "error_series", "DEFAULT_SETTLE"]
+__all__ = ["tracking_metrics", "error_series", "DEFAULT_SETTLE", "SERIES"]
 
 #: seconds after the end of the start-up ramp that are still counted as transient
 DEFAULT_SETTLE = 1.0
 
 
+#: the error series, and the signals each needs (a run without them has no such series)
+SERIES = {"actuator": ("q_meas", "q_ref"), "task": ("tip_meas", "p_ref"),
+          "task_true": ("tip_true", "p_ref"), "actuator_true": ("q", "q_ref")}
+
+
 def error_series(result) -> dict[str, np.ndarray]:
-    """Per-sample errors [m]: actuator, task (measured q), task (true q), actuator (true q)."""
-    return {
-        "actuator": np.linalg.norm(result.q_meas - result.q_ref, axis=1),
-        "task": np.linalg.norm(result.tip_meas - result.p_ref, axis=1),
-        "task_true": np.linalg.norm(result.tip_true - result.p_ref, axis=1),
-        "actuator_true": np.linalg.norm(result.q - result.q_ref, axis=1),
-    }
+    """Per-sample errors [m]: actuator, task (measured q), task (true q), actuator (true q).
+
+    Only the series whose signals the result has: a run recorded on a rig has no truth, so
+    no ``task_true`` / ``actuator_true`` (and a result without a reference, none).
+    """
+    out = {}
+    for name, (value, ref) in SERIES.items():
+        if value in result and ref in result:
+            out[name] = np.linalg.norm(result[value] - result[ref], axis=1)
+    return out
 
 
 def _stats(e_mm: np.ndarray, prefix: str) -> dict:
@@ -45,7 +53,8 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
     -------
     dict
         ``mean/std/rms/max`` of ``task``, ``task_true``, ``actuator`` and ``actuator_true``
-        errors [mm], ``saturated_ticks`` (ticks with at least one actuator saturated) and
+        errors [mm] (NaN for a series the run has no signals for: the ``*_true`` ones of a
+        run recorded on a rig), ``saturated_ticks`` (ticks with at least one actuator saturated) and
         ``saturation_events`` (actuator-ticks), both over the same samples as the error
         statistics, ``saturated_ticks_total`` over the whole run (start-up included),
         ``stable``, ``status``, ``transient_s`` and ``samples`` (number of samples in the
@@ -60,12 +69,18 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
                       f"transient (the run lasts {result.t[-1] if result.t.size else 0:g} s); "
                       "the statistics are NaN", RuntimeWarning, stacklevel=2)
     out = {"transient_s": float(transient), "samples": int(keep.sum())}
-    for name, e in error_series(result).items():
-        out.update(_stats(e[keep] * 1e3, name))
-    sat = np.asarray(result.saturated)
-    out["saturated_ticks"] = int(np.count_nonzero(sat[keep]))
-    out["saturation_events"] = int(sat[keep].sum())
-    out["saturated_ticks_total"] = int(np.count_nonzero(sat))
+    series = error_series(result)
+    for name in SERIES:
+        # a series the run cannot have (the truth of a rig run) is reported as NaN
+        e = series.get(name, np.zeros(0))
+        out.update(_stats(e[keep] * 1e3 if e.size else e, name))
+    if "saturated" in result:
+        sat = np.asarray(result["saturated"])
+        out["saturated_ticks"] = int(np.count_nonzero(sat[keep]))
+        out["saturation_events"] = int(sat[keep].sum())
+        out["saturated_ticks_total"] = int(np.count_nonzero(sat))
+    else:   # not logged (a rig policy wrapper without the policy's columns): unknown
+        out.update(saturated_ticks=None, saturation_events=None, saturated_ticks_total=None)
     out["stable"] = bool(result.stable)
     out["status"] = result.message
     return out

@@ -34,9 +34,11 @@ from typing import Sequence
 import numpy as np
 
 from ._version import __version__
+from .multisection_sim import _STATUS as _RUN_STATUS
 from .multisection_sim import (MULTISECTION_PRESETS, MultiSectionRig, MultiSectionRun,
                                load_multisection_rig, simulate_multisection)
 from .payloads import Payload
+from .results import TimeResponse, stop_time
 
 __all__ = ["study_multisection", "MultiSectionStudy", "MSScenario", "MSResult",
            "multisection_scenarios", "make_path", "PATHS",
@@ -55,6 +57,8 @@ _PATH_CODE = {"circle": "C", "figure8": "8"}
 #: start ramp (2 s) + settling (1 s) left out of the error statistics [s], as in the paper study
 TRANSIENT_S = 3.0
 _RAMP_S = 2.0
+#: MultiSectionRun.status -> a status code (0: done)
+_STATUS_CODE = {v: k for k, v in _RUN_STATUS.items()}
 #: as `softarm.reports.COLORS` (not imported from there: it loads matplotlib)
 COLORS = {"AP": "tab:red", "PDFL": "tab:blue"}
 
@@ -163,9 +167,20 @@ def load_multisection_model(spec, rig: MultiSectionRig):
 
 
 # --------------------------------------------------------------------------- runs
+def _section_components(n_sections: int) -> tuple:
+    """Component names of a per-actuator signal of an N-section arm: ``s<j>_<i>``."""
+    return tuple(f"s{j + 1}_{i + 1}" for j in range(n_sections) for i in range(3))
+
+
 @dataclass
-class MSResult:
-    """One N-section run with what its outputs need.
+class MSResult(TimeResponse):
+    """One N-section run with what its outputs need: a `~softarm.results.TimeResponse`.
+
+    Signals (built from `run`; units in `softarm.results.SIGNALS`): ``q`` true, ``q_meas``
+    encoder-measured and ``q_ref`` reference elongations (K, 3N) [m], ``tau`` (K, 3N) [N],
+    ``p_cmd`` and ``p_meas`` (K, 3N) [Pa], with components ``s<j>_<i>`` (section j from the
+    base, actuator i); ``tip_true`` the rig's tip, ``p_ref`` the reference tip and
+    ``tip_meas`` (K, 3) [m]; ``saturated`` (K,) commands at a bound of the pressure range.
 
     Attributes
     ----------
@@ -186,6 +201,22 @@ class MSResult:
     tip_meas: np.ndarray
     seed: int = 0
     rig: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        r = self.run
+        comps = _section_components(r.q.shape[1] // 3)
+        signals = {"q": r.q, "q_meas": r.q_measured, "q_ref": r.q_ref, "tau": r.tau,
+                   "p_cmd": r.p_cmd, "p_meas": r.p_measured, "tip_true": r.tip,
+                   "p_ref": r.tip_ref, "tip_meas": self.tip_meas}
+        p_range = (r.meta.get("controller") or {}).get("p_range")
+        if p_range is not None:
+            lo, hi = p_range
+            signals["saturated"] = np.count_nonzero((r.p_cmd <= lo) | (r.p_cmd >= hi), axis=1)
+        code = _STATUS_CODE.get(r.status, -1)
+        TimeResponse.__init__(
+            self, r.t, signals, meta={**r.meta, "label": self.scenario.label, "seed": self.seed},
+            status=code, reason=r.status, t_stop=stop_time(r.t, code, r.meta.get("dt", 1e-3)),
+            components={k: comps for k in ("q", "q_meas", "q_ref", "tau", "p_cmd", "p_meas")})
 
     @property
     def label(self) -> str:

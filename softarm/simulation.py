@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from collections import namedtuple
@@ -38,11 +36,12 @@ from .kinematics import tip_positions
 from .payloads import Payload
 from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state
 from .references import Circle, TaskPath, actuator_reference
+from .results import TimeResponse, loadable, stop_time
 from .sensing import S_RES, sensed_counts, sensed_elongations, velocity_update
 from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, command, control, estimate,
                    make_valves, sense)
 
-__all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged"]
+__all__ = ["simulate", "TrackingResult", "STATUS", "SimulationDiverged", "TimeResponse"]
 
 #: what one tick logs, one row per tick (see `TrackingResult` for the fields' meaning)
 Log = namedtuple("Log", ["x", "qm", "qdm", "counts", "pm", "tau", "pcmd", "pset", "sat", "cs"])
@@ -148,66 +147,43 @@ def _closed_loop(plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, 
 
 
 class _RunStatus:
-    """`stable` and `message` from ``status``, ``t`` and ``meta["dt"]`` (shared by results)."""
-
-    @property
-    def stable(self) -> bool:
-        return self.status == 0
-
-    @property
-    def message(self) -> str:
-        if self.status == 0:
-            return STATUS[0]
-        # the check that failed ran on the state after the last logged tick's period
-        t = (self.t[-1] + self.meta.get("dt", 0.0)) if self.t.size else 0.0
-        if self.status == 4:   # the controller output of the last logged tick itself
-            t = self.t[-1] if self.t.size else 0.0
-        return f"unstable: {STATUS[self.status]} at t = {t:.3f} s (log kept up to there)"
+    """Kept for code that named it: the status fields now live on `TimeResponse`
+    (``stable``, ``reason``, ``t_stop``, ``message``)."""
 
 
-@dataclass
-class TrackingResult(_RunStatus):
-    """One closed-loop run: logged signals per control tick plus metadata.
+#: the signals of a simulated tracking run, in the order of its table (`to_pandas`)
+TRACKING_SIGNALS = ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas", "tau",
+                    "p_cmd", "p_set", "q_ref", "qd_ref", "p_ref", "tip_meas", "tip_true",
+                    "payload_pos", "saturated", "ctrl_state")
 
-    Arrays have one row per logged tick (N <= the planned number when the run stopped early):
-    ``t`` (N,) [s]; ``q``, ``qd``, ``h``, ``p`` (N, 3) true elongations [m], rates [m/s],
-    hysteresis forces [N], pressures [Pa]; ``payload_pos`` (N, 3) [m]; ``q_meas``, ``qd_meas``
-    (N, 3) what the controller saw; ``counts`` (N, 3) encoder counts; ``p_meas`` (N, 3)
-    pressure readings [Pa]; ``tau`` (N, 3) commanded forces [N]; ``p_cmd`` (N, 3) commanded
-    pressures [Pa]; ``p_set`` (N, 3) regulator setpoints [Pa]; ``saturated`` (N,) actuators
-    saturated per tick; ``ctrl_state`` (N, n) controller state after the tick's update (the
-    forces of tick k used the state of row k - 1); ``q_ref``, ``qd_ref`` (N, 3),
-    ``p_ref`` (N, 3) task-space reference [m]; ``tip_meas`` (N, 3) FK of the measured q (as
-    the paper reports); ``tip_true`` (N, 3) FK of the true q.
+
+@loadable
+class TrackingResult(TimeResponse, _RunStatus):
+    """One closed-loop run: a `~softarm.results.TimeResponse` of one row per control tick.
+
+    Signals (units and meaning in `softarm.results.SIGNALS`; N <= the planned number of ticks
+    when the run stopped early): ``q``, ``qd``, ``h``, ``p`` (N, 3) true elongations [m],
+    rates [m/s], hysteresis forces [N], pressures [Pa]; ``payload_pos`` (N, 3) [m]; ``q_meas``,
+    ``qd_meas`` (N, 3) what the controller saw; ``counts`` (N, 3) encoder counts; ``p_meas``
+    (N, 3) pressure readings [Pa]; ``tau`` (N, 3) commanded forces [N]; ``p_cmd`` (N, 3)
+    commanded pressures [Pa]; ``p_set`` (N, 3) regulator setpoints [Pa]; ``saturated`` (N,)
+    actuators saturated per tick; ``ctrl_state`` (N, n) controller state after the tick's
+    update (the forces of tick k used the state of row k - 1; components
+    ``ctrl_state_names``); ``q_ref``, ``qd_ref`` (N, 3), ``p_ref`` (N, 3) task-space
+    reference [m]; ``tip_meas`` (N, 3) FK of the measured q (as the paper reports);
+    ``tip_true`` (N, 3) FK of the true q. Each is an attribute too (``res.q_meas``).
+
+    ``status`` is a `STATUS` code (0: completed); ``reason`` and ``t_stop`` say what failed
+    and when.
     """
 
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    h: np.ndarray
-    p: np.ndarray
-    payload_pos: np.ndarray
-    q_meas: np.ndarray
-    qd_meas: np.ndarray
-    counts: np.ndarray
-    p_meas: np.ndarray
-    tau: np.ndarray
-    p_cmd: np.ndarray
-    p_set: np.ndarray
-    saturated: np.ndarray
-    ctrl_state: np.ndarray
-    ctrl_state_names: tuple
-    q_ref: np.ndarray
-    qd_ref: np.ndarray
-    p_ref: np.ndarray
-    tip_meas: np.ndarray
-    tip_true: np.ndarray
-    status: int
-    meta: dict = field(default_factory=dict)
+    _done_text = STATUS[0]
+    _stop_word = "unstable"
 
     @property
-    def label(self) -> str:
-        return self.meta.get("label", "run")
+    def ctrl_state_names(self) -> tuple:
+        """Names of the controller-state columns (the components of ``ctrl_state``)."""
+        return self.components("ctrl_state") if "ctrl_state" in self else ()
 
     def raise_if_unstable(self) -> "TrackingResult":
         if not self.stable:
@@ -218,22 +194,6 @@ class TrackingResult(_RunStatus):
         """Error statistics (see `softarm.metrics.tracking_metrics`)."""
         from .metrics import tracking_metrics
         return tracking_metrics(self, transient=transient)
-
-    def to_pandas(self):
-        """One row per tick, SI-unit columns named like the experiment-log format."""
-        import pandas as pd
-
-        cols = {"t": self.t}
-        for name in ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas", "tau",
-                     "p_cmd", "p_set", "q_ref", "qd_ref", "p_ref", "tip_meas", "tip_true",
-                     "payload_pos"):
-            arr = getattr(self, name)
-            for i in range(3):
-                cols[f"{name}_{i + 1}"] = arr[:, i]
-        cols["saturated"] = self.saturated
-        for j, n in enumerate(self.ctrl_state_names):
-            cols[n] = self.ctrl_state[:, j]
-        return pd.DataFrame(cols)
 
     def to_log(self):
         """The run as an `ExperimentLog` (the rig's on-disk format, with the truth added)."""
@@ -261,6 +221,7 @@ class TrackingResult(_RunStatus):
         ``log_format="csv"``; see docs/log-format.md) and ``<label>-metrics.json``.
 
         Returns the paths written: ``log``, ``metrics`` and, for CSV, ``csv`` and ``json``.
+        (`to_npz` writes every signal losslessly, for `TimeResponse.load`.)
         """
         import json
         from pathlib import Path
@@ -281,8 +242,11 @@ class TrackingResult(_RunStatus):
         from .animate import animate
         return animate(self, out, **kw)
 
-    def plot(self, other: "TrackingResult | None" = None):
-        """The paper's tracking figure (l1, l2, l3; XY; XYZ) for this run (and `other`)."""
+    def plot(self, other: "TrackingResult | None" = None, *, signals=None):
+        """The paper's tracking figure (l1, l2, l3; XY; XYZ) for this run (and `other`);
+        with `signals`, those signals against time (`TimeResponse.plot`)."""
+        if signals is not None:
+            return TimeResponse.plot(self, signals)
         from .reports import tracking_figure
         runs = [self] if other is None else [self, other]
         return tracking_figure(runs)
@@ -408,17 +372,22 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         "wall_time_s": wall, "cpu_time_s": cpu, "status": STATUS[status],
         "compiled": isinstance(controller, CompiledController),
     }
+    signals = {
+        "q": xs[:, 0:3].copy(), "qd": xs[:, 3:6].copy(), "h": xs[:, 6:9].copy(),
+        "p": xs[:, 9:12].copy(), "q_meas": qm.copy(), "qd_meas": logs["qdm"][:k].copy(),
+        "counts": logs["counts"][:k].copy(), "p_meas": logs["pm"][:k].copy(),
+        "tau": logs["tau"][:k].copy(), "p_cmd": logs["pcmd"][:k].copy(),
+        "p_set": logs["pset"][:k].copy(), "q_ref": ref.q[:k].copy(),
+        "qd_ref": ref.qd[:k].copy(), "p_ref": ref.p[:k].copy(),
+        "tip_meas": tip_positions(model.vector, np.ascontiguousarray(qm)),
+        "tip_true": tip_positions(rig.arm.vector, np.ascontiguousarray(xs[:, 0:3])),
+        "payload_pos": xs[:, 12:15].copy(), "saturated": logs["sat"][:k].copy(),
+        "ctrl_state": logs["cs"][:k].copy()}
     return TrackingResult(
-        t=t[:k], q=xs[:, 0:3].copy(), qd=xs[:, 3:6].copy(), h=xs[:, 6:9].copy(),
-        p=xs[:, 9:12].copy(), payload_pos=xs[:, 12:15].copy(), q_meas=qm.copy(),
-        qd_meas=logs["qdm"][:k].copy(), counts=logs["counts"][:k].copy(),
-        p_meas=logs["pm"][:k].copy(), tau=logs["tau"][:k].copy(), p_cmd=logs["pcmd"][:k].copy(),
-        p_set=logs["pset"][:k].copy(), saturated=logs["sat"][:k].copy(),
-        ctrl_state=logs["cs"][:k].copy(), ctrl_state_names=tuple(controller.state_names),
-        q_ref=ref.q[:k].copy(), qd_ref=ref.qd[:k].copy(), p_ref=ref.p[:k].copy(),
-        tip_meas=tip_positions(model.vector, np.ascontiguousarray(qm)),
-        tip_true=tip_positions(rig.arm.vector, np.ascontiguousarray(xs[:, 0:3])),
-        status=int(status), meta=meta)
+        t[:k], {name: signals[name] for name in TRACKING_SIGNALS}, meta=meta,
+        status=int(status), reason=STATUS[status] if status else "",
+        t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4),
+        components={"ctrl_state": tuple(controller.state_names)})
 
 
 def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
@@ -483,24 +452,15 @@ def _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, ref, inputs,
     return 0, n
 
 
-@dataclass
-class OpenLoopResult(_RunStatus):
-    """An open-loop (pressure-programme) run on the simulated rig; arrays as in TrackingResult."""
+@loadable
+class OpenLoopResult(TimeResponse, _RunStatus):
+    """An open-loop (pressure-programme) run on the simulated rig: a
+    `~softarm.results.TimeResponse` with the signals ``q``, ``qd``, ``h``, ``p``, ``q_meas``,
+    ``qd_meas``, ``counts``, ``p_meas``, ``p_cmd``, ``p_set`` and ``tip_true`` (as in
+    `TrackingResult`)."""
 
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    h: np.ndarray
-    p: np.ndarray
-    q_meas: np.ndarray
-    qd_meas: np.ndarray
-    counts: np.ndarray
-    p_meas: np.ndarray
-    p_cmd: np.ndarray
-    p_set: np.ndarray
-    tip_true: np.ndarray
-    status: int
-    meta: dict = field(default_factory=dict)
+    _done_text = STATUS[0]
+    _stop_word = "unstable"
 
     def to_log(self, camera_xyz=None):
         """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""
@@ -571,13 +531,15 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
     xs = logs[0][:k]
     meta = {"rig": rig.to_dict(), "payload": payload.to_dict(), "dt": dt, "seed": seed,
             "substeps": substeps, "softarm_version": __version__, "status": STATUS[status]}
-    return OpenLoopResult(
-        t=t[:k].copy(), q=xs[:, 0:3].copy(), qd=xs[:, 3:6].copy(), h=xs[:, 6:9].copy(),
-        p=xs[:, 9:12].copy(), q_meas=logs[1][:k].copy(), qd_meas=logs[2][:k].copy(),
-        counts=logs[3][:k].copy(), p_meas=logs[4][:k].copy(), p_cmd=logs[5][:k].copy(),
-        p_set=logs[6][:k].copy(), tip_true=tip_positions(rig.arm.vector,
-                                                          np.ascontiguousarray(xs[:, 0:3])),
-        status=int(status), meta=meta)
+    signals = {
+        "q": xs[:, 0:3].copy(), "qd": xs[:, 3:6].copy(), "h": xs[:, 6:9].copy(),
+        "p": xs[:, 9:12].copy(), "q_meas": logs[1][:k].copy(), "qd_meas": logs[2][:k].copy(),
+        "counts": logs[3][:k].copy(), "p_meas": logs[4][:k].copy(),
+        "p_cmd": logs[5][:k].copy(), "p_set": logs[6][:k].copy(),
+        "tip_true": tip_positions(rig.arm.vector, np.ascontiguousarray(xs[:, 0:3]))}
+    return OpenLoopResult(t[:k].copy(), signals, meta=meta, status=int(status),
+                          reason=STATUS[status] if status else "",
+                          t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4))
 
 
 __all__ += ["simulate_open_loop", "OpenLoopResult"]

@@ -24,7 +24,8 @@ MAX_POSITIONAL = 12
 LAYERS = [
     ("base", ["softarm._version", "softarm._forking", "softarm._jit", "softarm._series", "softarm.indices",
               "softarm.limits", "softarm.table2", "softarm.tracker", "softarm.viewer",
-              "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.rig.protocol",
+              "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.results",
+              "softarm.rig.protocol",
               "softarm.rig.realtime"]),
     # softarm.multisection* except softarm.multisection_study (an experiment, below): the
     # first layer with a matching pattern decides, and model comes before experiments

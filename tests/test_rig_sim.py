@@ -29,6 +29,7 @@ from softarm.logs import ExperimentLog
 from softarm.payloads import Payload
 from softarm.plant import Limits, RigModel
 from softarm.references import Circle
+from softarm.results import MissingSignalError
 from softarm.rig import RigServer, StopConditions, UdpRig, run_loop, spawn_server
 from softarm.rig.base import SAFE_PRESSURE_PA, Sample, Status
 from softarm.rig.experiment import result_from_loop, run_experiment
@@ -147,7 +148,10 @@ def test_ap_run_over_udp_logs_every_tick_and_tracks_like_the_offline_simulation(
     assert res.loop.ticks_executed + res.loop.missed_ticks == 5000
     assert np.all(np.isfinite(res.q_meas)) and np.all(np.isfinite(res.tau))
     assert res.log is not None and {"q_ref_1", "tau_3", "Khat_1", "saturated"} <= set(res.log.data)
-    assert np.all(np.isnan(res.tip_true))  # the rig cannot know the truth
+    # the rig cannot know the truth: those signals are absent, and asking names them
+    assert "tip_true" not in res and "q" not in res and "tip_true_1" not in res.to_pandas()
+    with pytest.raises(MissingSignalError, match="no signal 'tip_true'.*no truth"):
+        res.tip_true
 
     sim = simulate(make_controller("ap"), "paper-rig", Circle(omega=1.0), duration=duration)
     m, ms = res.metrics(), sim.metrics()

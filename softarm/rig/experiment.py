@@ -3,9 +3,9 @@
 :func:`run_experiment` runs a controller on a rig server (``softarm rig serve --sim`` or
 firmware speaking ``docs/rig-protocol.md``) through :func:`~softarm.rig.loop.run_loop` and
 :class:`~softarm.rig.policy.TrackingPolicy`, turns the loop's log into a
-:class:`RigTrackingResult` (a :class:`~softarm.simulation.TrackingResult`, so
-:func:`softarm.metrics.tracking_metrics` and the report code take it as they take a simulated
-run) and writes, in ``out_dir``:
+:class:`RigTrackingResult` (a :class:`~softarm.simulation.TrackingResult` without the truth
+signals, so :func:`softarm.metrics.tracking_metrics` and the report code take it as they take
+a simulated run) and writes, in ``out_dir``:
 
 * what ``softarm track`` writes (:func:`softarm.reports.write_study`): ``runs/<label>.csv`` +
   ``.json`` (the loop's experiment log: every scheduled tick, timing columns and the policy's
@@ -21,7 +21,6 @@ run) and writes, in ``out_dir``:
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
 import json
@@ -40,7 +39,7 @@ from ..kinematics import tip_positions
 from ..payloads import Payload
 from ..plant import RigModel
 from ..references import Circle, TaskPath
-from ..simulation import TrackingResult
+from ..simulation import TRACKING_SIGNALS, TrackingResult
 from .base import RigError
 from .loop import InterruptGuard, LoopResult, StopConditions, run_loop
 from .policy import TrackingPolicy
@@ -72,21 +71,18 @@ BENCH_UNITS = {
 }
 
 
-def _nan(n: int, k: int = 3) -> np.ndarray:
-    return np.full((n, k), math.nan)
-
-
-@dataclasses.dataclass
 class RigTrackingResult(TrackingResult):
-    """A tracking run recorded on a rig (see :class:`~softarm.simulation.TrackingResult`).
+    """A tracking run recorded on a rig: a `~softarm.results.TimeResponse` without the truth.
 
-    Measured fields come from the loop log: ``q_meas`` (compensated encoder elongations),
-    ``qd_meas`` (the policy's velocity estimate), ``counts``, ``p_meas`` (regulator readings),
-    ``p_cmd`` (setpoints sent), ``p_set`` (setpoints the rig reports applied at that tick:
-    after its clamp, before the regulator's own quantisation), ``tau``, ``saturated``,
-    ``ctrl_state``, ``q_ref``, ``qd_ref``; ``p_ref`` = FK(q_ref) and ``tip_meas`` = FK(q_meas)
-    with the controller's model. The rig cannot report the truth: ``q``, ``qd``, ``h``, ``p``,
-    ``payload_pos`` and ``tip_true`` are NaN (and so are the ``*_true`` metrics).
+    Signals (from the loop log): ``q_meas`` (compensated encoder elongations), ``qd_meas``
+    (the policy's velocity estimate), ``counts``, ``p_meas`` (regulator readings), ``p_cmd``
+    (setpoints sent), ``p_set`` (setpoints the rig reports applied at that tick: after its
+    clamp, before the regulator's own quantisation), ``tau``, ``saturated``, ``ctrl_state``,
+    ``q_ref``, ``qd_ref``; ``p_ref`` = FK(q_ref) and ``tip_meas`` = FK(q_meas) with the
+    controller's model. The rig cannot report the truth: ``q``, ``qd``, ``h``, ``p``,
+    ``payload_pos`` and ``tip_true`` are absent (``"q" in res`` is False, ``res.q`` raises
+    `~softarm.results.MissingSignalError`), and the ``*_true`` metrics are NaN. A policy
+    wrapper that does not log its columns leaves those signals out too.
 
     ``status`` is 0 when the loop completed, 3 when it stopped on the elongation range, 4 on a
     non-finite controller output, -1 on any other safe stop; :attr:`stop_reason` says which.
@@ -103,23 +99,18 @@ class RigTrackingResult(TrackingResult):
         The loop's full result (not saved).
     """
 
-    stop_reason: str = "completed"
-    stop_detail: str = ""
-    timing: dict = dataclasses.field(default_factory=dict)
-    log: Any = None
-    loop: Any = None
+    _done_text = "completed"
+    _stop_word = "stopped"
 
-    @property
-    def stable(self) -> bool:
-        return self.stop_reason == "completed"
-
-    @property
-    def message(self) -> str:
-        if self.stable:
-            return "completed"
-        t = self.t[-1] if self.t.size else 0.0
-        return (f"stopped: {self.stop_reason}" + (f" ({self.stop_detail})" if self.stop_detail else "")
-                + f" at t = {t:.3f} s (log kept up to there)")
+    def __init__(self, t, signals, *, stop_reason: str = "completed", stop_detail: str = "",
+                 timing: dict | None = None, log: Any = None, loop: Any = None, **kw):
+        kw.setdefault("reason", stop_reason + (f" ({stop_detail})" if stop_detail else ""))
+        super().__init__(t, signals, **kw)
+        self.stop_reason = stop_reason
+        self.stop_detail = stop_detail
+        self.timing = dict(timing or {})
+        self.log = log
+        self.loop = loop
 
     def to_log(self):
         """The loop's experiment log (:class:`softarm.logs.ExperimentLog`)."""
@@ -297,32 +288,48 @@ def result_from_loop(loop: LoopResult, policy: TrackingPolicy, *, label: str = "
     cols = loop.columns
     n = int(loop.ticks_logged)
     model = policy.controller.model
+    names = tuple(policy.state_names)
+    sig: dict = {}
 
     def three(stem):
-        if f"{stem}_1" not in cols:
-            return _nan(n)
-        return np.column_stack([cols[f"{stem}_{i}"] for i in (1, 2, 3)]).astype(float)
+        # a wrapper without the policy's log columns gives a thinner result: absent, not NaN
+        if f"{stem}_1" in cols:
+            sig[stem] = np.column_stack([cols[f"{stem}_{i}"] for i in (1, 2, 3)]).astype(float)
 
     if n:
-        q_meas = np.ascontiguousarray(cols["q"], dtype=float)
-        q_ref = np.ascontiguousarray(three("q_ref"))
-        counts = np.asarray(cols["counts"], dtype=np.int64)
-        p_meas = np.asarray(cols["p_meas"], dtype=float)
-        p_cmd = np.asarray(cols["p_cmd"], dtype=float)
-        # a wrapper without the policy's log columns still gives a (thinner) result
-        saturated = np.nan_to_num(np.asarray(cols.get("saturated", np.zeros(n)), dtype=float)
-                                  ).astype(np.int64)
-        names = policy.state_names
-        cs = (np.column_stack([cols[s] for s in names]) if names and all(s in cols for s in names)
-              else np.full((n, len(names)), math.nan))
         t = np.asarray(cols["t"], dtype=float)
+        q_meas = np.ascontiguousarray(cols["q"], dtype=float)
+        sig["q_meas"] = q_meas
+        three("qd")
+        sig["counts"] = np.asarray(cols["counts"], dtype=np.int64)
+        sig["p_meas"] = np.asarray(cols["p_meas"], dtype=float)
+        three("tau")
+        sig["p_cmd"] = np.asarray(cols["p_cmd"], dtype=float)
+        three("p_applied")
+        three("q_ref")
+        three("qd_ref")
+        if "saturated" in cols:
+            sig["saturated"] = np.nan_to_num(np.asarray(cols["saturated"], dtype=float)
+                                             ).astype(np.int64)
+        if names and all(s in cols for s in names):
+            sig["ctrl_state"] = np.column_stack([cols[s] for s in names])
     else:
-        q_meas = q_ref = np.zeros((0, 3))
-        counts = np.zeros((0, 3), dtype=np.int64)
-        p_meas = p_cmd = np.zeros((0, 3))
-        saturated = np.zeros(0, dtype=np.int64)
-        cs = np.zeros((0, len(policy.state_names)))
         t = np.zeros(0)
+        q_meas = np.zeros((0, 3))
+        sig = {"q_meas": q_meas, "qd": np.zeros((0, 3)), "counts": np.zeros((0, 3), np.int64),
+               "p_meas": np.zeros((0, 3)), "tau": np.zeros((0, 3)), "p_cmd": np.zeros((0, 3)),
+               "p_applied": np.zeros((0, 3)), "q_ref": np.zeros((0, 3)),
+               "qd_ref": np.zeros((0, 3)), "saturated": np.zeros(0, dtype=np.int64),
+               "ctrl_state": np.zeros((0, len(names)))}
+    # the log's names -> the result's signals (TrackingResult's order, truth left out)
+    rename = {"qd": "qd_meas", "p_applied": "p_set"}
+    sig = {rename.get(k, k): v for k, v in sig.items()}
+    if "q_ref" in sig:
+        q_ref = np.ascontiguousarray(sig["q_ref"])
+        sig["q_ref"] = q_ref
+        sig["p_ref"] = tip_positions(model.vector, q_ref)
+    sig["tip_meas"] = tip_positions(model.vector, q_meas)
+    signals = {k: sig[k] for k in TRACKING_SIGNALS if k in sig}
     m = {
         "label": label, "source": "recorded", "controller": policy.controller.describe(),
         "path": policy.path.describe(), "duration": policy.duration, "dt": policy.dt,
@@ -332,13 +339,11 @@ def result_from_loop(loop: LoopResult, policy: TrackingPolicy, *, label: str = "
         "rig_model": policy.rig_model.name, "stale_holds": getattr(policy, "stale_holds", 0),
     }
     m.update(meta or {})
+    status = _STATUS_OF_REASON.get(loop.stop_reason, -1)
     return RigTrackingResult(
-        t=t, q=_nan(n), qd=_nan(n), h=_nan(n), p=_nan(n), payload_pos=_nan(n),
-        q_meas=q_meas, qd_meas=three("qd"), counts=counts, p_meas=p_meas, tau=three("tau"),
-        p_cmd=p_cmd, p_set=three("p_applied"), saturated=saturated, ctrl_state=cs,
-        ctrl_state_names=tuple(policy.state_names), q_ref=q_ref, qd_ref=three("qd_ref"),
-        p_ref=tip_positions(model.vector, q_ref), tip_meas=tip_positions(model.vector, q_meas),
-        tip_true=_nan(n), status=_STATUS_OF_REASON.get(loop.stop_reason, -1), meta=m,
+        t, signals, meta=m, status=status,
+        t_stop=None if status == 0 else (float(t[-1]) if t.size else 0.0),
+        components={"ctrl_state": names} if "ctrl_state" in signals else None,
         stop_reason=loop.stop_reason, stop_detail=loop.stop_detail, timing=timing_summary(loop),
         log=loop.log, loop=loop,
     )
