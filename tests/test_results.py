@@ -1,0 +1,289 @@
+"""The one time-response type (`softarm.results.TimeResponse`): named signals with units, the
+signal registry, absent signals (a rig run has no truth), tables, archives, figures, and that
+every former result class is now this type."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from softarm.controllers import make_controller
+from softarm.metrics import error_series
+from softarm.multisection_sim import MultiSectionRun
+from softarm.multisection_study import MSResult, MSScenario
+from softarm.references import Circle
+from softarm.results import SIGNALS, MissingSignalError, Signal, TimeResponse, stop_time
+from softarm.rig.experiment import RigTrackingResult, result_from_loop
+from softarm.rig.loop import LoopResult
+from softarm.rig.policy import TrackingPolicy
+from softarm.rig.realtime import RealtimeStatus
+from softarm.simulation import (STATUS, TRACKING_SIGNALS, OpenLoopResult, TrackingResult,
+                                simulate, simulate_open_loop)
+
+DURATION = 4.0    # s: one second of statistics after the 2 s ramp + 1 s settling
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate(make_controller("ap"), "paper-rig", Circle(omega=1.0), duration=DURATION)
+
+
+def _loop_of(sim, stop_reason="completed", stop_detail="") -> LoopResult:
+    """A rig loop's result whose columns are what the simulated run measured (as the loop logs
+    them: groups q, counts, p_meas, p_cmd (N, 3); the policy's columns one by one)."""
+    cols = {"t": sim.t, "q": sim.q_meas, "counts": sim.counts, "p_meas": sim.p_meas,
+            "p_cmd": sim.p_cmd, "saturated": sim.saturated.astype(float)}
+    for stem, arr in (("q_ref", sim.q_ref), ("qd_ref", sim.qd_ref), ("qd", sim.qd_meas),
+                      ("tau", sim.tau), ("p_applied", sim.p_set)):
+        for i in range(3):
+            cols[f"{stem}_{i + 1}"] = arr[:, i]
+    for j, name in enumerate(sim.ctrl_state_names):
+        cols[name] = sim.ctrl_state[:, j]
+    stats = {"p50": 1.0, "p99": 2.0, "max": 3.0, "n": sim.t.size}
+    n = sim.t.size
+    return LoopResult(stop_reason, stop_detail, 1000.0, n, n, n, 0, 0, 0, 0, 1.0, stats, stats,
+                      stats, stats, stats, stats, {}, RealtimeStatus(), cols)
+
+
+@pytest.fixture(scope="module")
+def rig(sim):
+    policy = TrackingPolicy(make_controller("ap"), Circle(omega=1.0), "paper-rig",
+                            duration=DURATION)
+    return result_from_loop(_loop_of(sim), policy, label="AP-F-1")
+
+
+# --------------------------------------------------------------------------- the registry
+def test_the_registry_gives_every_signal_a_unit_and_a_description():
+    for name, s in SIGNALS.items():
+        assert s.name == name and isinstance(s.unit, str) and s.description, name
+    units = {n: s.unit for n, s in SIGNALS.items()}
+    assert units["t"] == "s"
+    assert {n for n in ("q", "q_meas", "q_ref", "p_ref", "tip_meas", "tip_true",
+                        "payload_pos")} == {n for n, u in units.items() if u == "m"}
+    assert {n for n, u in units.items() if u == "Pa"} == {"p", "p_meas", "p_cmd", "p_set"}
+    assert {n for n, u in units.items() if u == "N"} == {"h", "tau"}
+    assert {n for n, u in units.items() if u == "m/s"} == {"qd", "qd_meas", "qd_ref"}
+    # only the plant's state is truth: what a rig run cannot have
+    assert {n for n, s in SIGNALS.items() if s.truth} == {"q", "qd", "h", "p", "payload_pos",
+                                                         "tip_true"}
+
+
+def test_a_simulated_run_names_and_describes_its_signals(sim):
+    assert sim.signal_names == TRACKING_SIGNALS
+    assert sim.units == {"t": "s", **{n: SIGNALS[n].unit for n in TRACKING_SIGNALS}}
+    assert sim.unit("p_cmd") == "Pa" and sim.info("tau").description == SIGNALS["tau"].description
+    assert sim.columns("q") == ["q_1", "q_2", "q_3"] and sim.columns("saturated") == ["saturated"]
+    names = sim.ctrl_state_names
+    assert names == ("Khat_1", "Khat_2", "Khat_3", "Dhat_1", "Dhat_2", "Dhat_3")
+    assert sim.components("ctrl_state") == names and sim.columns("ctrl_state") == list(names)
+    # one array, three ways to reach it
+    assert sim.q_meas is sim["q_meas"] is sim.signals["q_meas"]
+    assert sim["t"] is sim.t and "t" in sim and len(sim) == sim.t.size == 4000
+    assert "p_cmd (4000, 3) [Pa]" in sim.describe()
+
+
+# --------------------------------------------------------------------------- absent signals
+def test_a_missing_signal_names_itself_and_lists_the_ones_there_are():
+    r = TimeResponse(np.arange(3) * 1e-3, {"q_meas": np.zeros((3, 3))}, meta={"label": "x"})
+    assert "q" not in r and "q_meas" in r and r.get("q") is None
+    with pytest.raises(KeyError) as exc:
+        r["q"]
+    msg = str(exc.value)
+    assert isinstance(exc.value, MissingSignalError) and exc.value.signal == "q"
+    assert "run 'x' has no signal 'q'" in msg and "(true actuator elongations (plant state) [m])" in msg
+    assert msg.endswith("its signals: t, q_meas")
+    # attribute access: the same error, an AttributeError too (getattr's default works)
+    with pytest.raises(AttributeError, match="no signal 'tip_true'.*no truth"):
+        r.tip_true
+    assert getattr(r, "tip_true", None) is None and not hasattr(r, "payload_pos")
+    # a name that is no signal at all is a plain AttributeError
+    with pytest.raises(AttributeError) as exc:
+        r.not_a_thing
+    assert not isinstance(exc.value, MissingSignalError)
+
+
+def test_bad_signals_are_refused_with_their_name():
+    t = np.arange(4) * 1e-3
+    with pytest.raises(ValueError, match=r"signal 'q_meas' must have shape \(4,\)"):
+        TimeResponse(t, {"q_meas": np.zeros((5, 3))})
+    with pytest.raises(ValueError, match="signal 'voltage' is not described"):
+        TimeResponse(t, {"voltage": np.zeros(4)})
+    with pytest.raises(ValueError, match="'q_meas' has 2 columns but 3 component names"):
+        TimeResponse(t, {"q_meas": np.zeros((4, 2))})
+    # a signal of its own, described where it is made
+    r = TimeResponse(t, {"voltage": np.ones(4)},
+                     registry={"voltage": Signal("voltage", "V", "valve drive", ())})
+    assert r.unit("voltage") == "V" and r.to_pandas().attrs["units"]["voltage"] == "V"
+    # setting a signal checks it the same way
+    r.voltage = np.zeros(4)
+    assert np.all(r["voltage"] == 0.0)
+    with pytest.raises(ValueError, match="'voltage' must have shape"):
+        r.voltage = np.zeros(3)
+
+
+def test_a_rig_run_has_no_truth_and_the_measured_metrics_of_the_same_data(sim, rig):
+    assert isinstance(rig, RigTrackingResult) and rig.stable and rig.message == "completed"
+    for name in ("q", "qd", "h", "p", "payload_pos", "tip_true"):
+        assert name not in rig
+        with pytest.raises(MissingSignalError, match=f"no signal '{name}'"):
+            rig[name]
+    assert rig.signal_names == tuple(n for n in TRACKING_SIGNALS if not SIGNALS[n].truth)
+    # the measured signals are the ones the loop logged
+    for name in ("q_meas", "qd_meas", "counts", "p_meas", "tau", "p_cmd", "p_set", "q_ref",
+                 "qd_ref", "saturated", "ctrl_state"):
+        np.testing.assert_array_equal(rig[name], sim[name], err_msg=name)
+    assert rig.ctrl_state_names == sim.ctrl_state_names
+    np.testing.assert_array_equal(rig.tip_meas, sim.tip_meas)   # FK of q_meas, the model's
+    # p_ref is FK(q_ref) on the rig (the host has only q_ref): the path's point to IK accuracy
+    np.testing.assert_allclose(rig.p_ref, sim.p_ref, atol=1e-9)
+    assert set(error_series(rig)) == {"actuator", "task"}
+    assert set(error_series(sim)) == {"actuator", "task", "task_true", "actuator_true"}
+    m, ms = rig.metrics(), sim.metrics()
+    assert m.keys() == ms.keys() and m["samples"] == ms["samples"] == 1000
+    assert m["mean_actuator_mm"] == ms["mean_actuator_mm"]
+    assert m["mean_task_mm"] == pytest.approx(ms["mean_task_mm"], abs=1e-6)
+    assert m["saturated_ticks"] == ms["saturated_ticks"]
+    # what a rig cannot know is reported as not known, not as a number
+    assert all(math.isnan(m[k]) for k in m if "_true_" in k)
+    assert not math.isnan(ms["mean_task_true_mm"])
+    cols = rig.to_pandas().columns
+    assert "q_1" not in cols and "tip_true_1" not in cols and "q_meas_1" in cols
+
+
+def test_the_consumers_of_a_rig_run_handle_its_missing_truth(rig, tmp_path):
+    from softarm.animate import Scene
+    from softarm.reports import tracking_figure
+
+    scene = Scene.from_result(rig)
+    assert scene.payload_pos is None and scene.source == "recorded"
+    np.testing.assert_array_equal(scene.q, rig.q_meas)
+    assert isinstance(tracking_figure([rig]), Figure)
+    out = rig.save(tmp_path)                               # metrics without a log (no loop log)
+    metrics = json.loads(out["metrics"].read_text())
+    assert metrics["mean_task_true_mm"] is None and metrics["mean_task_mm"] > 0
+
+
+def test_a_rig_stop_is_the_status_of_the_response(sim):
+    policy = TrackingPolicy(make_controller("ap"), Circle(omega=1.0), "paper-rig",
+                            duration=DURATION)
+    r = result_from_loop(_loop_of(sim, "elongation_range", "q_2 = 0.2 m"), policy)
+    assert (r.status, r.stable, r.t_stop) == (3, False, sim.t[-1])
+    assert r.reason == "elongation_range (q_2 = 0.2 m)"
+    assert r.message == ("stopped: elongation_range (q_2 = 0.2 m) at t = 3.999 s "
+                         "(log kept up to there)")
+
+
+def test_a_diverged_run_keeps_its_reason_and_time():
+    t = np.arange(5) * 1e-3
+    r = TrackingResult(t, {"q_meas": np.zeros((5, 3))}, meta={"dt": 1e-3}, status=2,
+                       reason=STATUS[2], t_stop=stop_time(t, 2, 1e-3))
+    assert not r.stable and r.t_stop == pytest.approx(5e-3)
+    assert r.message == f"unstable: {STATUS[2]} at t = 0.005 s (log kept up to there)"
+    # a non-finite controller output is found at the last logged tick itself
+    assert stop_time(t, 4, 1e-3, at_last_tick=True) == pytest.approx(4e-3)
+    assert stop_time(t, 0, 1e-3) is None
+    ok = TrackingResult(t, {}, status=0, reason="ignored", t_stop=1.0)
+    assert ok.stable and ok.reason == "" and ok.t_stop is None and ok.message == STATUS[0]
+
+
+# --------------------------------------------------------------------------- table, file, figure
+def test_to_pandas_has_one_column_per_component_and_their_units(sim):
+    df = sim.to_pandas()
+    expected = ["t"]
+    for name in TRACKING_SIGNALS[:-2]:
+        expected += [f"{name}_{i}" for i in (1, 2, 3)]
+    expected += ["saturated", *sim.ctrl_state_names]
+    assert list(df.columns) == expected and len(df) == sim.t.size
+    np.testing.assert_array_equal(df["p_cmd_2"], sim.p_cmd[:, 1])
+    np.testing.assert_array_equal(df["Dhat_3"], sim.ctrl_state[:, 5])
+    units = df.attrs["units"]
+    assert set(units) == set(df.columns)
+    assert (units["t"], units["p_cmd_2"], units["q_1"], units["tau_3"], units["saturated"],
+            units["Khat_1"]) == ("s", "Pa", "m", "N", "", "mixed")
+    assert df.attrs["signals"]["Khat_1"] == "ctrl_state" and df.attrs["signals"]["q_2"] == "q"
+
+
+def test_save_and_load_round_trip_every_signal(sim, rig, tmp_path):
+    path = sim.to_npz(tmp_path / "run")
+    assert path.name == "run.npz"
+    back = TimeResponse.load(path)
+    assert type(back) is TrackingResult
+    assert back.signal_names == sim.signal_names
+    for name in sim.signal_names:
+        assert back[name].dtype == sim[name].dtype, name
+        np.testing.assert_array_equal(back[name], sim[name], err_msg=name)
+    np.testing.assert_array_equal(back.t, sim.t)
+    assert back.ctrl_state_names == sim.ctrl_state_names
+    assert (back.status, back.message, back.label) == (sim.status, sim.message, sim.label)
+    assert back.meta["controller"] == json.loads(json.dumps(sim.meta["controller"]))
+    assert back.metrics() == sim.metrics()
+    # the base class's save writes the same archive; a rig run comes back without its loop
+    rpath = rig.save(tmp_path / "rig-npz")
+    assert set(rpath) == {"metrics", "timing"}             # a rig run's own files
+    plain = TimeResponse(sim.t, {"p_cmd": sim.p_cmd}, meta={"label": "p"}, status=1,
+                         reason="why", t_stop=0.5)
+    out = plain.save(tmp_path / "plain")
+    again = TimeResponse.load(out["npz"])
+    assert type(again) is TimeResponse and (again.status, again.reason, again.t_stop) == (1, "why", 0.5)
+    r2 = TimeResponse.load(rig.to_npz(tmp_path / "rig.npz"))
+    assert type(r2) is TrackingResult and "q" not in r2
+    np.testing.assert_array_equal(r2.q_meas, rig.q_meas)
+    with pytest.raises(ValueError, match="holds a TimeResponse, not a TrackingResult"):
+        TrackingResult.load(out["npz"])
+    np.savez(tmp_path / "other.npz", t=sim.t)
+    with pytest.raises(ValueError, match="not a softarm time-response archive"):
+        TimeResponse.load(tmp_path / "other.npz")
+
+
+def test_plot_returns_a_figure_with_the_units(sim):
+    fig = TimeResponse.plot(sim, ["q_meas", "p_cmd", "saturated"])
+    assert isinstance(fig, Figure) and len(fig.axes) == 3
+    assert [ax.get_ylabel() for ax in fig.axes] == ["q_meas [m]", "p_cmd [Pa]", "saturated"]
+    assert len(fig.axes[1].lines) == 3
+    assert isinstance(sim.plot(), Figure)                               # the paper's figure
+    assert len(sim.plot(signals=["tau"]).axes) == 1
+    with pytest.raises(MissingSignalError, match="no signal 'h'"):
+        TimeResponse(sim.t, {"tau": sim.tau}).plot(["h"])
+
+
+# --------------------------------------------------------------------------- one type
+def _ms_result(status="done") -> MSResult:
+    k, m = 5, 6
+    rng = np.random.default_rng(0)
+    run = MultiSectionRun(
+        t=np.arange(k) * 1e-3, q=rng.random((k, m)), q_measured=rng.random((k, m)),
+        q_ref=rng.random((k, m)), tip=rng.random((k, 3)), tip_ref=rng.random((k, 3)),
+        tau=rng.random((k, m)), p_cmd=np.array([[5e3, 1e5, 2e5, 3e5, 4e5, 5e5]] * k),
+        p_measured=rng.random((k, m)), saturated=2 * k, status=status, loop_cpu_s=0.0,
+        loop_wall_s=0.0, meta={"dt": 1e-3, "controller": {"p_range": [5e3, 5e5]}})
+    return MSResult(MSScenario("ap", "circle", 1.0, 0.0), run, rng.random((k, 3)), 0, {})
+
+
+def test_every_former_result_class_is_the_one_type(sim, rig):
+    for cls in (TrackingResult, OpenLoopResult, RigTrackingResult, MSResult):
+        assert issubclass(cls, TimeResponse), cls
+    assert isinstance(sim, TimeResponse) and isinstance(rig, TimeResponse)
+    ol = simulate_open_loop("paper-rig", np.arange(50) * 1e-3, np.full((50, 3), 6e4))
+    assert isinstance(ol, TimeResponse) and ol.stable and ol.unit("p_set") == "Pa"
+    assert "tau" not in ol and ol.columns("tip_true") == ["tip_true_1", "tip_true_2",
+                                                          "tip_true_3"]
+    ms = _ms_result()
+    assert isinstance(ms, TimeResponse) and ms.stable and ms.label == "AP-C-F-1"
+    assert ms.columns("q_meas") == [f"q_meas_s{j}_{i}" for j in (1, 2) for i in (1, 2, 3)]
+    np.testing.assert_array_equal(ms.q_meas, ms.run.q_measured)
+    np.testing.assert_array_equal(ms.p_ref, ms.run.tip_ref)
+    # commands at a bound of the pressure range, per tick (5 kPa and 500 kPa here)
+    np.testing.assert_array_equal(ms.saturated, [2] * 5)
+    assert np.all(ms.saturated_ticks())
+    assert ms.to_pandas().attrs["units"]["p_cmd_s2_3"] == "Pa"
+    # a dataclass still: replace rebuilds the signals of the new fields
+    other = dataclasses.replace(ms, tip_meas=np.zeros((5, 3)))
+    assert np.all(other["tip_meas"] == 0.0) and other.rig == {}
+    bad = _ms_result("left the elongation range")
+    assert (bad.stable, bad.status, bad.message) == (False, 1, "left the elongation range")
+    assert bad.t_stop == pytest.approx(5e-3)
