@@ -10,7 +10,8 @@ from ._version import __version__
 __all__ = ["Arm", "MultiSectionArm", "MultiSectionPDFL", "MultiSectionAP", "MultiSectionRig",
            "simulate_multisection", "FigureEight3D", "study_multisection", "__version__",
            "paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
-           "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model"]
+           "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model",
+           "TimeResponse", "MissingSignalError"]
 
 #: the Python API (`softarm.api`), one function per command, imported on first use so that
 #: ``import softarm`` stays cheap
@@ -22,7 +23,8 @@ _LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection",
          "MultiSectionPDFL": ".controllers", "MultiSectionAP": ".controllers",
          "MultiSectionRig": ".multisection_sim", "simulate_multisection": ".multisection_sim",
          "FigureEight3D": ".multisection_references",
-         "study_multisection": ".multisection_study"}
+         "study_multisection": ".multisection_study",
+         "TimeResponse": ".results", "MissingSignalError": ".results"}
 
 
 def __getattr__(name: str):

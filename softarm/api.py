@@ -40,11 +40,13 @@ from typing import Any, Callable
 import numpy as np
 
 from .limits import MAX_DURATION_S, MAX_EXCITE_SAMPLES, TRANSIENT_S
+from .results import MissingSignalError, TimeResponse
 
 __all__ = ["paper", "track", "excite", "identify", "validate_kinematics", "run_robustness",
            "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model", "StudyResult",
            "TrackResult", "ExcitationResult", "KinematicsResult", "RigRunResult",
-           "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES", "SIGNALS"]
+           "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES", "SIGNALS", "TimeResponse",
+           "MissingSignalError"]
 
 #: excitation signals: the command's name -> `softarm.excitation.Programme` kind
 SIGNALS = {"chirp": "chirp", "multisine": "multisine", "steps": "step_train"}

@@ -146,11 +146,6 @@ def _closed_loop(plant, valves, sens, alpha, ctrl, cfg, ref, inputs, x, cstate, 
     return 0, n
 
 
-class _RunStatus:
-    """Kept for code that named it: the status fields now live on `TimeResponse`
-    (``stable``, ``reason``, ``t_stop``, ``message``)."""
-
-
 #: the signals of a simulated tracking run, in the order of its table (`to_pandas`)
 TRACKING_SIGNALS = ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas", "tau",
                     "p_cmd", "p_set", "q_ref", "qd_ref", "p_ref", "tip_meas", "tip_true",
@@ -158,7 +153,7 @@ TRACKING_SIGNALS = ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas"
 
 
 @loadable
-class TrackingResult(TimeResponse, _RunStatus):
+class TrackingResult(TimeResponse):
     """One closed-loop run: a `~softarm.results.TimeResponse` of one row per control tick.
 
     Signals (units and meaning in `softarm.results.SIGNALS`; N <= the planned number of ticks
@@ -453,7 +448,7 @@ def _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, ref, inputs,
 
 
 @loadable
-class OpenLoopResult(TimeResponse, _RunStatus):
+class OpenLoopResult(TimeResponse):
     """An open-loop (pressure-programme) run on the simulated rig: a
     `~softarm.results.TimeResponse` with the signals ``q``, ``qd``, ``h``, ``p``, ``q_meas``,
     ``qd_meas``, ``counts``, ``p_meas``, ``p_cmd``, ``p_set`` and ``tip_true`` (as in
