@@ -234,6 +234,12 @@ class MSResult(TimeResponse):
     def n_sections(self) -> int:
         return self.run.q.shape[1] // 3
 
+    def replace(self, **changes) -> "MSResult":
+        """A copy with some of the dataclass fields replaced (`dataclasses.replace`: the
+        signals are built from `run` and `tip_meas`)."""
+        import dataclasses
+        return dataclasses.replace(self, **changes)
+
     def errors(self) -> dict:
         """Per-sample L2 errors [m], (K,) each: ``task`` (FK of the measured q), ``task_true``
         (the rig's tip) and ``actuator`` (norm of the 3N elongation errors, measured q)."""

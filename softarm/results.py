@@ -318,6 +318,52 @@ class TimeResponse:
                          f": {s.description}")
         return "\n".join(lines)
 
+    def replace(self, **changes) -> "TimeResponse":
+        """A copy with some signals (by name), ``t``, ``meta``, ``status``, ``reason`` or
+        ``t_stop`` replaced (as `dataclasses.replace`: arrays not replaced are shared).
+
+        A new nonzero ``status`` without a ``reason`` takes the class's text of that status
+        (`TrackingResult`: `softarm.simulation.STATUS`) and, without ``t_stop``, the last
+        sample's time.
+        """
+        import copy
+
+        new = copy.copy(self)
+        for name in ("_signals", "_components", "_registry"):
+            object.__setattr__(new, name, dict(getattr(self, name)))
+        object.__setattr__(new, "meta", dict(self.meta))
+        if "t" in changes:
+            object.__setattr__(new, "t", np.asarray(changes.pop("t")))
+        status = changes.pop("status", None)
+        reason = changes.pop("reason", None)
+        t_stop = changes.pop("t_stop", None)
+        if "meta" in changes:
+            object.__setattr__(new, "meta", dict(changes.pop("meta") or {}))
+        for name, value in changes.items():
+            if name not in new._signals and name not in SIGNALS:
+                raise TypeError(f"replace() got {name!r}: not a signal of {type(self).__name__} "
+                                f"nor t, meta, status, reason, t_stop")
+            new._put(name, value)
+        for name, a in new._signals.items():
+            if a.shape[0] != new.t.size:
+                raise ValueError(f"signal {name!r} has {a.shape[0]} samples, t {new.t.size}")
+        if status is not None:
+            object.__setattr__(new, "status", int(status))
+            if new.status and reason is None:
+                reason = new._status_text(new.status)
+            if new.status and t_stop is None:
+                t_stop = float(new.t[-1]) if new.t.size else 0.0
+        if reason is not None:
+            object.__setattr__(new, "reason", str(reason) if new.status else "")
+        if t_stop is not None or new.status == 0:
+            object.__setattr__(new, "t_stop", None if new.status == 0 or t_stop is None
+                               else float(t_stop))
+        return new
+
+    def _status_text(self, status: int) -> str:
+        """The reason a run of this class stopped with `status` (none known here)."""
+        return f"status {status}"
+
     # ---- how the run ended -----------------------------------------------------------------
     @property
     def stable(self) -> bool:

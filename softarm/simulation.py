@@ -175,6 +175,9 @@ class TrackingResult(TimeResponse):
     _done_text = STATUS[0]
     _stop_word = "unstable"
 
+    def _status_text(self, status: int) -> str:
+        return STATUS.get(status, f"status {status}")
+
     @property
     def ctrl_state_names(self) -> tuple:
         """Names of the controller-state columns (the components of ``ctrl_state``)."""
@@ -456,6 +459,9 @@ class OpenLoopResult(TimeResponse):
 
     _done_text = STATUS[0]
     _stop_word = "unstable"
+
+    def _status_text(self, status: int) -> str:
+        return STATUS.get(status, f"status {status}")
 
     def to_log(self, camera_xyz=None):
         """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""

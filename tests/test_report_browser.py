@@ -6,7 +6,6 @@ missing); Playwright drives it and never downloads a browser of its own.
 
 import base64
 import contextlib
-import dataclasses
 import os
 import shutil
 
@@ -90,7 +89,7 @@ def test_viewer_data_is_the_kinematics_decimated(study):
 def test_viewer_data_stays_small_for_long_runs(study):
     results, _ = study
     # a 20 s run is decimated to VIEWER_MAX_FRAMES frames, not 20 x 30
-    long = dataclasses.replace(results[0], t=results[0].t * 5.0)
+    long = results[0].replace(t=results[0].t * 5.0)
     group = viewer_data([long])["groups"][0]
     assert group["runs"][0]["n"] == VIEWER_MAX_FRAMES
     assert group["step"] == pytest.approx(20.0 / (VIEWER_MAX_FRAMES - 1), rel=1e-3)

@@ -1,6 +1,5 @@
 """Figures: min/max decimation keeps every peak; the tracking figure draws decimated traces."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -48,7 +47,7 @@ def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
     assert run.t.size > 2 * PLOT_BINS        # long enough to be decimated
     q = run.q_meas.copy()
     q[2_345, 0] = 0.5                        # a 1 ms spike to 500 mm
-    run = dataclasses.replace(run, q_meas=q)
+    run = run.replace(q_meas=q)
     fig = tracking_figure([run])
     ax = fig.axes[0]
     lines = [ln for ln in ax.get_lines() if ln.get_label() == "AP"]
@@ -119,7 +118,7 @@ def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
     wild = runs[("pdfl", 3.0)]
     q = wild.q_meas.copy()
     q[-200:] *= 40.0                                   # diverging: limits 40x larger
-    wild = dataclasses.replace(wild, q_meas=q, status=3)
+    wild = wild.replace(q_meas=q, status=3)
     groups = [[runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)], wild],
               [runs[("ap", 1.0)], runs[("pdfl", 1.0)]], [runs[("ap", 3.0)]]]
     for g in groups:

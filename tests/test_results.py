@@ -287,3 +287,22 @@ def test_every_former_result_class_is_the_one_type(sim, rig):
     bad = _ms_result("left the elongation range")
     assert (bad.stable, bad.status, bad.message) == (False, 1, "left the elongation range")
     assert bad.t_stop == pytest.approx(5e-3)
+
+
+def test_replace_makes_a_copy_with_signals_and_status_changed(sim):
+    q = sim.q_meas.copy()
+    q[10, 0] = 0.5
+    other = sim.replace(q_meas=q, status=3)
+    assert other.q_meas[10, 0] == 0.5 and sim.q_meas[10, 0] != 0.5     # the original is kept
+    assert other.p_cmd is sim.p_cmd                                     # the rest is shared
+    assert type(other) is TrackingResult and sim.stable and not other.stable
+    assert other.reason == STATUS[3] and other.t_stop == sim.t[-1]
+    assert other.message.startswith(f"unstable: {STATUS[3]} at t = 3.999 s")
+    slow = sim.replace(t=sim.t * 5.0)
+    assert slow.t[-1] == pytest.approx(5 * sim.t[-1]) and slow.q_meas is sim.q_meas
+    with pytest.raises(TypeError, match="'colour': not a signal"):
+        sim.replace(colour=1)
+    with pytest.raises(ValueError, match="has 4000 samples, t 3"):
+        sim.replace(t=sim.t[:3])
+    ms = _ms_result()
+    assert ms.replace(seed=3).seed == 3
