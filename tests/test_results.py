@@ -306,3 +306,15 @@ def test_replace_makes_a_copy_with_signals_and_status_changed(sim):
         sim.replace(t=sim.t[:3])
     ms = _ms_result()
     assert ms.replace(seed=3).seed == 3
+
+
+def test_a_rig_run_of_a_controller_without_state_has_an_empty_state_signal():
+    sim = simulate(make_controller("pdfl"), "paper-rig", Circle(omega=1.0), duration=0.2)
+    policy = TrackingPolicy(make_controller("pdfl"), Circle(omega=1.0), "paper-rig",
+                            duration=0.2)
+    r = result_from_loop(_loop_of(sim), policy, label="PDFL-F-1")
+    assert r.ctrl_state.shape == sim.ctrl_state.shape == (200, 0)
+    truth = {f"{n}_{i}" for n in ("q", "qd", "h", "p", "payload_pos", "tip_true")
+             for i in (1, 2, 3)}
+    assert list(r.to_pandas().columns) == [c for c in sim.to_pandas().columns
+                                           if c not in truth]

@@ -311,8 +311,9 @@ def result_from_loop(loop: LoopResult, policy: TrackingPolicy, *, label: str = "
         if "saturated" in cols:
             sig["saturated"] = np.nan_to_num(np.asarray(cols["saturated"], dtype=float)
                                              ).astype(np.int64)
-        if names and all(s in cols for s in names):
-            sig["ctrl_state"] = np.column_stack([cols[s] for s in names])
+        if all(s in cols for s in names):      # PDFL: no state, an (N, 0) signal
+            sig["ctrl_state"] = (np.column_stack([cols[s] for s in names]) if names
+                                 else np.zeros((n, 0)))
     else:
         t = np.zeros(0)
         q_meas = np.zeros((0, 3))
