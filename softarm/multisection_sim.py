@@ -71,8 +71,8 @@ import numpy as np
 
 from ._jit import hot
 from .actuation import R_TAU, Regulator, force_to_pressure, regulator_setpoint
-from .controllers.multisection import (_MultiSectionController, controller_step_n,
-                                       ctrl_workspace_n)
+from .controllers._kernels import controller_step_n, ctrl_workspace_n
+from .controllers.multisection import _MultiSectionController
 from .indices import P_AEFF, P_G
 from .kinematics import point_jacobian_into, shape_scalars, z_of_q
 from .multisection import MultiSectionArm

@@ -10,7 +10,7 @@ N_PARAMS) stacked `Arm.vector` rows), as `numba` inline kernels that take the mo
 already evaluated: `pdfl_law` (Eq. 12), `ap_errors` (Eqs. 13-14), `ap_law` (Eqs. 15-17). A
 one-section arm is N = 1: `pdfl_step` and `ap_step` evaluate M, G and C of the one-section
 model in closed form (`softarm.dynamics`) and run these same laws on ``model`` viewed as one
-row; `multisection.pdfl_step_n` and `multisection.ap_step_n` evaluate the coupled N-section
+row; `_kernels.pdfl_step_n` and `_kernels.ap_step_n` evaluate the coupled N-section
 terms (`softarm.multisection_dynamics`, bit for bit `Arm`'s for N = 1) and run them too. All
 kernels are `softarm._jit.hot` or `inline` (allocation-free, in the tick).
 """
