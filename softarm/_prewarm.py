@@ -2,17 +2,29 @@
 
 With an empty numba cache (a fresh install), `softarm track` spends most of its time
 compiling, one kernel after the other: the static equilibrium and the reference's inverse
-kinematics (~8 s of CPU), then the closed loop (~13 s). The closed loop does not depend on
+kinematics (~7 s of CPU), then the closed loop (~13 s). The closed loop does not depend on
 the others' results, so `compile_in_parallel` starts a second Python process that compiles
-it (into numba's on-disk cache) while this process compiles the set-up kernels, then waits
-for it; the run itself then loads the closed loop from the cache. Wall time falls by the
-shorter of the two parts (~5 s on the 2-core development machine) for ~3 s more CPU (the
-kernels both parts call are compiled twice).
+it into numba's on-disk cache while this process compiles the rest, then waits for it; the
+run itself then loads the closed loop from the cache.
+
+The work is split so that the two processes finish together (numba caches every kernel on
+its own, and a kernel that calls one finds it in the cache once the other process has
+saved it):
+
+- the helper compiles the plant's RK4 step (the bigger half of the loop's callees), then the
+  loop itself;
+- this process first compiles the controller kernel (`controller_step`) with the very
+  signature the loop calls it with, which is on disk long before the helper's loop reaches
+  it, then the command's own set-up (loading the rig solves a static equilibrium), then the
+  set-up kernels of `simulate` (`_compile_setup`), then imports what the outputs need.
+
+The helper builds the loop's arguments without solving an equilibrium (a rig's vectors
+have the same numba types whatever their values), so that nothing is compiled in both.
 
 Nothing happens when the closed loop is cached already (every run after the first), on a
 single core, or when numba's cache is off; if the helper fails, this process compiles as it
-always did. The helper compiles the signature `softarm.simulation.simulate` calls (checked by
-tests/test_prewarm.py: the run after it adds no second signature).
+always did. The helper and this process compile the signatures `softarm.simulation.simulate`
+calls (checked by tests/test_prewarm.py: a run after them adds no second signature).
 """
 
 from __future__ import annotations
@@ -79,6 +91,9 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
         except OSError:
             helper = None
     try:
+        if helper is not None:
+            # the helper's loop finds it in the cache (it compiles the RK4 step first)
+            _compile_controller(controller, payload_mode)
         yield helper is not None
         if helper is not None:
             _compile_setup(controller, payload_mode)
@@ -102,12 +117,20 @@ def _usable_cores() -> int:
 
 
 def _scenario(controller: str, payload_mode: str):
+    """A rig, controller and payload whose kernel arguments have a run's numba types.
+
+    The rig is built directly, not read from a preset: reading one checks that the rig has a
+    static equilibrium, and solving it compiles the equilibrium kernel (~4 s of CPU), which
+    the command compiles anyway in the other process. The values do not matter, the types
+    do (all float64 vectors).
+    """
     from .controllers import make_controller
+    from .parameters import Arm
     from .payloads import Payload
     from .plant import RigModel
 
-    rig = RigModel.preset("paper-rig")
-    ctrl = make_controller(controller, RigModel.preset("nominal").arm)
+    rig = RigModel(arm=Arm.paper(), name="prewarm")
+    ctrl = make_controller(controller, Arm.paper())
     pay = {"none": Payload.none(), "rigid": Payload.rigid(0.2)}.get(payload_mode,
                                                                      Payload.loose(0.2))
     return rig, ctrl, pay
@@ -118,12 +141,13 @@ def _compile_setup(controller: str, payload_mode: str) -> None:
     equilibrium, the encoder model, the reference (inverse kinematics, FK) and the valves."""
     import numpy as np
 
-    from .plant import initial_state
+    from .plant import RigModel, initial_state
     from .references import Circle, actuator_reference
     from .simulation import first_measurement
     from .tick import make_valves
 
-    rig, ctrl, pay = _scenario(controller, payload_mode)
+    _, ctrl, pay = _scenario(controller, payload_mode)
+    rig = RigModel.preset("paper-rig")      # the command's rig loading compiled its kernels
     p0 = np.full(3, max(ctrl.p_range[0], rig.regulator.p_min))
     x = initial_state(rig, pay, p0)
     t = np.arange(4) * 1e-3
@@ -164,8 +188,52 @@ def _closed_loop_args(controller: str, payload_mode: str) -> tuple:
             _new_log(n, cstate.size), _loop_work())
 
 
+def _signature(args) -> tuple:
+    """The numba argument types of a call with `args` (a dispatcher's key for its overloads)."""
+    import numba
+
+    return tuple(numba.typeof(a) for a in args)
+
+
+def _controller_step_args(loop_args: tuple) -> tuple:
+    """Arguments of `controller_step` of the types `_closed_loop` passes it (`tick.control`)
+    when called with `loop_args`: the reference rows are (3,) rows of C-contiguous (N, 3)
+    arrays, t = k dt a float."""
+    import numpy as np
+
+    _, _, _, _, c, cfg, _, _, _, cstate, _, work = loop_args
+    est, sig, _, cwork = work
+    row = np.zeros((1, 3))[0]
+    return (c.kind, c.params, c.model, cstate, 0.0, cfg[0], est.q, est.qd, (row, row, row),
+            sig.tau, cwork)
+
+
+def _rk4_step_args(loop_args: tuple) -> tuple:
+    """Arguments of `plant.rk4_step` of the types `_closed_loop` passes it (`tick.advance`):
+    the plant's vectors, the state, the valves' setpoint row, a row of the (N, 3) tip
+    forces, the step h = dt / substeps and the plant's workspace."""
+    import numpy as np
+
+    plant, valves, _, _, _, cfg, _, _, x, _, _, work = loop_args
+    return (plant.arm, plant.reg, plant.act, plant.pay, x, valves.ps, np.zeros((1, 3))[0],
+            cfg[0] / cfg[1], work[2])
+
+
+def _compile_controller(controller: str, payload_mode: str) -> None:
+    """This process's share of the loop: compile (and cache) the controller kernel with the
+    loop's signature (compiled, not run)."""
+    from .controllers._kernels import controller_step
+
+    args = _controller_step_args(_closed_loop_args(controller, payload_mode))
+    controller_step.compile(_signature(args))
+
+
 def _compile_closed_loop(controller: str, payload_mode: str) -> None:
-    """The helper's work: compile (and cache) the closed loop, running zero ticks."""
+    """The helper's work: compile (and cache) the plant's RK4 step, then the closed loop
+    (running zero ticks), which by then finds the controller kernel in the cache."""
+    from .plant import rk4_step
     from .simulation import _closed_loop
 
-    _closed_loop(*_closed_loop_args(controller, payload_mode))
+    args = _closed_loop_args(controller, payload_mode)
+    rk4_step.compile(_signature(_rk4_step_args(args)))
+    _closed_loop(*args)

@@ -1,5 +1,6 @@
-"""The parallel first-run compile (`softarm._prewarm`): the helper compiles the signature
-`simulate` calls, and the context manager starts, waits for and stops its helper."""
+"""The parallel first-run compile (`softarm._prewarm`): the helper and this process compile
+the signatures `simulate` calls, the helper solves no equilibrium, and the context manager
+starts, waits for and stops its helper."""
 
 import sys
 import time
@@ -36,9 +37,53 @@ def test_the_helper_compiles_the_signature_simulate_calls(monkeypatch, controlle
     assert seen == [helper]
 
 
+def test_the_helper_solves_no_equilibrium(monkeypatch):
+    # solving one compiles the equilibrium kernel, which the command's rig loading compiles
+    # in the other process anyway: the helper would spend ~4 s of CPU on a copy of it
+    import softarm.plant as plant
+
+    def refuse(*a, **k):
+        raise AssertionError("the helper solved a static equilibrium")
+
+    monkeypatch.setattr(plant, "static_equilibrium", refuse)
+    monkeypatch.setattr(plant, "equilibrium", refuse)
+    for controller, mode in [("ap", "loose"), ("pdfl", "rigid"), ("ap", "none")]:
+        args = prewarm._closed_loop_args(controller, mode)
+        prewarm._rk4_step_args(args)
+        prewarm._controller_step_args(args)
+
+
+_SPLIT = """
+import numba, softarm._prewarm as p, softarm.simulation as S
+from softarm.controllers._kernels import controller_step
+from softarm.plant import rk4_step
+for c, m in [("ap", "none"), ("pdfl", "rigid"), ("ap", "loose")]:
+    args = p._closed_loop_args(c, m)
+    controller_step.compile(p._signature(p._controller_step_args(args)))
+    rk4_step.compile(p._signature(p._rk4_step_args(args)))
+# a copy of the loop without numba's cache: typing it resolves its calls in this process
+opts = {k: v for k, v in S._closed_loop.targetoptions.items() if k != "nopython"}
+loop = numba.njit(**opts)(S._closed_loop.py_func)
+loop(*p._closed_loop_args("ap", "none"))
+print(len(controller_step.signatures), len(rk4_step.signatures))
+"""
+
+
+def test_the_split_compiles_the_signatures_the_loop_calls():
+    # each process compiles its share of the loop's callees into the cache; the loop finds
+    # them there only if they are the signatures it calls (one per kernel for every
+    # controller and payload), else the helper compiles them again
+    import subprocess
+    out = subprocess.run([sys.executable, "-c", _SPLIT], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["1", "1"]
+
+
 def test_nothing_is_started_when_the_loop_is_cached(monkeypatch):
     monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: True)
     monkeypatch.setattr(prewarm.subprocess, "Popen", None)    # would fail if called
+    monkeypatch.setattr(prewarm, "_compile_controller", None)
     with prewarm.compile_in_parallel() as started:
         pass
     assert started is False
@@ -53,14 +98,19 @@ def test_a_cold_cache_starts_a_helper_and_waits_for_it(monkeypatch, tmp_path):
         f"pathlib.Path({str(flag)!r}).write_text(softarm.__file__)"))
     monkeypatch.delenv("PYTHONPATH", raising=False)
     monkeypatch.chdir(tmp_path)
-    setup = []
-    monkeypatch.setattr(prewarm, "_compile_setup", lambda c, p: setup.append((c, p)))
+    calls = []
+    monkeypatch.setattr(prewarm, "_compile_setup", lambda c, p: calls.append(("setup", c, p)))
+    monkeypatch.setattr(prewarm, "_compile_controller",
+                        lambda c, p: calls.append(("controller", c, p)))
     monkeypatch.setattr(prewarm, "_usable_cores", lambda: 2)
     with prewarm.compile_in_parallel("pdfl", "rigid") as started:
         assert started and not flag.exists()      # running beside the block
+        calls.append(("block",))
     assert flag.exists()                          # waited for
     assert flag.read_text() == softarm.__file__
-    assert setup == [("pdfl", "rigid")]
+    # this process's share of the loop first (the helper finds it in the cache), then the
+    # command's own set-up, then simulate's set-up kernels
+    assert calls == [("controller", "pdfl", "rigid"), ("block",), ("setup", "pdfl", "rigid")]
 
 
 def test_an_error_in_the_block_stops_the_helper(monkeypatch):
