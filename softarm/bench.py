@@ -41,6 +41,7 @@ UNITS = {
     "track_cold_s": "s wall, first-ever `softarm track` (empty numba cache), all defaults",
     "track_cold_cpu_s": "s CPU (all processes, incl. the compile helper) of that run",
     "track_warm_s": "s wall, the same command again (warm cache)",
+    "track_cold_load": "1-minute load average just before that first-ever run",
     "closed_loop_rtf": "simulated s per wall s, AP, loose 0.5 kg, 3 rad/s, compiled loop",
     "closed_loop_tick_us": "µs CPU per 1 kHz tick of that run (median), compiled loop",
     "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations (CPU)",
@@ -317,14 +318,27 @@ def bench_import(quick: bool = False) -> dict:
     return {"import_cold_s": times[0], "import_warm_s": float(np.median(warm))}
 
 
-@benchmark("cold", "first-ever `softarm track` with an empty numba cache, then warm (fresh "
-           "subprocesses; the cold run compiles on two cores, see softarm._prewarm)")
+def first_run_env(tmp: str) -> dict:
+    """The environment of a first-ever run, as a fresh install sees it: an empty numba cache
+    (``NUMBA_CACHE_DIR``) and an empty matplotlib configuration and cache
+    (``MPLCONFIGDIR``: matplotlib builds its font list on first import), both under `tmp`.
+
+    What else a fresh venv has is the same here: pip byte-compiles the installed modules, so
+    a first run does not compile .pyc files either.
+    """
+    return {**os.environ, "NUMBA_CACHE_DIR": os.path.join(tmp, "numba"),
+            "MPLCONFIGDIR": os.path.join(tmp, "matplotlib")}
+
+
+@benchmark("cold", "first-ever `softarm track` as in a fresh venv (empty numba cache, empty "
+           "matplotlib cache), then warm (fresh subprocesses; the cold run compiles on two "
+           "cores, see softarm._prewarm)")
 def bench_cold(quick: bool = False) -> dict:
     import resource
 
-    out = {}
+    out = {"track_cold_load": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "NUMBA_CACHE_DIR": tmp + "/numba"}
+        env = first_run_env(tmp)
         for name in ("cold", "warm"):
             args = [sys.executable, "-m", "softarm.cli", "track", "--out", f"{tmp}/{name}"]
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
