@@ -11,11 +11,12 @@ The work is split so that the two processes finish together (numba caches every 
 its own, and a kernel that calls one finds it in the cache once the other process has
 saved it):
 
-- the helper compiles the plant's RK4 step (the bigger half of the loop's callees), then the
-  loop itself;
+- the helper compiles the loop's sensing and valve kernels, then the plant's RK4 step (the
+  bigger half of the loop's callees), then the loop itself;
 - this process first compiles the controller kernel (`controller_step`) with the very
   signature the loop calls it with, which is on disk long before the helper's loop reaches
-  it, then the command's own set-up (loading the rig solves a static equilibrium), then the
+  it (and, on the way, the dynamics kernels the RK4 step calls too, cached before the
+  helper's RK4 step reaches them), then the command's own set-up (loading the rig solves a static equilibrium), then the
   set-up kernels of `simulate` (`_compile_setup`), then imports what the outputs need.
 
 The helper builds the loop's arguments without solving an equilibrium (a rig's vectors
@@ -219,6 +220,34 @@ def _rk4_step_args(loop_args: tuple) -> tuple:
             cfg[0] / cfg[1], work[2])
 
 
+def _leaf_calls(loop_args: tuple) -> list:
+    """(kernel, arguments) of the loop's sensing and valve kernels, of the types
+    `_closed_loop` passes them (`tick.sense`, `tick.estimate`, `tick.command`, `tick.apply`):
+    the kernels no other part of the first run's compile calls, so that the helper can
+    compile them while this process compiles the dynamics both halves share."""
+    import numpy as np
+
+    from .actuation import (force_to_pressure, regulator_setpoint, regulator_static,
+                            repeatability_step)
+    from .sensing import (S_PRES, pressure_reading, sensed_counts, sensed_elongations,
+                          velocity_update)
+
+    plant, valves, sens, alpha, c, cfg, _, _, x, _, _, work = loop_args
+    est, sig, _, _ = work
+    row = np.zeros((1, 3))[0]        # a row of the (N, 3) inputs (noise, xi)
+    pr = c.prange
+    return [
+        (sensed_counts, (sens, x[0:3], est.counts)),
+        (pressure_reading, (x[9:12], row, sens[S_PRES], sig.p_meas)),
+        (sensed_elongations, (sens, est.counts, est.q)),
+        (velocity_update, (alpha, est.q, est.q_prev, est.qd, True)),
+        (force_to_pressure, (sig.tau, pr[0], pr[1], pr[2], sig.p_cmd)),
+        (regulator_setpoint, (plant.reg, sig.p_cmd, sig.p_set)),
+        (repeatability_step, (plant.reg, cfg[0], row, valves.rep)),
+        (regulator_static, (plant.reg, sig.p_set, valves.hs, valves.rep, valves.target)),
+    ]
+
+
 def _compile_controller(controller: str, payload_mode: str) -> None:
     """This process's share of the loop: compile (and cache) the controller kernel with the
     loop's signature (compiled, not run)."""
@@ -229,11 +258,15 @@ def _compile_controller(controller: str, payload_mode: str) -> None:
 
 
 def _compile_closed_loop(controller: str, payload_mode: str) -> None:
-    """The helper's work: compile (and cache) the plant's RK4 step, then the closed loop
-    (running zero ticks), which by then finds the controller kernel in the cache."""
+    """The helper's work: compile (and cache) the loop's sensing and valve kernels, the
+    plant's RK4 step, then the closed loop (running zero ticks), which by then finds the
+    controller kernel in the cache (and the RK4 step the dynamics kernels the controller's
+    compile in the other process has cached meanwhile)."""
     from .plant import rk4_step
     from .simulation import _closed_loop
 
     args = _closed_loop_args(controller, payload_mode)
+    for kernel, kargs in _leaf_calls(args):
+        kernel.compile(_signature(kargs))
     rk4_step.compile(_signature(_rk4_step_args(args)))
     _closed_loop(*args)

@@ -61,11 +61,15 @@ for c, m in [("ap", "none"), ("pdfl", "rigid"), ("ap", "loose")]:
     args = p._closed_loop_args(c, m)
     controller_step.compile(p._signature(p._controller_step_args(args)))
     rk4_step.compile(p._signature(p._rk4_step_args(args)))
+    leaves = p._leaf_calls(args)
+    for kernel, kargs in leaves:
+        kernel.compile(p._signature(kargs))
 # a copy of the loop without numba's cache: typing it resolves its calls in this process
 opts = {k: v for k, v in S._closed_loop.targetoptions.items() if k != "nopython"}
 loop = numba.njit(**opts)(S._closed_loop.py_func)
 loop(*p._closed_loop_args("ap", "none"))
-print(len(controller_step.signatures), len(rk4_step.signatures))
+print(len(controller_step.signatures), len(rk4_step.signatures),
+      *(len(kernel.signatures) for kernel, _ in leaves))
 """
 
 
@@ -77,7 +81,8 @@ def test_the_split_compiles_the_signatures_the_loop_calls():
     out = subprocess.run([sys.executable, "-c", _SPLIT], capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.split() == ["1", "1"]
+    assert out.stdout.split() == ["1"] * (2 + len(prewarm._leaf_calls(
+        prewarm._closed_loop_args("ap", "none"))))
 
 
 def test_nothing_is_started_when_the_loop_is_cached(monkeypatch):
