@@ -13,8 +13,9 @@ saved it):
 
 - the helper compiles the loop's sensing and valve kernels, then the plant's RK4 step (the
   bigger half of the loop's callees), then the loop itself;
-- this process first compiles the controller kernel (`controller_step`) with the very
-  signature the loop calls it with, which is on disk long before the helper's loop reaches
+- this process first compiles the few plant kernels that call nothing else the loop calls
+  (the loose payload's string, Bouc-Wen, the chambers' flow), then the controller kernel
+  (`controller_step`), each with the very signature the loop calls it with, which is on disk long before the helper's loop reaches
   it (and, on the way, the dynamics kernels the RK4 step calls too, cached before the
   helper's RK4 step reaches them), then the command's own set-up (loading the rig solves a static equilibrium), then the
   set-up kernels of `simulate` (`_compile_setup`), then imports what the outputs need.
@@ -248,13 +249,37 @@ def _leaf_calls(loop_args: tuple) -> list:
     ]
 
 
+def _plant_leaf_calls(loop_args: tuple) -> list:
+    """(kernel, arguments) of the plant kernels `plant.plant_rhs` calls that call nothing the
+    rest of the loop calls (the loose payload's string, Bouc-Wen, the chambers' flow), of
+    the types it passes them: a state x (NX,) sliced, the workspace's rows, scalars."""
+    from .actuation import R_CRIT
+    from .dynamics import hysteresis_rate_into
+    from .payloads import loose_payload_force
+    from .plant import _pressure_rate
+
+    plant, valves, _, _, _, _, _, _, x, _, _, work = loop_args
+    ws = work[2]
+    reg = plant.reg
+    return [
+        (loose_payload_force, (plant.arm, plant.pay, x[0:3], x[3:6], x[12:15], x[15:18],
+                               ws.pos, ws.f, ws.jc)),
+        (hysteresis_rate_into, (plant.arm, x[3:6], x[6:9], ws.hd)),
+        (_pressure_rate, (plant.arm, plant.act, 0, reg[0], reg[0], reg[R_CRIT], reg[0],
+                          x[0], x[3], x[9], valves.ps[0])),
+    ]
+
+
 def _compile_controller(controller: str, payload_mode: str) -> None:
-    """This process's share of the loop: compile (and cache) the controller kernel with the
-    loop's signature (compiled, not run)."""
+    """This process's share of the loop, compiled (not run) with the loop's signatures: the
+    plant's own leaf kernels (done before the helper's RK4 step reaches them), then the
+    controller kernel."""
     from .controllers._kernels import controller_step
 
-    args = _controller_step_args(_closed_loop_args(controller, payload_mode))
-    controller_step.compile(_signature(args))
+    args = _closed_loop_args(controller, payload_mode)
+    for kernel, kargs in _plant_leaf_calls(args):
+        kernel.compile(_signature(kargs))
+    controller_step.compile(_signature(_controller_step_args(args)))
 
 
 def _compile_closed_loop(controller: str, payload_mode: str) -> None:

@@ -51,6 +51,8 @@ def test_the_helper_solves_no_equilibrium(monkeypatch):
         args = prewarm._closed_loop_args(controller, mode)
         prewarm._rk4_step_args(args)
         prewarm._controller_step_args(args)
+        prewarm._leaf_calls(args)
+        prewarm._plant_leaf_calls(args)
 
 
 _SPLIT = """
@@ -61,7 +63,7 @@ for c, m in [("ap", "none"), ("pdfl", "rigid"), ("ap", "loose")]:
     args = p._closed_loop_args(c, m)
     controller_step.compile(p._signature(p._controller_step_args(args)))
     rk4_step.compile(p._signature(p._rk4_step_args(args)))
-    leaves = p._leaf_calls(args)
+    leaves = p._leaf_calls(args) + p._plant_leaf_calls(args)
     for kernel, kargs in leaves:
         kernel.compile(p._signature(kargs))
 # a copy of the loop without numba's cache: typing it resolves its calls in this process
@@ -81,8 +83,9 @@ def test_the_split_compiles_the_signatures_the_loop_calls():
     out = subprocess.run([sys.executable, "-c", _SPLIT], capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.split() == ["1"] * (2 + len(prewarm._leaf_calls(
-        prewarm._closed_loop_args("ap", "none"))))
+    args = prewarm._closed_loop_args("ap", "none")
+    n = len(prewarm._leaf_calls(args)) + len(prewarm._plant_leaf_calls(args))
+    assert out.stdout.split() == ["1"] * (2 + n)
 
 
 def test_nothing_is_started_when_the_loop_is_cached(monkeypatch):
