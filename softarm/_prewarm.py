@@ -7,21 +7,24 @@ the others' results, so `compile_in_parallel` starts a second Python process tha
 it into numba's on-disk cache while this process compiles the rest, then waits for it; the
 run itself then loads the closed loop from the cache.
 
-The work is split so that the two processes finish together (numba caches every kernel on
-its own, and a kernel that calls one finds it in the cache once the other process has
-saved it):
+The work is split so that the two processes finish together, with (almost) nothing
+compiled in both. numba caches every kernel on its own, and a kernel whose compile calls
+another finds that one in the cache once the other process has saved it:
 
 - the helper compiles the loop's sensing and valve kernels, then the plant's RK4 step (the
   bigger half of the loop's callees), then the loop itself;
 - this process first compiles the few plant kernels that call nothing else the loop calls
   (the loose payload's string, Bouc-Wen, the chambers' flow), then the controller kernel
-  (`controller_step`), each with the very signature the loop calls it with, which is on disk long before the helper's loop reaches
-  it (and, on the way, the dynamics kernels the RK4 step calls too, cached before the
-  helper's RK4 step reaches them), then the command's own set-up (loading the rig solves a static equilibrium), then the
-  set-up kernels of `simulate` (`_compile_setup`), then imports what the outputs need.
+  (`controller_step`, and on the way the dynamics kernels the RK4 step calls too), each
+  with the very signature the loop calls it with and cached before the helper reaches it;
+  then the command's own set-up (loading the rig solves a static equilibrium), the set-up
+  kernels of `simulate` (`_compile_setup`) and the imports the outputs need.
 
 The helper builds the loop's arguments without solving an equilibrium (a rig's vectors
-have the same numba types whatever their values), so that nothing is compiled in both.
+have the same numba types whatever their values): solving one would compile the
+equilibrium kernel there too (~4 s of CPU, which before this split delayed the loop).
+On the 2-core development machine the helper's share fell from ~16.5 s of CPU to ~9.8 s,
+this process's from ~8.2 s to ~9.4 s (measured back to back at the same load).
 
 Nothing happens when the closed loop is cached already (every run after the first), on a
 single core, or when numba's cache is off; if the helper fails, this process compiles as it
@@ -94,8 +97,12 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
             helper = None
     try:
         if helper is not None:
-            # the helper's loop finds it in the cache (it compiles the RK4 step first)
-            _compile_controller(controller, payload_mode)
+            # the helper's loop finds it in the cache (it compiles the RK4 step first); a
+            # failure here only costs time: the kernels compile again where they are called
+            try:
+                _compile_controller(controller, payload_mode)
+            except Exception:   # noqa: BLE001 - an optimisation, never a reason to fail
+                pass
         yield helper is not None
         if helper is not None:
             _compile_setup(controller, payload_mode)

@@ -135,6 +135,23 @@ def test_an_error_in_the_block_stops_the_helper(monkeypatch):
     assert len(procs) == 1 and procs[0].returncode is not None and procs[0].returncode != 0
 
 
+def test_a_failing_share_of_the_compile_does_not_fail_the_command(monkeypatch):
+    # this process's share is an optimisation: the kernels compile where they are called
+    monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: False)
+    monkeypatch.setattr(prewarm, "_helper_code", lambda c, p: "pass")
+    monkeypatch.setattr(prewarm, "_usable_cores", lambda: 2)
+    monkeypatch.setattr(prewarm, "_compile_setup", lambda c, p: None)
+
+    def broken(c, p):
+        raise RuntimeError("numba refused")
+
+    monkeypatch.setattr(prewarm, "_compile_controller", broken)
+    ran = []
+    with prewarm.compile_in_parallel() as started:
+        ran.append(started)
+    assert ran == [True]
+
+
 def test_one_core_starts_nothing(monkeypatch):
     monkeypatch.setattr(prewarm, "closed_loop_cached", lambda: False)
     monkeypatch.setattr(prewarm, "_usable_cores", lambda: 1)
