@@ -135,14 +135,14 @@ def test_the_graph_reader_on_a_planted_package(tmp_path):
     root = tmp_path / "softarm"
     (root / "sub").mkdir(parents=True)
     (root / "__init__.py").write_text("")
-    (root / "plant.py").write_text("")
+    (root / "leaf.py").write_text("")
     (root / "sub" / "__init__.py").write_text("from .fit import f\n")
-    (root / "sub" / "fit.py").write_text("def f():\n    from .plant import x\n"
-                                         "    from ..plant import y\n")
+    (root / "sub" / "fit.py").write_text("def f():\n    from .leaf import x\n"
+                                         "    from ..leaf import y\n")
     missing: list = []
     g = import_graph(root, missing=missing)
-    assert missing == [("softarm.sub.fit", 2, "softarm.sub.plant")]
-    assert g["softarm.sub.fit"] == {"softarm.sub": 2, "softarm.plant": 3}
+    assert missing == [("softarm.sub.fit", 2, "softarm.sub.leaf")]
+    assert g["softarm.sub.fit"] == {"softarm.sub": 2, "softarm.leaf": 3}
     assert find_cycle(g) == ["softarm.sub", "softarm.sub.fit", "softarm.sub"]
 
 
