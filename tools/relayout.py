@@ -164,7 +164,7 @@ NEW_LAYERS = '''LAYERS = [
 
 #: text files rewritten (tracked files with these suffixes, or these names)
 TEXT_SUFFIXES = {".py", ".md", ".rst", ".toml", ".txt", ".cfg", ".ini", ".yml", ".yaml",
-                 ".json", ".sh"}
+                 ".json", ".sh", ".js", ".css", ".html"}
 TEXT_NAMES = {".ci/run", ".gitignore"}
 #: never rewritten: this script (it holds the old names)
 SKIP = {"tools/relayout.py"}
@@ -317,8 +317,21 @@ def rewrite_import_heads(text: str, path: str, old_mod: str | None, new_mod: str
             if len(subs) < len(node.names):
                 heads.add(new_name(target, modmap) or target)
             if len(heads) != 1:
-                problems.append(f"{path}:{node.lineno}: `from {target} import` names modules of "
-                                f"different new packages ({', '.join(sorted(heads))}): split it")
+                if node.lineno != node.end_lineno or len(subs) < len(node.names):
+                    problems.append(f"{path}:{node.lineno}: `from {target} import` names modules"
+                                    f" of different new packages ({', '.join(sorted(heads))}): "
+                                    "split it by hand")
+                    continue
+                # one statement per new package, in the order of the names
+                groups: dict[str, list[str]] = {}
+                for a in node.names:
+                    head = new_name(f"{target}.{a.name}", modmap).rpartition(".")[0]
+                    groups.setdefault(head, []).append(
+                        a.name + (f" as {a.asname}" if a.asname else ""))
+                indent = " " * node.col_offset
+                stmt = f"\n{indent}".join(f"from {h} import {', '.join(n)}"
+                                          for h, n in groups.items())
+                edits.append((node.lineno - 1, node.col_offset, node.end_col_offset, stmt))
                 continue
             new_head = heads.pop()
         else:
@@ -689,7 +702,7 @@ def main(argv: list[str] | None = None) -> int:
         except UnicodeDecodeError:
             continue
         for i, line in enumerate(text.splitlines(), 1):
-            if pat.search(line) and "docs/migration.md" not in line:
+            if pat.search(line) and not (f == "README.md" and line in README_SECTION):
                 leftovers.append(f"{f}:{i}: {line.strip()[:100]}")
 
     new_files = [f"softarm/{pkg}/__init__.py" for pkg in NEW_PACKAGES]
