@@ -352,9 +352,16 @@ def rewrite_import_heads(text: str, path: str, old_mod: str | None, new_mod: str
         if not m:
             problems.append(f"{path}:{node.lineno}: import head not on one line: fix by hand")
             continue
-        edits.append((node.lineno - 1, m.start(1), m.end(1), new_head))
-    for i, a, b, new in sorted(edits, reverse=True):
-        lines[i] = lines[i][:a] + new + lines[i][b:]
+        edits.append((node.lineno - 1, m.start(1), m.end(1), new_head, node.end_lineno - 1))
+    for i, a, b, new, *end in sorted(edits, reverse=True):
+        first = lines[i]
+        lines[i] = first[:a] + new + first[b:]
+        # continuation lines aligned with the opening parenthesis stay aligned with it
+        paren = first.find("(", b)
+        for j in range(i + 1, (end[0] if end else i) + 1):
+            lead = len(lines[j]) - len(lines[j].lstrip(" "))
+            if paren >= 0 and lead == paren + 1:
+                lines[j] = " " * (lead + len(new) - (b - a)) + lines[j].lstrip(" ")
     return "".join(lines)
 
 
