@@ -193,3 +193,20 @@ def test_no_function_takes_more_than_12_positional_parameters(path):
            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
            and _positional(n) > MAX_POSITIONAL]
     assert not bad, "\n".join(bad)
+
+
+def test_no_module_sits_in_a_package_of_a_higher_layer():
+    # importing softarm.a.b runs softarm/a/__init__.py first: a module inside a package of a
+    # higher layer loads that layer whenever it is imported (why the twin is not in rig/).
+    # softarm/rig/__init__.py re-exports the loop and the server, so the rig's protocol and
+    # real-time helpers (base) load them too; left so (issue 8), listed here.
+    known = {"softarm.rig.protocol", "softarm.rig.realtime"}
+    bad = []
+    for mod in import_graph():
+        parent = mod.rpartition(".")[0]
+        while parent not in ("", "softarm"):
+            if layer_of(parent) > layer_of(mod) and mod not in known:
+                bad.append(f"{mod} ({LAYERS[layer_of(mod)][0]}) is inside {parent} "
+                           f"({LAYERS[layer_of(parent)][0]})")
+            parent = parent.rpartition(".")[0]
+    assert not bad, "\n".join(bad)

@@ -651,19 +651,38 @@ def main(argv: list[str] | None = None) -> int:
     ti_path = repo / "tests" / "test_imports.py"
     ti_text = replace_layers(ti_path.read_text(encoding="utf-8"), NEW_LAYERS)
     ti_path.write_text(ti_text, encoding="utf-8")
-    new_ti = load_test_imports(repo, "_relayout_new_test_imports")
     want = {new_name(m, modmap) or m: lay for m, lay in old_layer.items()}
     for pkg in NEW_PACKAGES:
         want[f"softarm.{pkg}"] = "base"
     want["softarm.cli.__main__"] = "cli"
-    bad = []
-    for mod, lay in sorted(want.items()):
-        try:
-            got = new_ti.LAYERS[new_ti.layer_of(mod)][0]
-        except LookupError:
-            got = None
-        if got != lay:
-            bad.append(f"{mod}: {got} (was {lay})")
+
+    def mismatches(ti) -> dict[str, tuple[str | None, str]]:
+        out = {}
+        for mod, lay in sorted(want.items()):
+            try:
+                got = ti.LAYERS[ti.layer_of(mod)][0]
+            except LookupError:
+                got = None
+            if got != lay:
+                out[mod] = (got, lay)
+        return out
+
+    new_ti = load_test_imports(repo, "_relayout_new_test_imports")
+    bad_map = mismatches(new_ti)
+    # modules the table does not list by name (added since it was written): named in their
+    # layer, at the head of its list
+    extra = {m: lay for m, (got, lay) in bad_map.items() if got is None}
+    if extra:
+        block = NEW_LAYERS
+        for mod, lay in sorted(extra.items(), reverse=True):
+            block = block.replace(f'("{lay}", [', f'("{lay}", ["{mod}", ', 1)
+        print("relayout: named in LAYERS (not in the hand-written table): "
+              + ", ".join(f"{m} ({lay})" for m, lay in sorted(extra.items())))
+        ti_path.write_text(replace_layers(ti_path.read_text(encoding="utf-8"), block),
+                           encoding="utf-8")
+        new_ti = load_test_imports(repo, "_relayout_new_test_imports1")
+        bad_map = mismatches(new_ti)
+    bad = [f"{m}: {got} (was {lay})" for m, (got, lay) in bad_map.items()]
     if bad:
         print("relayout: the hand-written LAYERS moved modules between layers; writing them "
               "one by one instead:\n  " + "\n  ".join(bad))
