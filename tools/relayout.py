@@ -584,6 +584,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # 1. rewrite the contents (with the old places known), then move
     problems: list[str] = []
+    for old, new in sorted(moves.items()):
+        if new and old.endswith(".py") and "__file__" in (repo / old).read_text(encoding="utf-8"):
+            problems.append(f"{old} uses __file__ and moves to {new}: check the paths it builds")
     changed = []
     files = [f for f in git("ls-files", cwd=repo).split()
              if (Path(f).suffix in TEXT_SUFFIXES or f in TEXT_NAMES) and f not in SKIP]
