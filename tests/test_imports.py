@@ -136,14 +136,14 @@ def test_the_graph_reader_on_a_planted_package(tmp_path):
     root = tmp_path / "softarm"
     (root / "sub").mkdir(parents=True)
     (root / "__init__.py").write_text("")
-    (root / "plant.py").write_text("")
+    (root / "leaf.py").write_text("")
     (root / "sub" / "__init__.py").write_text("from .fit import f\n")
-    (root / "sub" / "fit.py").write_text("def f():\n    from .plant import x\n"
-                                         "    from ..plant import y\n")
+    (root / "sub" / "fit.py").write_text("def f():\n    from .leaf import x\n"
+                                         "    from ..leaf import y\n")
     missing: list = []
     g = import_graph(root, missing=missing)
-    assert missing == [("softarm.sub.fit", 2, "softarm.sub.plant")]
-    assert g["softarm.sub.fit"] == {"softarm.sub": 2, "softarm.plant": 3}
+    assert missing == [("softarm.sub.fit", 2, "softarm.sub.leaf")]
+    assert g["softarm.sub.fit"] == {"softarm.sub": 2, "softarm.leaf": 3}
     assert find_cycle(g) == ["softarm.sub", "softarm.sub.fit", "softarm.sub"]
 
 
@@ -193,4 +193,21 @@ def test_no_function_takes_more_than_12_positional_parameters(path):
            f"{_positional(n)}" for n in ast.walk(tree)
            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
            and _positional(n) > MAX_POSITIONAL]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_module_sits_in_a_package_of_a_higher_layer():
+    # importing softarm.a.b runs softarm/a/__init__.py first: a module inside a package of a
+    # higher layer loads that layer whenever it is imported (why the twin is not in rig/).
+    # softarm/rig/__init__.py re-exports the loop and the server, so the rig's protocol and
+    # real-time helpers (base) load them too; left so (issue 8), listed here.
+    known = {"softarm.rig.protocol", "softarm.rig.realtime"}
+    bad = []
+    for mod in import_graph():
+        parent = mod.rpartition(".")[0]
+        while parent not in ("", "softarm"):
+            if layer_of(parent) > layer_of(mod) and mod not in known:
+                bad.append(f"{mod} ({LAYERS[layer_of(mod)][0]}) is inside {parent} "
+                           f"({LAYERS[layer_of(parent)][0]})")
+            parent = parent.rpartition(".")[0]
     assert not bad, "\n".join(bad)
