@@ -57,6 +57,8 @@ ROOT_MODULES = {
     "api": "api",
     "bench": "bench",
     "limits": "limits",
+    # the one time-response result type (numpy only, base layer): used by every layer above
+    "results": "results",
     # the command line: cli.py becomes the package softarm/cli/ (the commands join it)
     "cli": "cli",
     # model/: the arm (PCC kinematics, Euler-Lagrange dynamics, payloads, references)
