@@ -13,11 +13,11 @@ import argparse
 
 import numpy as np
 
-from softarm.controllers import AdaptivePassivity, PythonController
-from softarm.payloads import Payload
-from softarm.plant import RigModel
-from softarm.references import Circle
-from softarm.simulation import simulate
+from softarm.control import AdaptivePassivity, PythonController
+from softarm.model.payloads import Payload
+from softarm.twin.plant import RigModel
+from softarm.model.references import Circle
+from softarm.twin.simulation import simulate
 
 
 class PIDFeedForward(PythonController):

@@ -19,11 +19,11 @@ _API = ("paper", "track", "excite", "identify", "validate_kinematics", "run_robu
         "run_sweep", "calibrate", "animate_run", "serve_sim", "rig_run", "load_model")
 #: the model classes, likewise imported on first use (PEP 562): ``import softarm`` and
 #: ``softarm --help`` load neither numba nor the model until something needs them
-_LAZY = {"Arm": ".parameters", "MultiSectionArm": ".multisection",
-         "MultiSectionPDFL": ".controllers", "MultiSectionAP": ".controllers",
-         "MultiSectionRig": ".multisection_sim", "simulate_multisection": ".multisection_sim",
-         "FigureEight3D": ".multisection_references",
-         "study_multisection": ".multisection_study",
+_LAZY = {"Arm": ".model.parameters", "MultiSectionArm": ".model.multisection",
+         "MultiSectionPDFL": ".control", "MultiSectionAP": ".control",
+         "MultiSectionRig": ".twin.multisection_sim", "simulate_multisection": ".twin.multisection_sim",
+         "FigureEight3D": ".model.multisection_references",
+         "study_multisection": ".experiments.multisection_study",
          "TimeResponse": ".results", "MissingSignalError": ".results"}
 
 
@@ -48,7 +48,7 @@ def warmup() -> None:
     """Compile (or load from the numba cache) the kernels of the core model."""
     import numpy as np
 
-    from .parameters import Arm
+    from softarm.model.parameters import Arm
 
     arm = Arm.paper()
     q = np.array([0.01, 0.02, 0.03])

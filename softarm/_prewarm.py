@@ -28,7 +28,7 @@ this process's from ~8.2 s to ~9.4 s (measured back to back at the same load).
 
 Nothing happens when the closed loop is cached already (every run after the first), on a
 single core, or when numba's cache is off; if the helper fails, this process compiles as it
-always did. The helper and this process compile the signatures `softarm.simulation.simulate`
+always did. The helper and this process compile the signatures `softarm.twin.simulation.simulate`
 calls (checked by tests/test_prewarm.py: a run after them adds no second signature).
 """
 
@@ -50,7 +50,7 @@ def closed_loop_cached() -> bool:
 
     Reads numba's cache index location (private API: any surprise counts as cached, so that
     nothing is started)."""
-    from .simulation import _closed_loop
+    from softarm.twin.simulation import _closed_loop
 
     try:
         cache = _closed_loop._cache
@@ -133,10 +133,10 @@ def _scenario(controller: str, payload_mode: str):
     the command compiles anyway in the other process. The values do not matter, the types
     do (all float64 vectors).
     """
-    from .controllers import make_controller
-    from .parameters import Arm
-    from .payloads import Payload
-    from .plant import RigModel
+    from softarm.control import make_controller
+    from softarm.model.parameters import Arm
+    from softarm.model.payloads import Payload
+    from softarm.twin.plant import RigModel
 
     rig = RigModel(arm=Arm.paper(), name="prewarm")
     ctrl = make_controller(controller, Arm.paper())
@@ -150,10 +150,10 @@ def _compile_setup(controller: str, payload_mode: str) -> None:
     equilibrium, the encoder model, the reference (inverse kinematics, FK) and the valves."""
     import numpy as np
 
-    from .plant import RigModel, initial_state
-    from .references import Circle, actuator_reference
-    from .simulation import first_measurement
-    from .tick import make_valves
+    from softarm.twin.plant import RigModel, initial_state
+    from softarm.model.references import Circle, actuator_reference
+    from softarm.twin.simulation import first_measurement
+    from softarm.twin.tick import make_valves
 
     _, ctrl, pay = _scenario(controller, payload_mode)
     rig = RigModel.preset("paper-rig")      # the command's rig loading compiled its kernels
@@ -167,19 +167,19 @@ def _compile_setup(controller: str, payload_mode: str) -> None:
     import mpl_toolkits.mplot3d  # noqa: F401
     import pyarrow.parquet  # noqa: F401
 
-    from . import reports  # noqa: F401
+    from softarm.io import reports  # noqa: F401
 
 
 def _closed_loop_args(controller: str, payload_mode: str) -> tuple:
-    """Arguments of `softarm.simulation._closed_loop` of the types `simulate` passes (built
+    """Arguments of `softarm.twin.simulation._closed_loop` of the types `simulate` passes (built
     by the same helpers), for zero ticks: nothing in them needs the equilibrium or the
     reference, so building them compiles nothing."""
     import numpy as np
 
-    from .controllers import CompiledController
-    from .plant import NX
-    from .simulation import Inputs, _loop_work, _new_log, _rig_setup
-    from .tick import Ctrl, Ref
+    from softarm.control import CompiledController
+    from softarm.twin.plant import NX
+    from softarm.twin.simulation import Inputs, _loop_work, _new_log, _rig_setup
+    from softarm.twin.tick import Ctrl, Ref
 
     rig, ctrl, pay = _scenario(controller, payload_mode)
     if not isinstance(ctrl, CompiledController):
@@ -235,10 +235,10 @@ def _leaf_calls(loop_args: tuple) -> list:
     compile them while this process compiles the dynamics both halves share."""
     import numpy as np
 
-    from .actuation import (force_to_pressure, regulator_setpoint, regulator_static,
-                            repeatability_step)
-    from .sensing import (S_PRES, pressure_reading, sensed_counts, sensed_elongations,
-                          velocity_update)
+    from softarm.twin.actuation import (force_to_pressure, regulator_setpoint, regulator_static,
+                                        repeatability_step)
+    from softarm.twin.sensing import (S_PRES, pressure_reading, sensed_counts, sensed_elongations,
+                                      velocity_update)
 
     plant, valves, sens, alpha, c, cfg, _, _, x, _, _, work = loop_args
     est, sig, _, _ = work
@@ -260,10 +260,10 @@ def _plant_leaf_calls(loop_args: tuple) -> list:
     """(kernel, arguments) of the plant kernels `plant.plant_rhs` calls that call nothing the
     rest of the loop calls (the loose payload's string, Bouc-Wen, the chambers' flow), of
     the types it passes them: a state x (NX,) sliced, the workspace's rows, scalars."""
-    from .actuation import R_CRIT
-    from .dynamics import hysteresis_rate_into
-    from .payloads import loose_payload_force
-    from .plant import _pressure_rate
+    from softarm.twin.actuation import R_CRIT
+    from softarm.model.dynamics import hysteresis_rate_into
+    from softarm.model.payloads import loose_payload_force
+    from softarm.twin.plant import _pressure_rate
 
     plant, valves, _, _, _, _, _, _, x, _, _, work = loop_args
     ws = work[2]
@@ -281,7 +281,7 @@ def _compile_controller(controller: str, payload_mode: str) -> None:
     """This process's share of the loop, compiled (not run) with the loop's signatures: the
     plant's own leaf kernels (done before the helper's RK4 step reaches them), then the
     controller kernel."""
-    from .controllers._kernels import controller_step
+    from softarm.control._kernels import controller_step
 
     args = _closed_loop_args(controller, payload_mode)
     for kernel, kargs in _plant_leaf_calls(args):
@@ -294,8 +294,8 @@ def _compile_closed_loop(controller: str, payload_mode: str) -> None:
     plant's RK4 step, then the closed loop (running zero ticks), which by then finds the
     controller kernel in the cache (and the RK4 step the dynamics kernels the controller's
     compile in the other process has cached meanwhile)."""
-    from .plant import rk4_step
-    from .simulation import _closed_loop
+    from softarm.twin.plant import rk4_step
+    from softarm.twin.simulation import _closed_loop
 
     args = _closed_loop_args(controller, payload_mode)
     for kernel, kargs in _leaf_calls(args):

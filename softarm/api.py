@@ -4,29 +4,29 @@
 - ``softarm track``: :func:`track`, returning :class:`TrackResult`
 - ``softarm excite``: :func:`excite`, returning :class:`ExcitationResult`
 - ``softarm identify``: :func:`identify`, returning
-  :class:`~softarm.identification.IdentificationResult`
+  :class:`~softarm.experiments.identification.IdentificationResult`
 - ``softarm validate-kinematics``: :func:`validate_kinematics`, returning :class:`KinematicsResult`
 - ``softarm robustness``: :func:`run_robustness`, returning
-  :class:`~softarm.robustness.RobustnessResult`
+  :class:`~softarm.experiments.robustness.RobustnessResult`
 - ``softarm calibrate``: :func:`calibrate`, returning
-  :class:`~softarm.calibration.CalibrationResult`
-- ``softarm animate``: :func:`animate_run`, returning :class:`~softarm.animate.AnimationInfo`
+  :class:`~softarm.experiments.calibration.CalibrationResult`
+- ``softarm animate``: :func:`animate_run`, returning :class:`~softarm.io.animate.AnimationInfo`
 - ``softarm rig serve --sim``: :func:`serve_sim`, returning :class:`~softarm.rig.server.RigProcess`
 - ``softarm run``: :func:`rig_run`, returning :class:`RigRunResult`
 
 Every result has ``to_pandas()`` (its main table), ``plot()`` (its main figure, a
 `matplotlib.figure.Figure`) and ``save(directory)`` (the files the command writes, figures
-included). The commands in ``softarm/commands/`` and ``softarm/cli.py`` only parse options,
+included). The commands in ``softarm/cli/`` and ``softarm/cli/__init__.py`` only parse options,
 call these functions and print; the functions take the same values in SI-style units (the
 options' units: kPa for the excitation pressures as ``--offset``, rad/s, kg, s, Hz).
 
 The top-level package exposes them lazily (``softarm.paper`` imports this module on first
 use), and this module imports numpy only: the simulator, pandas and matplotlib are imported
 when a function runs. Two names differ from their command because the package already has a
-module of the command's name: ``softarm.robustness`` and ``softarm.animate`` are modules, so
+module of the command's name: ``softarm.experiments.robustness`` and ``softarm.io.animate`` are modules, so
 the functions are :func:`run_robustness` and :func:`animate_run`.
 
-Bad arguments raise `ValueError` (or `softarm.animate.AnimationError`, a `ValueError`) with
+Bad arguments raise `ValueError` (or `softarm.io.animate.AnimationError`, a `ValueError`) with
 a message naming the argument.
 """
 
@@ -48,15 +48,15 @@ __all__ = ["paper", "track", "excite", "identify", "validate_kinematics", "run_r
            "TRANSIENT_S", "MAX_DURATION_S", "MAX_EXCITE_SAMPLES", "SIGNALS", "TimeResponse",
            "MissingSignalError"]
 
-#: excitation signals: the command's name -> `softarm.excitation.Programme` kind
+#: excitation signals: the command's name -> `softarm.experiments.excitation.Programme` kind
 SIGNALS = {"chirp": "chirp", "multisine": "multisine", "steps": "step_train"}
 
 
 # --------------------------------------------------------------------------- argument checks
 def _check_pressure_band(offset_kpa: float, amplitude_kpa: float) -> None:
     """offset +- amplitude inside the regulators' range, said in kPa, the unit they are given
-    in (`softarm.excitation.Programme` checks the same in Pa)."""
-    from .excitation import P_MAX, P_MIN
+    in (`softarm.experiments.excitation.Programme` checks the same in Pa)."""
+    from softarm.experiments.excitation import P_MAX, P_MIN
 
     lo, hi = offset_kpa - amplitude_kpa, offset_kpa + amplitude_kpa
     for value, bound, word, sign in ((lo, P_MIN / 1e3, "below the regulator minimum", "-"),
@@ -129,8 +129,8 @@ def load_model(model="nominal"):
     ValueError, OSError
         If the file cannot be read or holds an invalid arm.
     """
-    from .parameters import Arm
-    from .plant import PRESETS, RigModel
+    from softarm.model.parameters import Arm
+    from softarm.twin.plant import PRESETS, RigModel
 
     if isinstance(model, Arm):
         return model
@@ -149,7 +149,7 @@ class StudyResult:
     Attributes
     ----------
     runs : list of TrackingResult
-        One per scenario, in the study's order (`softarm.study.paper_scenarios`).
+        One per scenario, in the study's order (`softarm.experiments.study.paper_scenarios`).
     settings : dict
         What the study ran with (``duration_s``, ``seed``, ``rig``, ...); written to
         ``study.json`` and the report.
@@ -179,12 +179,12 @@ class StudyResult:
         return [r.label for r in self.runs]
 
     def metrics(self) -> dict:
-        """``{label: metrics}`` (see `softarm.metrics.tracking_metrics`; errors in mm)."""
+        """``{label: metrics}`` (see `softarm.experiments.metrics.tracking_metrics`; errors in mm)."""
         return {r.label: r.metrics() for r in self.runs}
 
     def table(self):
-        """One row per run, next to the paper's Table II (`softarm.reports.study_table`)."""
-        from .reports import study_table
+        """One row per run, next to the paper's Table II (`softarm.io.reports.study_table`)."""
+        from softarm.io.reports import study_table
         return study_table(self.runs)
 
     def to_pandas(self):
@@ -193,12 +193,12 @@ class StudyResult:
 
     def orderings(self) -> list[tuple[str, bool, str]]:
         """The paper's qualitative claims, each ``(claim, holds, evidence)``."""
-        from .reports import orderings
+        from softarm.io.reports import orderings
         return orderings(self.runs)
 
     def plot(self):
         """The paper's Fig. 11: boxplots of the per-sample errors of every run."""
-        from .reports import boxplot_figure
+        from softarm.io.reports import boxplot_figure
         return boxplot_figure(self.runs)
 
     def save(self, directory, *, jobs: int = 1, save_runs: bool = True,
@@ -207,7 +207,7 @@ class StudyResult:
 
         Files: ``fig-<scenario>.png``, ``boxplot.png``, ``table.md``, ``table.csv``,
         ``runs/<label>.parquet`` (or ``runs/<label>.csv|.json``; with `save_runs`),
-        ``study.json`` and the self-contained ``report.html`` (`softarm.reports.write_study`).
+        ``study.json`` and the self-contained ``report.html`` (`softarm.io.reports.write_study`).
 
         Parameters
         ----------
@@ -221,15 +221,15 @@ class StudyResult:
             Format of the run logs (docs/log-format.md).
         log_precision : {"float32", "float64"} or None
             Precision of their float columns but ``t``: None is float32 for Parquet, float64
-            for CSV (`softarm.logs.study_log_precision`).
+            for CSV (`softarm.io.logs.study_log_precision`).
 
         Returns
         -------
         dict
             Name -> Path of every file written.
         """
-        from .reports import write_study
-        from .logs import study_log_precision
+        from softarm.io.reports import write_study
+        from softarm.io.logs import study_log_precision
 
         log_precision = study_log_precision(log_format, log_precision)
         return write_study(self.runs, directory, settings=self.settings, jobs=_check_jobs(jobs),
@@ -271,7 +271,7 @@ class TrackResult(_OneRun, StudyResult):
         return self.run.label
 
     def metrics(self) -> dict:
-        """The run's error statistics (`softarm.metrics.tracking_metrics`; errors in mm)."""
+        """The run's error statistics (`softarm.experiments.metrics.tracking_metrics`; errors in mm)."""
         return self.run.metrics()
 
     def to_pandas(self):
@@ -306,7 +306,7 @@ def paper(*, duration: float = 20.0, seed: int = 0, jobs: int = 1, rig="paper-ri
     model : str, Path or Arm, optional
         The controllers' model (`load_model`; default the ``nominal`` preset's arm).
     scenarios : sequence of Scenario, optional
-        Default `softarm.study.paper_scenarios`.
+        Default `softarm.experiments.study.paper_scenarios`.
     progress : callable, optional
         Called with each finished `TrackingResult`.
 
@@ -320,8 +320,8 @@ def paper(*, duration: float = 20.0, seed: int = 0, jobs: int = 1, rig="paper-ri
         On a bad argument, an unknown rig, or a rig that cannot be simulated (no static
         equilibrium, ...).
     """
-    from .plant import load_rig
-    from .study import run_study
+    from softarm.twin.plant import load_rig
+    from softarm.experiments.study import run_study
 
     duration, seed, jobs = _check_duration(duration), _check_seed(seed), _check_jobs(jobs)
     rig_model = load_rig(rig)
@@ -369,8 +369,8 @@ def track(controller: str = "ap", *, omega: float = 1.0, payload_kg: float = 0.0
     ValueError
         On a bad argument or a rig that cannot be simulated.
     """
-    from .plant import load_rig
-    from .study import Scenario, run_study
+    from softarm.twin.plant import load_rig
+    from softarm.experiments.study import Scenario, run_study
 
     if str(controller).lower() not in ("ap", "pdfl"):
         raise ValueError(f"controller must be 'ap' or 'pdfl' (got {controller!r})")
@@ -478,10 +478,10 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
            camera: bool = False, options: dict | None = None) -> ExcitationResult:
     """Run an excitation programme on the simulated rig (``softarm excite``).
 
-    The programme drives the simulated rig open loop (`softarm.simulation.simulate_open_loop`:
+    The programme drives the simulated rig open loop (`softarm.twin.simulation.simulate_open_loop`:
     DAC, regulator dead time and lag, quantising encoders, noisy pressure sensors). With
     `camera` the log also gets tracker columns, made the way a MicronTracker-class camera sees
-    the arm (`softarm.tracker.camera_track`), for `validate_kinematics`.
+    the arm (`softarm.twin.tracker.camera_track`), for `validate_kinematics`.
 
     Parameters
     ----------
@@ -519,11 +519,11 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
         On a bad argument, a programme outside the regulators' range, or a rig that cannot
         be simulated.
     """
-    from .excitation import Programme
-    from .logs import ExperimentLog
-    from .plant import load_rig
-    from .simulation import simulate_open_loop
-    from .tracker import TRACKER_POSE, camera_track
+    from softarm.experiments.excitation import Programme
+    from softarm.io.logs import ExperimentLog
+    from softarm.twin.plant import load_rig
+    from softarm.twin.simulation import simulate_open_loop
+    from softarm.twin.tracker import TRACKER_POSE, camera_track
 
     if signal not in SIGNALS:
         raise ValueError(f"signal must be one of {', '.join(sorted(SIGNALS))} (got {signal!r})")
@@ -598,7 +598,7 @@ def excite(signal: str = "chirp", *, actuator="1", offset_kpa: float = 60.0,
 def identify(logs, **options):
     """Identify the arm's dynamic parameters from experiment logs (``softarm identify``).
 
-    The same as `softarm.identification.identify` (see it for every option): simulation-error
+    The same as `softarm.experiments.identification.identify` (see it for every option): simulation-error
     least squares, the model driven by each log's pressures and its elongations fitted to the
     logged ones, all logs jointly.
 
@@ -609,7 +609,7 @@ def identify(logs, **options):
     **options
         ``shared``, ``hysteresis``, ``piston_area``, ``regulator_lag``, ``dead_time``,
         ``input``, ``base`` (rig for the parameters not identified), ``initial_state``,
-        ``progress``, ... as in `softarm.identification.identify`.
+        ``progress``, ... as in `softarm.experiments.identification.identify`.
 
     Returns
     -------
@@ -617,7 +617,7 @@ def identify(logs, **options):
         ``to_pandas()`` gives the estimates, ``plot()`` the measured against the simulated
         elongations, ``save(dir)`` ``identified.toml`` and the rest.
     """
-    from .identification import identify as _identify
+    from softarm.experiments.identification import identify as _identify
 
     if isinstance(logs, (ExcitationResult, str, Path)) or hasattr(logs, "meta"):
         logs = [logs]
@@ -629,7 +629,7 @@ def identify(logs, **options):
 class KinematicsResult:
     """A kinematic validation (`validate_kinematics`) with the rig whose arm gave the FK.
 
-    Every attribute of the `softarm.validation.KinematicValidationResult` (``mean``, ``std``,
+    Every attribute of the `softarm.experiments.validation.KinematicValidationResult` (``mean``, ``std``,
     ``rms``, ``max``, ``delay``, ``R``, ``t``, ``error``, ``summary()``, ...) is available
     here too.
 
@@ -675,7 +675,7 @@ def validate_kinematics(log, *, rig=None, delay: float | None = None) -> Kinemat
     """Compare tracker positions with the forward kinematics of the logged elongations (§V-C).
 
     The tracker frame is registered onto the arm base (rigid least squares) and its latency
-    estimated (`softarm.validation.validate_kinematics`).
+    estimated (`softarm.experiments.validation.validate_kinematics`).
 
     Parameters
     ----------
@@ -694,17 +694,17 @@ def validate_kinematics(log, *, rig=None, delay: float | None = None) -> Kinemat
 
     Raises
     ------
-    softarm.logs.LogFormatError
+    softarm.io.logs.LogFormatError
         If the log cannot be read or lacks the columns (a `ValueError`).
     ValueError
         If the rig in the log's sidecar is invalid, or too few tracker samples overlap.
     FileNotFoundError
         If the log file does not exist.
     """
-    from .rig_description import rig_from_metadata
-    from .logs import ExperimentLog
-    from .plant import RigModel, load_rig
-    from .validation import from_log
+    from softarm.twin.rig_description import rig_from_metadata
+    from softarm.io.logs import ExperimentLog
+    from softarm.twin.plant import RigModel, load_rig
+    from softarm.experiments.validation import from_log
 
     name = "log"
     if isinstance(log, ExcitationResult):
@@ -744,7 +744,7 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
 
     Each sample scales the rig's stiffness, damping, mass, inertia, piston area and regulator
     lag by independent uniform factors in ``[1 - spread, 1 + spread]`` (seeded); see
-    `softarm.robustness`.
+    `softarm.experiments.robustness`.
 
     Parameters
     ----------
@@ -781,8 +781,8 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
         ``to_pandas()`` (one row per controller and rig), ``summary()``, ``plot()``,
         ``save(dir)``.
     """
-    from .plant import load_rig
-    from .robustness import run_robustness as _run
+    from softarm.twin.plant import load_rig
+    from softarm.experiments.robustness import run_robustness as _run
 
     omega, payload_kg = _check_scenario(omega, payload_kg)
     spread = _check_range("spread", spread, 0.0, 0.9,
@@ -804,7 +804,7 @@ def run_robustness(*, omega: float = 3.0, payload_kg: float = 0.5, loose: bool =
 # --------------------------------------------------------------------------- sweeps
 def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | None = None,
               resume: bool = False, figures: bool = True, progress=None):
-    """A sweep on the Dask engine (``softarm sweep``; see `softarm.sweep.run_sweep` and
+    """A sweep on the Dask engine (``softarm sweep``; see `softarm.experiments.sweep.run_sweep` and
     ``docs/sweeps.md``).
 
     Parameters
@@ -818,7 +818,7 @@ def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | No
     workers : int, optional
         Worker processes of the local cluster (default one per core; 1 = in this process).
     resume, figures, progress
-        As `softarm.sweep.run_sweep`.
+        As `softarm.experiments.sweep.run_sweep`.
 
     Returns
     -------
@@ -826,7 +826,7 @@ def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | No
         ``to_pandas()`` (one row per run), ``summary()`` (bootstrap CIs), ``plot()``,
         ``save(dir)``.
     """
-    from .sweep import SweepSpec, run_sweep as _run
+    from softarm.experiments.sweep import SweepSpec, run_sweep as _run
 
     if isinstance(spec, dict):
         spec = SweepSpec.from_dict(spec, source="spec")
@@ -840,7 +840,7 @@ def run_sweep(spec, out=None, *, scheduler: str | None = None, workers: int | No
 def calibrate(observed="paper", **options):
     """Fit a digital twin of a rig to an observed Table II (``softarm calibrate``).
 
-    The same as `softarm.calibration.calibrate` (see it and ``docs/calibration.md``).
+    The same as `softarm.experiments.calibration.calibrate` (see it and ``docs/calibration.md``).
 
     Parameters
     ----------
@@ -849,7 +849,7 @@ def calibrate(observed="paper", **options):
         ``softarm paper``'s ``table.csv``, or ``{label: mean_task_mm or None}``.
     **options
         ``rig``, ``free``, ``hold_out``, ``duration``, ``jobs``, ``seed``, ``budget``,
-        ``model``, ``polish``, ``progress`` as in `softarm.calibration.calibrate`.
+        ``model``, ``polish``, ``progress`` as in `softarm.experiments.calibration.calibrate`.
 
     Returns
     -------
@@ -857,7 +857,7 @@ def calibrate(observed="paper", **options):
         ``to_pandas()`` (observed against simulated cells), ``parameters()``, ``plot()``
         (convergence), ``save(dir)`` (``calibrated.toml`` and the report).
     """
-    from .calibration import calibrate as _calibrate
+    from softarm.experiments.calibration import calibrate as _calibrate
     return _calibrate(observed, **options)
 
 
@@ -865,7 +865,7 @@ def calibrate(observed="paper", **options):
 def animate_run(source, out, **options):
     """Animate a run as an MP4 or a GIF (``softarm animate``).
 
-    The same as `softarm.animate.animate`: the backbone, disks and actuators by forward
+    The same as `softarm.io.animate.animate`: the backbone, disks and actuators by forward
     kinematics of the logged elongations, the payload, the desired path, the tip's trail, the
     time and the current errors.
 
@@ -882,7 +882,7 @@ def animate_run(source, out, **options):
     -------
     AnimationInfo
     """
-    from .animate import animate
+    from softarm.io.animate import animate
 
     if isinstance(source, TrackResult):
         source = source.run
@@ -891,7 +891,7 @@ def animate_run(source, out, **options):
 
 # --------------------------------------------------------------------------- rig
 def _payload(payload_kg: float, loose: bool):
-    from .payloads import Payload
+    from softarm.model.payloads import Payload
 
     if payload_kg <= 0:
         return Payload.none()
@@ -1036,9 +1036,9 @@ def rig_run(url: str, controller: str = "ap", *, omega: float = 1.0, payload_kg:
     ValueError
         On a bad argument or a path out of reach.
     """
-    from .controllers import make_controller
-    from .plant import load_rig
-    from .references import Circle
+    from softarm.control import make_controller
+    from softarm.twin.plant import load_rig
+    from softarm.model.references import Circle
     from .rig.experiment import run_experiment
 
     if str(controller).lower() not in ("ap", "pdfl"):

@@ -19,10 +19,10 @@ from typing import Callable
 import numba as nb
 import numpy as np
 
-from .dynamics import forward_dynamics
-from .multisection_dynamics import forward_dynamics as _ms_forward_dynamics
-from .parameters import Arm
-from .plant import rk4_step
+from softarm.model.dynamics import forward_dynamics
+from softarm.model.multisection_dynamics import forward_dynamics as _ms_forward_dynamics
+from softarm.model.parameters import Arm
+from softarm.twin.plant import rk4_step
 
 #: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
 BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
@@ -137,7 +137,7 @@ def _median_times(fn, repeats):
 
 @benchmark("multisection", "forward dynamics of N = 1..4 paper sections in series")
 def bench_multisection(quick: bool = False) -> dict:
-    from .multisection_dynamics import workspace
+    from softarm.model.multisection_dynamics import workspace
     arm = Arm.paper()
     out = {}
     for ns in (1, 2, 3, 4):
@@ -164,7 +164,7 @@ def bench_multisection(quick: bool = False) -> dict:
 @benchmark("multisection_closed_loop", "two-section closed loop: AP, loose 0.5 kg payload, "
            "3-D figure-eight at 3 rad/s, 20 s")
 def bench_multisection_closed_loop(quick: bool = False) -> dict:
-    from .multisection_sim import BENCH_UNITS, bench_figures
+    from softarm.twin.multisection_sim import BENCH_UNITS, bench_figures
     UNITS.update(BENCH_UNITS)
     return bench_figures(quick)
 
@@ -172,10 +172,10 @@ def bench_multisection_closed_loop(quick: bool = False) -> dict:
 @benchmark("closed_loop", "one closed-loop run: AP, loose 0.5 kg payload, 3 rad/s, 20 s; the "
            "plant step alone")
 def bench_closed_loop(quick: bool = False) -> dict:
-    from .controllers import AdaptivePassivity, PythonController
-    from .payloads import Payload
-    from .references import Circle
-    from .simulation import simulate
+    from softarm.control import AdaptivePassivity, PythonController
+    from softarm.model.payloads import Payload
+    from softarm.model.references import Circle
+    from softarm.twin.simulation import simulate
 
     duration = 5.0 if quick else 20.0
     kw = dict(payload=Payload.loose(0.5), duration=duration)
@@ -234,8 +234,8 @@ def _rk4_loop(arm, reg, act, pay, x0, n, x, ps, f, ws):
 
 def _plant_step_us(quick: bool) -> float:
     """CPU µs per RK4 step of the twin (paper-rig) plant with a swinging 0.5 kg payload."""
-    from .payloads import Payload
-    from .plant import RigModel, initial_state, plant_workspace
+    from softarm.model.payloads import Payload
+    from softarm.twin.plant import RigModel, initial_state, plant_workspace
 
     rig = RigModel.preset("paper-rig")
     pay = Payload.loose(0.5)
@@ -277,13 +277,13 @@ def bench_paper(quick: bool = False) -> dict:
 @benchmark("sweep", "the sweep engine on a local Dask cluster (one worker per core): 10 s runs "
            "at 3 rad/s, AP, loose 0.5 kg, against one core's closed-loop rate")
 def bench_sweep(quick: bool = False) -> dict:
-    from .sweep import sweep_runs_per_s
+    from softarm.experiments.sweep import sweep_runs_per_s
     return sweep_runs_per_s(quick=quick)
 
 
 @benchmark("identification", "identify m, K, D, Bouc-Wen from 60 s of 1 kHz chirp data")
 def bench_identification(quick: bool = False) -> dict:
-    from .identification import bench_identification as run
+    from softarm.experiments.identification import bench_identification as run
     return run(quick)
 
 

@@ -16,9 +16,9 @@ instead of handing back NaN::
     >>> res.unit("p_cmd")        # 'Pa'
     >>> res.to_pandas().attrs["units"]["p_cmd_1"]   # 'Pa'
 
-The domain results are subclasses that add conveniences only: `softarm.simulation.
-TrackingResult` and `~softarm.simulation.OpenLoopResult`, `softarm.rig.experiment.
-RigTrackingResult` and `softarm.multisection_study.MSResult`.
+The domain results are subclasses that add conveniences only: `softarm.twin.simulation.
+TrackingResult` and `~softarm.twin.simulation.OpenLoopResult`, `softarm.rig.experiment.
+RigTrackingResult` and `softarm.experiments.multisection_study.MSResult`.
 
 This module imports numpy only (pandas and matplotlib when their methods run), so every layer
 of the package may use it.
@@ -323,7 +323,7 @@ class TimeResponse:
         ``t_stop`` replaced (as `dataclasses.replace`: arrays not replaced are shared).
 
         A new nonzero ``status`` without a ``reason`` takes the class's text of that status
-        (`TrackingResult`: `softarm.simulation.STATUS`) and, without ``t_stop``, the last
+        (`TrackingResult`: `softarm.twin.simulation.STATUS`) and, without ``t_stop``, the last
         sample's time.
         """
         import copy

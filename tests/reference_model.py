@@ -1,7 +1,7 @@
 """Independent numpy reference of the one-section model, for tests only.
 
 Written from MODEL.md and the paper directly, with trigonometric closed forms (not the series
-of ``softarm._series``) and derivatives by complex step (not the hand-derived Jacobians), so
+of ``softarm.model._series``) and derivatives by complex step (not the hand-derived Jacobians), so
 agreement with the compiled kernels checks both the algebra and the series.
 """
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from softarm.actuation import Regulator, force_to_pressure, regulator_setpoint
+from softarm.twin.actuation import Regulator, force_to_pressure, regulator_setpoint
 
 
 def test_setpoint_quantisation_and_clamp():

@@ -1,4 +1,4 @@
-"""softarm.animate: the drawing's kinematics, the scene read from logs, and the video files."""
+"""softarm.io.animate: the drawing's kinematics, the scene read from logs, and the video files."""
 
 import math
 
@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from softarm.animate import (AnimationError, Scene, animate, arm_geometry, frame_indices)
+from softarm.io.animate import (AnimationError, Scene, animate, arm_geometry, frame_indices)
 from softarm.cli import main
-from softarm.controllers import make_controller
-from softarm.kinematics import tip_positions
-from softarm.metrics import error_series
-from softarm.parameters import Arm
-from softarm.payloads import Payload
-from softarm.plant import RigModel
-from softarm.references import Circle
-from softarm.simulation import simulate
+from softarm.control import make_controller
+from softarm.model.kinematics import tip_positions
+from softarm.experiments.metrics import error_series
+from softarm.model.parameters import Arm
+from softarm.model.payloads import Payload
+from softarm.twin.plant import RigModel
+from softarm.model.references import Circle
+from softarm.twin.simulation import simulate
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_scene_from_log_reads_the_rig_reference_and_errors(run, log_path):
     assert scene.model.length0 == pytest.approx(0.20)
     assert scene.controller == "AP" and scene.payload.mode == "loose"
     assert scene.label == run.label
-    # the errors shown are the paper's (softarm.metrics) ones
+    # the errors shown are the paper's (softarm.experiments.metrics) ones
     ref = error_series(run)
     err = scene.errors()
     np.testing.assert_allclose(err["actuator"], ref["actuator"], atol=1e-15)
@@ -114,7 +114,7 @@ def test_scene_uses_logged_payload_columns(run, tmp_path):
     log = run.to_log()
     cols = {f"payload_pos_{i + 1}": run.payload_pos[:, i] for i in range(3)}
     data = log.data.assign(**cols)
-    from softarm.logs import ExperimentLog
+    from softarm.io.logs import ExperimentLog
     ExperimentLog(data, log.meta).write(tmp_path / "p.csv")
     scene = Scene.from_log(tmp_path / "p.csv")
     np.testing.assert_array_equal(scene.payload_pos, run.payload_pos)
@@ -172,7 +172,7 @@ def test_mp4_decodes_to_moving_frames(run, tmp_path):
 
 def test_log_without_reference_still_animates(run, tmp_path):
     log = run.to_log()
-    from softarm.logs import ExperimentLog
+    from softarm.io.logs import ExperimentLog
     data = log.data.drop(columns=[f"q_ref_{i}" for i in (1, 2, 3)])
     ExperimentLog(data, log.meta).write(tmp_path / "noref.csv")
     info = animate(tmp_path / "noref.csv", tmp_path / "noref.gif", width=320, fps=10, end=0.3)

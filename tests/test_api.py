@@ -59,7 +59,7 @@ def test_validate_kinematics_of_a_missing_log(tmp_path):
 
 
 def test_load_model_presets_files_and_arms(tmp_path):
-    from softarm.plant import RigModel
+    from softarm.twin.plant import RigModel
 
     nominal = RigModel.preset("nominal").arm
     assert api.load_model("nominal") == nominal
@@ -73,8 +73,8 @@ def test_load_model_presets_files_and_arms(tmp_path):
 
 
 def test_excite_command_writes_what_the_function_returns(tmp_path):
-    from softarm.commands.excite import excite
-    from softarm.logs import ExperimentLog
+    from softarm.cli.excite import excite
+    from softarm.io.logs import ExperimentLog
 
     args = ["--signal", "multisine", "--actuator", "all", "--duration", "2", "--f0", "0.5",
             "--camera", "--seed", "4", "--out", str(tmp_path / "cli.csv")]

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from softarm import calibration as cal
+from softarm.experiments import calibration as cal
 from softarm.cli import main
-from softarm.plant import RigModel
-from softarm.study import PAPER_TABLE_II
+from softarm.twin.plant import RigModel
+from softarm.experiments.study import PAPER_TABLE_II
 
 
 # ---------------------------------------------------------------- observed table
@@ -331,7 +331,7 @@ def test_cli_small_run_writes_every_file(tmp_path):
 
 
 def test_profile_verdict_needs_a_rise_on_every_side():
-    from softarm.calibration import IDENT_ABS, identifiability, resolve_free
+    from softarm.experiments.calibration import IDENT_ABS, identifiability, resolve_free
     free = resolve_free("piston_area", "nominal")
     evals = [{"loss": 1.0, "x": [2.6e-4]}, {"loss": 2.0, "x": [2.2e-4]}]
     up = identifiability(free, evals, [{"name": "piston_area", "minus": 2 * IDENT_ABS,

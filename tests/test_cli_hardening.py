@@ -113,7 +113,7 @@ def test_identify_table_keeps_the_at_bound_flag(monkeypatch):
     console = Console(record=True, width=120)
     console.print(t)
     assert "mass [at bound]" in console.export_text()
-    src = (ROOT / "softarm" / "commands" / "identify.py").read_text()
+    src = (ROOT / "softarm" / "cli" / "identify.py").read_text()
     assert 'escape(str(row["parameter"]) + (" [at bound]"' in src
 
 
@@ -170,7 +170,7 @@ def test_rerun_replaces_the_output_folder_whole(tmp_path):
 
 
 def test_staged_dir_leaves_the_old_folder_on_failure(tmp_path):
-    from softarm.outputs import MARKER, staged_dir
+    from softarm.io.outputs import MARKER, staged_dir
 
     out = tmp_path / "o"
     with staged_dir(out) as stage:
@@ -191,8 +191,8 @@ def test_table_csv_writes_the_papers_unstable_cell(tmp_path):
 
     import pandas as pd
 
-    from softarm.reports import study_table
-    from softarm.study import PAPER_TABLE_II
+    from softarm.io.reports import study_table
+    from softarm.experiments.study import PAPER_TABLE_II
 
     class Fake:
         def __init__(self, label):
@@ -218,11 +218,11 @@ def test_table_csv_writes_the_papers_unstable_cell(tmp_path):
 def test_docs_cite_files_that_are_in_the_repository():
     # MODEL.md lives outside the repository; the model page is docs/model.md
     files = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "softarm").rglob("*.py")]
-    # softarm/calibration.py belongs to the calibrate branch (one citation left, reported)
+    # softarm/experiments/calibration.py belongs to the calibrate branch (one citation left, reported)
     offenders = [str(f.relative_to(ROOT)) for f in files
                  if "MODEL.md" in f.read_text() and f.name != "calibration.py"]
     assert not offenders, offenders
-    for f in [*(ROOT / "docs").glob("*.md"), *(ROOT / "softarm" / "commands").glob("*.py")]:
+    for f in [*(ROOT / "docs").glob("*.md"), *(ROOT / "softarm" / "cli").glob("*.py")]:
         assert "until softarm" not in f.read_text() and "until ``softarm``" not in f.read_text(), f
 
 
@@ -241,7 +241,7 @@ def test_single_track_report_shows_only_what_the_run_holds(tmp_path):
 
 
 def test_the_current_folder_is_never_replaced(tmp_path, monkeypatch):
-    from softarm.outputs import check_out_dir
+    from softarm.io.outputs import check_out_dir
 
     monkeypatch.chdir(tmp_path)
     for bad in (".", str(tmp_path), str(tmp_path.parent)):

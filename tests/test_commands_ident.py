@@ -9,11 +9,11 @@ import pytest
 from click.testing import CliRunner
 
 from softarm import Arm
-from softarm.commands.excite import excite
-from softarm.commands.identify import identify
-from softarm.commands.validate import validate_kinematics
-from softarm.logs import ExperimentLog
-from softarm.plant import RigModel
+from softarm.cli.excite import excite
+from softarm.cli.identify import identify
+from softarm.cli.validate import validate_kinematics
+from softarm.io.logs import ExperimentLog
+from softarm.twin.plant import RigModel
 
 
 def run(cmd, args):
@@ -124,7 +124,7 @@ def test_bad_input_gives_clean_errors(tmp_path):
 
 
 def test_vaf_counts_the_offset_as_unexplained():
-    from softarm.identification import _fit_quality
+    from softarm.experiments.identification import _fit_quality
 
     t = np.linspace(0.0, 10.0, 2001)
     y = 0.01 * np.sin(t)

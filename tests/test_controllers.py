@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.controllers import PDFL, AdaptivePassivity, make_controller
+from softarm.control import PDFL, AdaptivePassivity, make_controller
 
 ARM = Arm.paper()
 RNG = np.random.default_rng(7)

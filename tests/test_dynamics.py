@@ -5,7 +5,7 @@ import pytest
 
 import reference_model as ref
 from softarm import Arm
-from softarm import dynamics as dyn
+from softarm.model import dynamics as dyn
 from test_kinematics import sample_q
 from tolerances import ENERGY_DRIFT, EXACT, FINITE_DIFF, QUADRATURE
 
@@ -138,9 +138,9 @@ def test_hysteresis_rate_form_and_loading_curve():
 def test_truncated_series_match_full_series(x):
     # the kernels truncate the stored series adaptively in x = phi^2; the full 36/24-term sums
     # (exact to float64 for phi < 2 pi) are the reference
-    from softarm import _series
-    from softarm.dynamics import _integrals
-    from softarm.kinematics import shape_functions
+    from softarm.model import _series
+    from softarm.model.dynamics import _integrals
+    from softarm.model.kinematics import shape_functions
 
     c = np.empty(14)
     _integrals(x, c)

@@ -3,7 +3,7 @@
 import importlib.util
 from pathlib import Path
 
-from softarm.plant import RigModel
+from softarm.twin.plant import RigModel
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -10,7 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from tolerances import EXACT  # noqa: E402
 
-from softarm.excitation import (  # noqa: E402
+from softarm.experiments.excitation import (  # noqa: E402
     P_MAX, P_MIN, Programme, chirp, crest_factor, multisine, multisine_frequencies, step_train,
 )
 

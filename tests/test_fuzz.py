@@ -17,9 +17,9 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from softarm.logs import ExperimentLog, LogFormatError
-from softarm.parameters import Arm
-from softarm.plant import RigModel, load_rig
+from softarm.io.logs import ExperimentLog, LogFormatError
+from softarm.model.parameters import Arm
+from softarm.twin.plant import RigModel, load_rig
 from softarm.rig import protocol as pr
 
 N_TOML, N_LOG, N_DATAGRAM = 200, 150, 300

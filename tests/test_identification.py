@@ -1,4 +1,4 @@
-"""Identification (softarm.identification): recovery, standard errors, options, output files.
+"""Identification (softarm.experiments.identification): recovery, standard errors, options, output files.
 
 Data come from `simulate_open_loop` on rigs whose arm the test sets: regulator dead time, lag
 and 12-bit setpoints, quantising string encoders (13 µm counts) and noisy pressure sensors are
@@ -12,11 +12,11 @@ import pytest
 import scipy.signal
 
 from softarm import Arm
-from softarm.excitation import Programme, chirp
-from softarm.identification import identify, load_experiment, simulate_response
-from softarm.logs import ExperimentLog, LogFormatError
-from softarm.plant import RigModel
-from softarm.simulation import simulate_open_loop
+from softarm.experiments.excitation import Programme, chirp
+from softarm.experiments.identification import identify, load_experiment, simulate_response
+from softarm.io.logs import ExperimentLog, LogFormatError
+from softarm.twin.plant import RigModel
+from softarm.twin.simulation import simulate_open_loop
 
 #: identification's model has no actuator friction, area mismatch or valve repeatability, so
 #: the exact-recovery tests use the idealised rig (the twin's effects are outside its class)
@@ -182,7 +182,7 @@ def test_joint_fit_of_two_logs_and_the_saved_files(tmp_path):
 
 
 def test_regulator_lag_and_dead_time_are_identified():
-    from softarm.actuation import Regulator
+    from softarm.twin.actuation import Regulator
 
     reg = Regulator(time_constant=0.045, dead_time=0.008)
     rig = PAPER_RIG.replace(regulator=reg)

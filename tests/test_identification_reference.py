@@ -1,7 +1,7 @@
 """Identification on data from an independently written plant (issue 8).
 
 The other identification tests fit data made by the very model they fit, so a bug shared by
-the simulator and identification's model (both run `softarm.plant`) cannot show there. Here
+the simulator and identification's model (both run `softarm.twin.plant`) cannot show there. Here
 the data come from a plant written from MODEL.md §2 with numpy only: M by Gauss-Legendre
 quadrature of m Jp^T Jp + Wb^T I Wb with complex-step Jacobians of the trigonometric closed
 forms (`tests/reference_model.py`'s disk, vectorised over the nodes, instead of its slow
@@ -16,10 +16,10 @@ import pytest
 from scipy import optimize
 
 import reference_model as ref
-from softarm.identification import identify
-from softarm.logs import ExperimentLog
-from softarm.parameters import Arm
-from softarm.plant import RigModel
+from softarm.experiments.identification import identify
+from softarm.io.logs import ExperimentLog
+from softarm.model.parameters import Arm
+from softarm.twin.plant import RigModel
 
 _XI, _W = np.polynomial.legendre.leggauss(8)      # exact to ~1e-15 here (MODEL.md: a handful)
 _XI, _W = 0.5 * (_XI + 1.0), 0.5 * _W

@@ -22,28 +22,29 @@ MAX_POSITIONAL = 12
 #: layers, lowest first; a module may import its own layer or lower ones only. The first
 #: pattern that matches a module decides (fnmatch on the dotted name).
 LAYERS = [
-    ("base", ["softarm._version", "softarm._forking", "softarm._jit", "softarm._series", "softarm.indices",
-              "softarm.limits", "softarm.table2", "softarm.tracker", "softarm.viewer",
-              "softarm.presets", "softarm.outputs", "softarm.metrics", "softarm.results",
-              "softarm.rig.protocol",
+    ("base", ["softarm.results", "softarm._version", "softarm._forking", "softarm._jit", "softarm.limits",
+              "softarm.model", "softarm.twin", "softarm.io", "softarm.experiments",
+              "softarm.model._series", "softarm.model.indices", "softarm.experiments.table2",
+              "softarm.experiments.metrics", "softarm.twin.tracker", "softarm.io.outputs",
+              "softarm.viewer", "softarm.presets", "softarm.rig.protocol",
               "softarm.rig.realtime"]),
-    # softarm.multisection* except softarm.multisection_study (an experiment, below): the
-    # first layer with a matching pattern decides, and model comes before experiments
-    ("model", ["softarm.kinematics", "softarm.dynamics", "softarm.multisection",
-               "softarm.multisection_[!s]*", "softarm.multisection_s[!t]*",
-               "softarm.parameters", "softarm.actuation", "softarm.sensing", "softarm.payloads",
-               "softarm.references", "softarm.excitation", "softarm.plant", "softarm.tick",
-               "softarm.controllers", "softarm.controllers.*", "softarm.rig_description"]),
-    ("io", ["softarm.logs", "softarm.validation", "softarm.animate", "softarm.reports"]),
+    ("model", ["softarm.model.*", "softarm.control", "softarm.control.*",
+               "softarm.twin.plant", "softarm.twin.actuation", "softarm.twin.sensing",
+               "softarm.twin.tick", "softarm.twin.rig_description",
+               "softarm.twin.multisection_sim", "softarm.experiments.excitation"]),
+    ("io", ["softarm.io.logs", "softarm.io.reports", "softarm.io.animate",
+            "softarm.experiments.validation"]),
     ("rig", ["softarm.rig", "softarm.rig.base", "softarm.rig.server", "softarm.rig.udp",
              "softarm.rig.flood", "softarm.rig.sim_plant", "softarm.rig.policy",
              "softarm.rig.loop", "softarm.rig.loop.*"]),
-    ("engine", ["softarm.simulation", "softarm._prewarm"]),
-    ("experiments", ["softarm.identification", "softarm.identification.*", "softarm.study",
-                     "softarm.sweep", "softarm.robustness", "softarm.calibration",
-                     "softarm.rig.experiment", "softarm.multisection_study"]),
+    ("engine", ["softarm.twin.simulation", "softarm._prewarm"]),
+    ("experiments", ["softarm.experiments.identification",
+                     "softarm.experiments.identification.*", "softarm.experiments.study",
+                     "softarm.experiments.sweep", "softarm.experiments.robustness",
+                     "softarm.experiments.calibration", "softarm.rig.experiment",
+                     "softarm.experiments.multisection_study"]),
     ("api", ["softarm.api", "softarm.bench"]),
-    ("cli", ["softarm.cli", "softarm.commands", "softarm.commands.*", "softarm"]),
+    ("cli", ["softarm.cli", "softarm.cli.*", "softarm"]),
 ]
 
 
@@ -125,10 +126,10 @@ def layer_of(mod: str) -> int:
 def test_the_graph_reader_sees_function_level_and_relative_imports():
     # the checks below are only as good as the graph: these edges are known to exist
     g = import_graph()
-    assert "softarm.tick" in g["softarm.simulation"]                     # module level, `.`
-    assert "softarm.study" in g["softarm.api"]                           # inside a function
-    assert "softarm.controllers._kernels" in g["softarm.tick"]           # `from .x.y import`
-    assert "softarm.plant" in g["softarm.rig.sim_plant"]                 # `from .. import`
+    assert "softarm.twin.tick" in g["softarm.twin.simulation"]                     # module level, `.`
+    assert "softarm.experiments.study" in g["softarm.api"]                           # inside a function
+    assert "softarm.control._kernels" in g["softarm.twin.tick"]           # `from .x.y import`
+    assert "softarm.twin.plant" in g["softarm.rig.sim_plant"]                 # `from .. import`
     assert "softarm.rig.protocol" in g["softarm.rig.flood"]              # `from pkg import mod`
 
 
@@ -156,7 +157,7 @@ def test_find_cycle_finds_a_planted_circle():
 
 def test_every_import_of_the_package_names_a_module_that_exists():
     # a relative import left unchanged when a module moved into a subpackage
-    # (``from .plant import`` in softarm/identification/) fails only when its function runs
+    # (``from .plant import`` in softarm/experiments/identification/) fails only when its function runs
     missing: list = []
     import_graph(missing=missing)
     assert not missing, "\n".join(f"{m} line {ln}: no module {t}" for m, ln, t in missing)

@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from softarm import _jit
-from softarm.controllers._kernels import controller_step
-from softarm.controllers.laws import ap_step, pdfl_step
-from softarm.identification import _run
-from softarm.multisection_dynamics import forward_dynamics as ms_forward_dynamics
-from softarm.dynamics import forward_dynamics
-from softarm.payloads import loose_payload_force
-from softarm.plant import plant_rhs, rk4_step
+from softarm.control._kernels import controller_step
+from softarm.control.laws import ap_step, pdfl_step
+from softarm.experiments.identification import _run
+from softarm.model.multisection_dynamics import forward_dynamics as ms_forward_dynamics
+from softarm.model.dynamics import forward_dynamics
+from softarm.model.payloads import loose_payload_force
+from softarm.twin.plant import plant_rhs, rk4_step
 from softarm.rig.policy import _step
-from softarm.simulation import _closed_loop
+from softarm.twin.simulation import _closed_loop
 
 
 @_jit.hot
@@ -48,7 +48,7 @@ def _dispatchers():
     import softarm
     out = []
     for info in pkgutil.walk_packages(softarm.__path__, "softarm."):
-        if info.name.startswith(("softarm.viewer", "softarm.commands", "softarm.cli")):
+        if info.name.startswith(("softarm.viewer", "softarm.cli", "softarm.cli")):
             continue
         mod = importlib.import_module(info.name)
         for name, obj in vars(mod).items():
@@ -97,10 +97,10 @@ def test_the_closed_loop_allocates_nothing():
     code = textwrap.dedent("""
         import numpy as np
         from numba.core.runtime import rtsys
-        import softarm.simulation as S
-        from softarm.controllers import PDFL, AdaptivePassivity
-        from softarm.payloads import Payload
-        from softarm.references import Circle
+        import softarm.twin.simulation as S
+        from softarm.control import PDFL, AdaptivePassivity
+        from softarm.model.payloads import Payload
+        from softarm.model.references import Circle
         seen = {}
         loop = S._closed_loop
         def spy(*args):

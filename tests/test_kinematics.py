@@ -5,7 +5,7 @@ import pytest
 
 import reference_model as ref
 from softarm import Arm
-from softarm import kinematics as kin
+from softarm.model import kinematics as kin
 from tolerances import COMPLEX_STEP, EXACT, FINITE_DIFF
 
 ARM = Arm.paper()

@@ -39,14 +39,14 @@ def test_help_imports_no_plotting_or_tables(args):
 
 def test_import_softarm_loads_no_numba_until_the_model_is_used():
     assert _modules_after("import softarm") == set()
-    code = ("import softarm\nfrom softarm.parameters import Arm\n"
+    code = ("import softarm\nfrom softarm.model.parameters import Arm\n"
             "assert softarm.Arm is Arm and 'Arm' in dir(softarm)\nsoftarm.MultiSectionArm")
     assert _modules_after(code) == {"numba"}     # loaded when the model is first used
 
 
 def test_streaming_a_log_needs_no_pandas(tmp_path):
     # the rig loop's writer (LogStream) runs in the real-time process: no pandas, no Arrow
-    code = ("from softarm.logs import LogStream\n"
+    code = ("from softarm.io.logs import LogStream\n"
             f"s = LogStream({str(tmp_path / 'live.csv')!r}, ['t', 'q_1'])\n"
             "s.write_row([0.0, 0.01]); s.close()\n")
     assert not _modules_after(code) & set(HEAVY)

@@ -13,7 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from tolerances import EXACT  # noqa: E402
 
-from softarm.logs import (  # noqa: E402
+from softarm.io.logs import (  # noqa: E402
     CANONICAL_COLUMNS, COLUMN_GROUPS, DEFAULT_COUNTS_TO_M, FORMAT, ExperimentLog,
     LogFormatError,
 )

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from softarm.logs import ExperimentLog, LogFormatError, LogStream
+from softarm.io.logs import ExperimentLog, LogFormatError, LogStream
 
 
 def good_log(tmp_path, n=50, name="run"):

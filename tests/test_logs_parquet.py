@@ -13,7 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from test_logs import make_log  # noqa: E402
 
-from softarm.logs import (  # noqa: E402
+from softarm.io.logs import (  # noqa: E402
     FORMAT, PARQUET_META_KEY, ExperimentLog, LogFormatError, find_log, log_stem,
 )
 

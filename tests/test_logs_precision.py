@@ -12,8 +12,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from softarm.logs import (LOG_PRECISIONS, ExperimentLog, LogFormatError,
-                          study_log_precision)
+from softarm.io.logs import (LOG_PRECISIONS, ExperimentLog, LogFormatError,
+                             study_log_precision)
 
 DATA = Path(__file__).parent / "data" / "logs-v1"
 
@@ -140,7 +140,7 @@ def test_a_bad_precision_in_the_metadata_is_refused(tmp_path):
 def test_paper_tables_do_not_depend_on_the_log_precision(tmp_path):
     """The metrics, table.csv and Table II come from the float64 runs in memory, before
     storage: float32 and float64 logs give byte-identical tables and metrics files."""
-    from softarm.study import write_paper
+    from softarm.experiments.study import write_paper
 
     outs = {}
     for precision in ("float32", "float64"):

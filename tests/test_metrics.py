@@ -1,8 +1,8 @@
 import numpy as np
 
-from softarm.controllers import AdaptivePassivity
-from softarm.metrics import tracking_metrics
-from softarm.simulation import simulate
+from softarm.control import AdaptivePassivity
+from softarm.experiments.metrics import tracking_metrics
+from softarm.twin.simulation import simulate
 
 
 def test_statistics_of_a_known_error():

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.multisection import MultiSectionArm
+from softarm.model.multisection import MultiSectionArm
 from tolerances import EXACT, FINITE_DIFF
 
 ARM = Arm.paper()

@@ -1,13 +1,13 @@
-"""PDFL and adaptive passivity for N-section arms (softarm.controllers.multisection)."""
+"""PDFL and adaptive passivity for N-section arms (softarm.control.multisection)."""
 
 import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.controllers import PDFL, AdaptivePassivity
-from softarm.controllers.multisection import (MultiSectionAP, MultiSectionPDFL,
-                                              make_multisection_controller)
-from softarm.multisection import MultiSectionArm
+from softarm.control import PDFL, AdaptivePassivity
+from softarm.control.multisection import (MultiSectionAP, MultiSectionPDFL,
+                                          make_multisection_controller)
+from softarm.model.multisection import MultiSectionArm
 
 ARM = Arm.paper()
 NOMINAL = ARM.replace(stiffness=(520.0, 540.0, 560.0), damping=(120.0, 130.0, 140.0))
@@ -148,7 +148,7 @@ def test_interface_pressures_and_errors():
 
 def test_the_laws_are_hot_kernels():
     """Compiled without numba's runtime: they cannot allocate (softarm._jit rules)."""
-    from softarm.controllers._kernels import ap_step_n, controller_step_n, pdfl_step_n
+    from softarm.control._kernels import ap_step_n, controller_step_n, pdfl_step_n
     for kernel in (pdfl_step_n, ap_step_n, controller_step_n):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
 
@@ -158,8 +158,8 @@ def test_one_section_and_n_sections_run_the_same_law_code():
     Eqs. 13-17) are the inlined kernels of `laws`, which the one-section and the N-section
     kernels both call; neither writes a law of its own (no loop of its own over the
     coordinates beyond zeroing C qd)."""
-    from softarm.controllers import laws
-    from softarm.controllers._kernels import ap_step_n, pdfl_step_n
+    from softarm.control import laws
+    from softarm.control._kernels import ap_step_n, pdfl_step_n
     for body in (laws.pdfl_law, laws.ap_errors, laws.ap_law, laws.c_times_v_points):
         assert body.targetoptions.get("inline") == "always", body.py_func.__name__
     for kernel in (laws.pdfl_step, pdfl_step_n):

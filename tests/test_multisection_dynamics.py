@@ -11,8 +11,8 @@ from scipy import integrate
 
 import reference_multisection as rms
 from softarm import Arm, MultiSectionArm
-from softarm import dynamics as dyn
-from softarm import multisection_dynamics as msd
+from softarm.model import dynamics as dyn
+from softarm.model import multisection_dynamics as msd
 from tolerances import ENERGY_DRIFT, EXACT, FINITE_DIFF, QUADRATURE
 
 BASE = Arm.paper().replace(gravity=(1.0, -2.0, 9.81))

@@ -1,14 +1,14 @@
-"""References for redundant arms (softarm.multisection_references)."""
+"""References for redundant arms (softarm.model.multisection_references)."""
 
 import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.multisection import MultiSectionArm
-from softarm.multisection_references import (FigureEight3D, multisection_reference,
+from softarm.model.multisection import MultiSectionArm
+from softarm.model.multisection_references import (FigureEight3D, multisection_reference,
                                               posture_ik, posture_weight, reach,
                                               redundant_path_reference, tip_positions)
-from softarm.references import Circle, path_reference
+from softarm.model.references import Circle, path_reference
 
 ARM = Arm.paper()
 #: two unequal sections: the even-strain solution is not a single arc
@@ -166,7 +166,7 @@ def test_reference_from_rest():
 
 
 def test_non_periodic_paths_need_a_span():
-    from softarm.references import TaskPath
+    from softarm.model.references import TaskPath
 
     class Ramp(TaskPath):
         def sample(self, t):

@@ -11,13 +11,13 @@ import re
 import numpy as np
 import pytest
 
-from softarm.animate import arm_geometry, frame_indices, multisection_geometry
-from softarm.multisection import MultiSectionArm
-from softarm.multisection_sim import MultiSectionRig
-from softarm.multisection_study import (MSScenario, MultiSectionStudy, run_scenarios,
-                                        viewer_data)
-from softarm.parameters import Arm
-from softarm.reports import VIEWER_MAX_FRAMES, VIEWER_NXI
+from softarm.io.animate import arm_geometry, frame_indices, multisection_geometry
+from softarm.model.multisection import MultiSectionArm
+from softarm.twin.multisection_sim import MultiSectionRig
+from softarm.experiments.multisection_study import (MSScenario, MultiSectionStudy, run_scenarios,
+                                                    viewer_data)
+from softarm.model.parameters import Arm
+from softarm.io.reports import VIEWER_MAX_FRAMES, VIEWER_NXI
 
 from test_report_browser import _chromium, headless_page
 
@@ -91,7 +91,7 @@ def study(tmp_path_factory):
 
 
 def _decode(b64, unit, n):
-    from softarm.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
+    from softarm.io.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
     return _replay_decode(b64, unit, n).ravel()
 
 

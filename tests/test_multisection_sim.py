@@ -1,21 +1,21 @@
-"""The simulated N-section rig: rig files, plant kernels, closed loop (softarm.multisection_sim)."""
+"""The simulated N-section rig: rig files, plant kernels, closed loop (softarm.twin.multisection_sim)."""
 
 import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.actuation import Actuator, Regulator
-from softarm.controllers.multisection import MultiSectionAP, MultiSectionPDFL
-from softarm.multisection import MultiSectionArm
-from softarm.multisection_references import FigureEight3D
-from softarm.multisection_sim import (MultiSectionRig, load_multisection_rig, plant_rhs_n,
-                                      plant_workspace_n, point_state, rest_state,
-                                      simulate_multisection)
-from softarm.payloads import Payload
-from softarm.plant import plant_rhs, plant_workspace
-from softarm.references import Circle
-from softarm.sensing import (Encoder, PressureSensor, VelocityFilter, encoder_counts,
-                             encoder_elongations, pressure_reading)
+from softarm.twin.actuation import Actuator, Regulator
+from softarm.control.multisection import MultiSectionAP, MultiSectionPDFL
+from softarm.model.multisection import MultiSectionArm
+from softarm.model.multisection_references import FigureEight3D
+from softarm.twin.multisection_sim import (MultiSectionRig, load_multisection_rig, plant_rhs_n,
+                                           plant_workspace_n, point_state, rest_state,
+                                           simulate_multisection)
+from softarm.model.payloads import Payload
+from softarm.twin.plant import plant_rhs, plant_workspace
+from softarm.model.references import Circle
+from softarm.twin.sensing import (Encoder, PressureSensor, VelocityFilter, encoder_counts,
+                                  encoder_elongations, pressure_reading)
 
 RIG = MultiSectionRig.preset("two-section")
 NOMINAL = MultiSectionRig.preset("two-section-nominal")
@@ -229,7 +229,7 @@ def test_simulation_argument_errors():
     with pytest.raises(ValueError, match="controller's model has 1 sections, the rig 2"):
         simulate_multisection(RIG, MultiSectionPDFL(Arm.paper()), Circle(), 1.0)
     with pytest.raises(TypeError, match="N-section controller"):
-        from softarm.controllers import PDFL
+        from softarm.control import PDFL
         simulate_multisection(RIG, PDFL(), Circle(), 1.0)
     with pytest.raises(ValueError, match="duration must be a finite number > 0"):
         simulate_multisection(RIG, ctrl, Circle(height=0.33), -1.0)
@@ -259,7 +259,7 @@ def test_the_controller_reads_the_encoders():
 
 
 def test_bench_figures_are_reported():
-    from softarm.multisection_sim import BENCH_UNITS, bench_figures
+    from softarm.twin.multisection_sim import BENCH_UNITS, bench_figures
     figs = bench_figures(quick=True)
     assert set(figs) == set(BENCH_UNITS)
     assert all(np.isfinite(v) and v > 0 for v in figs.values())
@@ -269,8 +269,8 @@ def test_bench_figures_are_reported():
 
 
 def test_the_plant_and_loop_are_hot_kernels():
-    from softarm.multisection_sim import closed_loop, rk4_step_n
-    from softarm.multisection_sim import chain_poses
+    from softarm.twin.multisection_sim import closed_loop, rk4_step_n
+    from softarm.twin.multisection_sim import chain_poses
     for kernel in (chain_poses, point_state, plant_rhs_n, rk4_step_n, closed_loop):
         assert kernel.targetoptions.get("_nrt") is False, kernel.py_func.__name__
 

@@ -1,5 +1,5 @@
 """N-section commands: `softarm track --rig two-section`, `softarm study multisection`, the
-bench figure and the exports (softarm.multisection_study, softarm.commands.multisection)."""
+bench figure and the exports (softarm.experiments.multisection_study, softarm.cli.multisection)."""
 
 import json
 import subprocess
@@ -12,10 +12,10 @@ from click.testing import CliRunner
 
 from softarm import MultiSectionArm
 from softarm.cli import main
-from softarm.logs import ExperimentLog
-from softarm.multisection_sim import MultiSectionRig
-from softarm.multisection_study import (MSScenario, findings, is_multisection_rig,
-                                        multisection_scenarios)
+from softarm.io.logs import ExperimentLog
+from softarm.twin.multisection_sim import MultiSectionRig
+from softarm.experiments.multisection_study import (MSScenario, findings, is_multisection_rig,
+                                                    multisection_scenarios)
 
 NOMINAL = MultiSectionRig.preset("two-section-nominal")
 
@@ -217,24 +217,24 @@ def test_bench_registers_the_closed_loop_figure():
 
 def test_exports_are_the_classes_and_lazy():
     import softarm
-    from softarm.controllers import MultiSectionAP, MultiSectionPDFL
-    from softarm.controllers import multisection as cm
-    from softarm.multisection_references import FigureEight3D
-    from softarm.multisection_sim import MultiSectionRig as Rig, simulate_multisection
+    from softarm.control import MultiSectionAP, MultiSectionPDFL
+    from softarm.control import multisection as cm
+    from softarm.model.multisection_references import FigureEight3D
+    from softarm.twin.multisection_sim import MultiSectionRig as Rig, simulate_multisection
 
     assert MultiSectionAP is cm.MultiSectionAP and MultiSectionPDFL is cm.MultiSectionPDFL
     assert softarm.MultiSectionAP is MultiSectionAP and softarm.MultiSectionRig is Rig
     assert softarm.simulate_multisection is simulate_multisection
     assert softarm.FigureEight3D is FigureEight3D and softarm.MultiSectionArm is MultiSectionArm
     code = ("import sys, softarm; assert 'numba' not in sys.modules; "
-            "softarm.MultiSectionPDFL; assert 'softarm.controllers.multisection' in sys.modules")
+            "softarm.MultiSectionPDFL; assert 'softarm.control.multisection' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_run_logs_carry_the_seeded_pressure_readings():
     """run_scenarios gives run i the seed seed + i; its log's p_meas columns are the run's
     readings, next to p_cmd, and the seed is the log's."""
-    from softarm.multisection_study import run_scenario, run_scenarios
+    from softarm.experiments.multisection_study import run_scenario, run_scenarios
 
     rig = MultiSectionRig.preset("two-section")
     scs = [MSScenario("ap", "circle", 1.0), MSScenario("pdfl", "circle", 1.0)]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.parameters import N_PARAMS, P_K, P_M
+from softarm.model.parameters import N_PARAMS, P_K, P_M
 
 
 def test_paper_defaults_match_model_md():

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.kinematics import point_jacobian
-from softarm.payloads import Payload, loose_payload_force
-from softarm.plant import static_equilibrium
+from softarm.model.kinematics import point_jacobian
+from softarm.model.payloads import Payload, loose_payload_force
+from softarm.twin.plant import static_equilibrium
 
 ARM = Arm.paper()
 

@@ -1,7 +1,7 @@
 import pytest
 
 from softarm import Arm
-from softarm.plant import RigModel, load_rig
+from softarm.twin.plant import RigModel, load_rig
 
 
 def test_presets_load_and_differ_from_nominal():
@@ -54,7 +54,7 @@ def test_unknown_preset():
 
 
 def test_a_multi_section_preset_given_to_a_one_section_command_names_the_commands():
-    from softarm.plant import load_rig
+    from softarm.twin.plant import load_rig
     with pytest.raises(ValueError, match="'two-section' is a multi-section rig: softarm track"):
         load_rig("two-section")
     with pytest.raises(ValueError, match="multi-section rig"):

@@ -10,11 +10,11 @@ import pytest
 
 import softarm
 import softarm._prewarm as prewarm
-import softarm.simulation as S
-from softarm.controllers import make_controller
-from softarm.payloads import Payload
-from softarm.plant import RigModel
-from softarm.references import Circle
+import softarm.twin.simulation as S
+from softarm.control import make_controller
+from softarm.model.payloads import Payload
+from softarm.twin.plant import RigModel
+from softarm.model.references import Circle
 
 _PAYLOADS = {"none": Payload.none(), "rigid": Payload.rigid(0.5), "loose": Payload.loose(0.5)}
 
@@ -40,7 +40,7 @@ def test_the_helper_compiles_the_signature_simulate_calls(monkeypatch, controlle
 def test_the_helper_solves_no_equilibrium(monkeypatch):
     # solving one compiles the equilibrium kernel, which the command's rig loading compiles
     # in the other process anyway: the helper would spend ~4 s of CPU on a copy of it
-    import softarm.plant as plant
+    import softarm.twin.plant as plant
 
     def refuse(*a, **k):
         raise AssertionError("the helper solved a static equilibrium")
@@ -56,9 +56,9 @@ def test_the_helper_solves_no_equilibrium(monkeypatch):
 
 
 _SPLIT = """
-import numba, softarm._prewarm as p, softarm.simulation as S
-from softarm.controllers._kernels import controller_step
-from softarm.plant import rk4_step
+import numba, softarm._prewarm as p, softarm.twin.simulation as S
+from softarm.control._kernels import controller_step
+from softarm.twin.plant import rk4_step
 for c, m in [("ap", "none"), ("pdfl", "rigid"), ("ap", "loose")]:
     args = p._closed_loop_args(c, m)
     controller_step.compile(p._signature(p._controller_step_args(args)))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.references import Circle, FigureEight, actuator_reference
+from softarm.model.references import Circle, FigureEight, actuator_reference
 
 ARM = Arm.paper()
 

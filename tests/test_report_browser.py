@@ -11,9 +11,9 @@ import shutil
 import numpy as np
 import pytest
 
-from softarm.animate import Scene, arm_geometry, frame_indices
-from softarm.reports import VIEWER_MAX_FRAMES, VIEWER_NXI, viewer_data, write_study
-from softarm.study import Scenario, run_study
+from softarm.io.animate import Scene, arm_geometry, frame_indices
+from softarm.io.reports import VIEWER_MAX_FRAMES, VIEWER_NXI, viewer_data, write_study
+from softarm.experiments.study import Scenario, run_study
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                   "--no-first-run", "--disable-background-networking",
@@ -61,7 +61,7 @@ def study(tmp_path_factory):
 
 
 def _decode(b64, unit, n):
-    from softarm.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
+    from softarm.io.reports import _replay_decode   # int16, delta-coded varints (viewer.js)
     return _replay_decode(b64, unit, n).ravel()
 
 
@@ -91,7 +91,7 @@ def test_replay_encoding_is_lossless_for_the_int16_values_and_smaller():
     to +-32767, NaN as 0, including the largest jumps between frames (3-byte varints)."""
     import base64
 
-    from softarm.reports import _int16_b64, _replay_decode
+    from softarm.io.reports import _int16_b64, _replay_decode
 
     rng = np.random.default_rng(5)
     x = np.cumsum(rng.normal(0, 2e-4, (300, 9, 4, 3)), axis=0)     # a smooth motion [m]

@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from softarm.reports import PLOT_BINS, minmax_indices, tracking_figure
+from softarm.io.reports import PLOT_BINS, minmax_indices, tracking_figure
 
 
 def test_minmax_indices_keep_each_bins_extremes():
@@ -37,10 +37,10 @@ def test_minmax_indices_columns_nan_and_short_traces():
 
 
 def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
-    from softarm.controllers import make_controller
-    from softarm.plant import RigModel
-    from softarm.references import Circle
-    from softarm.simulation import simulate
+    from softarm.control import make_controller
+    from softarm.twin.plant import RigModel
+    from softarm.model.references import Circle
+    from softarm.twin.simulation import simulate
 
     run = simulate(make_controller("ap", RigModel.preset("nominal").arm),
                    RigModel.preset("paper-rig"), Circle(omega=1.0), duration=4.0, seed=0)
@@ -67,7 +67,7 @@ def test_png_bytes_draws_the_pixels_savefig_draws():
     from matplotlib.figure import Figure
     from PIL import Image
 
-    from softarm.reports import FIGURE_DPI, png_bytes
+    from softarm.io.reports import FIGURE_DPI, png_bytes
 
     def pixels(data):
         return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
@@ -98,7 +98,7 @@ def test_palette_png_stays_within_a_few_levels_of_the_rendered_pixels():
     from matplotlib.figure import Figure
     from PIL import Image
 
-    from softarm.reports import COLORS, png_bytes
+    from softarm.io.reports import COLORS, png_bytes
 
     rng = np.random.default_rng(3)
     fig = Figure(figsize=(6, 4))
@@ -128,12 +128,12 @@ def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
 
     from PIL import Image
 
-    from softarm import reports
-    from softarm.controllers import make_controller
-    from softarm.payloads import Payload
-    from softarm.plant import RigModel
-    from softarm.references import Circle
-    from softarm.simulation import simulate
+    from softarm.io import reports
+    from softarm.control import make_controller
+    from softarm.model.payloads import Payload
+    from softarm.twin.plant import RigModel
+    from softarm.model.references import Circle
+    from softarm.twin.simulation import simulate
 
     def pixels(data):
         return np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
@@ -162,7 +162,7 @@ def test_the_reused_tracking_figure_draws_what_a_new_one_draws():
 
 def _font_state_in_child(_):
     import matplotlib.font_manager as fm
-    from softarm import reports
+    from softarm.io import reports
     return fm._get_font.cache_info().currsize, len(reports._TRACKING_FIGURE), reports._CANVAS
 
 
@@ -177,7 +177,7 @@ def test_forked_workers_open_their_own_fonts():
     import matplotlib.font_manager as fm
     from matplotlib.figure import Figure
 
-    from softarm import reports
+    from softarm.io import reports
     from softarm._forking import fresh_fonts_after_fork
 
     fig = Figure()

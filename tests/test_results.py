@@ -12,18 +12,18 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from softarm.controllers import make_controller
-from softarm.metrics import error_series
-from softarm.multisection_sim import MultiSectionRun
-from softarm.multisection_study import MSResult, MSScenario
-from softarm.references import Circle
+from softarm.control import make_controller
+from softarm.experiments.metrics import error_series
+from softarm.twin.multisection_sim import MultiSectionRun
+from softarm.experiments.multisection_study import MSResult, MSScenario
+from softarm.model.references import Circle
 from softarm.results import SIGNALS, MissingSignalError, Signal, TimeResponse, stop_time
 from softarm.rig.experiment import RigTrackingResult, result_from_loop
 from softarm.rig.loop import LoopResult
 from softarm.rig.policy import TrackingPolicy
 from softarm.rig.realtime import RealtimeStatus
-from softarm.simulation import (STATUS, TRACKING_SIGNALS, OpenLoopResult, TrackingResult,
-                                simulate, simulate_open_loop)
+from softarm.twin.simulation import (STATUS, TRACKING_SIGNALS, OpenLoopResult, TrackingResult,
+                                     simulate, simulate_open_loop)
 
 DURATION = 4.0    # s: one second of statistics after the 2 s ramp + 1 s settling
 
@@ -156,8 +156,8 @@ def test_a_rig_run_has_no_truth_and_the_measured_metrics_of_the_same_data(sim, r
 
 
 def test_the_consumers_of_a_rig_run_handle_its_missing_truth(rig, tmp_path):
-    from softarm.animate import Scene
-    from softarm.reports import tracking_figure
+    from softarm.io.animate import Scene
+    from softarm.io.reports import tracking_figure
 
     scene = Scene.from_result(rig)
     assert scene.payload_pos is None and scene.source == "recorded"

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from softarm.actuation import P_ATM, Actuator, Regulator
-from softarm.payloads import Payload
-from softarm.plant import NX, RigModel, plant_rhs, plant_workspace, static_equilibrium
-from softarm.simulation import simulate_open_loop
+from softarm.twin.actuation import P_ATM, Actuator, Regulator
+from softarm.model.payloads import Payload
+from softarm.twin.plant import NX, RigModel, plant_rhs, plant_workspace, static_equilibrium
+from softarm.twin.simulation import simulate_open_loop
 
 FS = 0.5e6
 
@@ -285,7 +285,7 @@ def test_strain_stiffened_rig_settles_where_its_elastic_law_says():
 def test_rest_state_of_a_strain_stiffened_rig_is_at_rest():
     # rest_state's holding pressures include the stiffening: the plant starts with zero
     # acceleration (without it they would be short by K kappa q |q|)
-    from softarm.plant import rest_state
+    from softarm.twin.plant import rest_state
     base = RigModel.preset("nominal")
     rig = base.replace(actuator=Actuator(strain_stiffening=6.0)).ideal()
     x, p0 = rest_state(rig, Payload.none(), [0.04, 0.02, 0.03])
@@ -339,7 +339,7 @@ def test_bending_stiffness_static_signature():
 
 
 def test_rest_state_holds_a_bent_pose_against_bending_stiffness():
-    from softarm.plant import rest_state
+    from softarm.twin.plant import rest_state
     base = RigModel.preset("nominal")
     rig = base.replace(actuator=Actuator(bending_stiffness=-120.0)).ideal()
     x, p0 = rest_state(rig, Payload.loose(0.2), [0.04, 0.02, 0.03])

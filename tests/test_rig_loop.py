@@ -105,7 +105,7 @@ LENIENT = dict(max_consecutive_stale=500, max_stale_fraction=0.9)
 
 
 def test_5s_run_at_1khz_logs_every_tick(rig_server, tmp_path, capsys):
-    from softarm.logs import ExperimentLog
+    from softarm.io.logs import ExperimentLog
 
     with UdpRig(rig_server.url, watchdog_s=0.5) as rig:
         res = run_loop(rig, PPolicy(), rate_hz=1000, duration_s=5.0, log_path=tmp_path / "run",

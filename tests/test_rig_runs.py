@@ -1,7 +1,7 @@
 """The rig loop's log and stop path under faults: streamed log, SIGKILL, repeated Ctrl-C, the
 encoder geometry of the rig description, and the `run` / `rig serve` option checks.
 
-Processes are real (`python -m softarm.commands.rig run` against a rig server in its own
+Processes are real (`python -m softarm.cli.rig run` against a rig server in its own
 process, over loopback UDP); every wait is bounded."""
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from softarm.logs import ExperimentLog, LogFormatError
-from softarm.plant import RigModel
+from softarm.io.logs import ExperimentLog, LogFormatError
+from softarm.twin.plant import RigModel
 from softarm.rig import HoldPolicy, StopConditions, run_loop, spawn_server
 from softarm.rig.base import AbstractRig, Sample, Status
 from softarm.rig.loop import ElongationFromCounts
 from softarm.rig.sim_plant import SimPlant
-from softarm.sensing import Encoder, encoder_elongations
+from softarm.twin.sensing import Encoder, encoder_elongations
 
 
 class CountingRig(AbstractRig):
@@ -130,7 +130,7 @@ def start_run(url, out, label):
     # a 1 s watchdog: a loaded test machine may stall the host for more than the default 50 ms
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     return subprocess.Popen(
-        [sys.executable, "-m", "softarm.commands.rig", "run", "--rig", url, "--duration", "30",
+        [sys.executable, "-m", "softarm.cli.rig", "run", "--rig", url, "--duration", "30",
          "--out", str(out), "--label", label, "--watchdog", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
@@ -204,7 +204,7 @@ def test_repeated_ctrl_c_does_not_cut_the_safe_stop(sim_server, tmp_path, gap_s)
 
 @pytest.mark.parametrize("value", ["0", "nan", "-0.05", "1e9", "inf", "0.0005"])
 def test_watchdog_option_is_checked_and_named(value):
-    from softarm.commands.rig import rig, run
+    from softarm.cli.rig import rig, run
 
     r = CliRunner().invoke(run, ["--rig", "udp://127.0.0.1:9", "--duration", "1", "--watchdog", value])
     assert r.exit_code == 2 and "--watchdog" in r.output and "Traceback" not in r.output, r.output
@@ -213,7 +213,7 @@ def test_watchdog_option_is_checked_and_named(value):
 
 
 def test_realtime_is_opt_in_for_run_and_serve():
-    from softarm.commands.rig import rig, run
+    from softarm.cli.rig import rig, run
 
     for cmd, args in ((run, ["--help"]), (rig, ["serve", "--help"])):
         text = CliRunner().invoke(cmd, args).output

@@ -54,7 +54,7 @@ def test_hmac_session_end_to_end_and_mismatches_are_dropped():
 def test_non_loopback_bind_requires_a_secret():
     with pytest.raises(ValueError, match="shared secret"):
         RigServer(LoopbackPlant(), host="0.0.0.0", allow_remote=True)
-    from softarm.commands.rig import rig
+    from softarm.cli.rig import rig
 
     r = CliRunner().invoke(rig, ["serve", "--sim", "--host", "0.0.0.0", "--port", "0"])
     assert r.exit_code == 2 and "--host" in r.output and "secret" in r.output, r.output
@@ -69,7 +69,7 @@ def test_secret_sources(tmp_path, monkeypatch):
     f.write_bytes(b"short\n")
     with pytest.raises(ValueError, match="16 bytes"):
         read_secret(str(f))
-    from softarm.commands.rig import run
+    from softarm.cli.rig import run
 
     r = CliRunner().invoke(run, ["--rig", "udp://127.0.0.1:9", "--secret-file", str(tmp_path / "nope")])
     assert r.exit_code == 2 and "--secret-file" in r.output, r.output

@@ -24,18 +24,18 @@ import pytest
 pytestmark = pytest.mark.filterwarnings("ignore:.*no samples after the:RuntimeWarning")
 
 from softarm import Arm
-from softarm.controllers import PythonController, make_controller
-from softarm.logs import ExperimentLog
-from softarm.payloads import Payload
-from softarm.plant import Limits, RigModel
-from softarm.references import Circle
+from softarm.control import PythonController, make_controller
+from softarm.io.logs import ExperimentLog
+from softarm.model.payloads import Payload
+from softarm.twin.plant import Limits, RigModel
+from softarm.model.references import Circle
 from softarm.results import MissingSignalError
 from softarm.rig import RigServer, StopConditions, UdpRig, run_loop, spawn_server
 from softarm.rig.base import SAFE_PRESSURE_PA, Sample, Status
 from softarm.rig.experiment import result_from_loop, run_experiment
 from softarm.rig.policy import TrackingPolicy
 from softarm.rig.sim_plant import PlantFault, SimPlant
-from softarm.simulation import simulate
+from softarm.twin.simulation import simulate
 
 DT = 1e-3
 
@@ -245,10 +245,10 @@ def test_injected_encoder_jump_stops_safely_and_flushes_the_partial_log(tmp_path
 def test_cli_serve_in_a_subprocess_and_run_end_to_end(tmp_path):
     from click.testing import CliRunner
 
-    from softarm.commands.rig import run
+    from softarm.cli.rig import run
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "softarm.commands.rig", "rig", "serve", "--sim", "--port", "0",
+        [sys.executable, "-m", "softarm.cli.rig", "rig", "serve", "--sim", "--port", "0",
          "--payload", "0.2", "--loose", "--no-realtime"],
         stdout=subprocess.PIPE, text=True)
     try:
@@ -286,7 +286,7 @@ def test_cli_serve_in_a_subprocess_and_run_end_to_end(tmp_path):
 def test_cli_run_reports_an_unreachable_rig_clearly():
     from click.testing import CliRunner
 
-    from softarm.commands.rig import rig, run
+    from softarm.cli.rig import rig, run
 
     r = CliRunner().invoke(run, ["--rig", "udp://127.0.0.1:9", "--duration", "1"])
     assert r.exit_code != 0 and "no ACK from rig" in r.output

@@ -3,8 +3,8 @@ import pytest
 from click.testing import CliRunner
 
 from softarm.cli import main
-from softarm.plant import RigModel
-from softarm.robustness import run_robustness, sample_rigs
+from softarm.twin.plant import RigModel
+from softarm.experiments.robustness import run_robustness, sample_rigs
 
 
 def test_sampled_rigs_stay_within_spread_and_are_seeded():
@@ -41,7 +41,7 @@ def test_cli_writes_files(tmp_path):
 
 def test_summary_error_statistics_leave_out_unstable_runs():
     import pandas as pd
-    from softarm.robustness import RobustnessResult
+    from softarm.experiments.robustness import RobustnessResult
     table = pd.DataFrame({"controller": ["AP", "AP", "AP", "PDFL", "PDFL"],
                           "sample": [0, 1, 2, 0, 1],
                           "mean_task_mm": [5.0, 7.0, 90.0, 20.0, 400.0],
@@ -57,7 +57,7 @@ def test_summary_error_statistics_leave_out_unstable_runs():
 
 def test_plot_keeps_the_unstable_fraction_out_of_the_boxes():
     import pandas as pd
-    from softarm.robustness import RobustnessResult
+    from softarm.experiments.robustness import RobustnessResult
     # a box that reaches the top of the axes: text inside the axes would overlap it
     table = pd.DataFrame({"controller": ["AP", "AP", "PDFL", "PDFL"], "sample": [0, 1, 0, 1],
                           "mean_task_mm": [5.0, 7.0, 20.0, 400.0], "saturated_ticks": [0] * 4,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.kinematics import q_of_z, z_of_q
-from softarm.sensing import Encoder, encoder_counts, encoder_elongations, velocity_update
+from softarm.model.kinematics import q_of_z, z_of_q
+from softarm.twin.sensing import Encoder, encoder_counts, encoder_elongations, velocity_update
 
 ARM = Arm.paper()
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from softarm import Arm
-from softarm.controllers import PDFL, AdaptivePassivity, PythonController
-from softarm.payloads import Payload
-from softarm.plant import RigModel
-from softarm.references import Circle
-from softarm.simulation import simulate, simulate_open_loop
+from softarm.control import PDFL, AdaptivePassivity, PythonController
+from softarm.model.payloads import Payload
+from softarm.twin.plant import RigModel
+from softarm.model.references import Circle
+from softarm.twin.simulation import simulate, simulate_open_loop
 
 
 def perfect_rig(arm=None):
@@ -134,7 +134,7 @@ def test_divergence_stops_with_message_and_keeps_partial_log(tmp_path):
         def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
             return np.full(3, 1e4)
 
-    from softarm.plant import Limits
+    from softarm.twin.plant import Limits
     rig = RigModel.preset("paper-rig")
     rig = rig.replace(limits=Limits(elongation_max=0.08))
     res = simulate(FullPressure(Arm.paper()), rig, duration=10.0)
@@ -173,7 +173,7 @@ def test_loose_payload_swings_relative_to_the_plate():
     res = simulate(AdaptivePassivity(), "paper-rig", Circle(omega=3.0),
                    payload=Payload.loose(0.5), duration=5.0)
     # attachment point from kinematics of the true q
-    from softarm.kinematics import point_jacobian
+    from softarm.model.kinematics import point_jacobian
     arm = RigModel.preset("paper-rig").arm
     c = np.array(Payload.loose(0.5).offset)
     rel = []
@@ -188,7 +188,7 @@ def test_loose_payload_swings_relative_to_the_plate():
 
 
 def test_open_loop_rest_matches_static_equilibrium_with_payload():
-    from softarm.plant import static_equilibrium
+    from softarm.twin.plant import static_equilibrium
     # the idealised rig: the twin's friction and valve errors move the rest point by design
     rig = RigModel.preset("paper-rig-idealised")
     rig = rig.replace(arm=rig.arm.replace(hysteresis_alpha=0.0))

@@ -6,8 +6,8 @@ import pandas as pd
 from click.testing import CliRunner
 
 from softarm.cli import main
-from softarm.reports import orderings
-from softarm.study import PAPER_TABLE_II, paper_scenarios
+from softarm.io.reports import orderings
+from softarm.experiments.study import PAPER_TABLE_II, paper_scenarios
 
 
 def test_paper_scenarios_follow_the_boxplot_codes():
@@ -73,8 +73,8 @@ def test_track_logs_in_either_format_hold_the_simulated_values(tmp_path):
     to float32 (exactly np.float32 of the value), t and the integer counts exact."""
     import numpy as np
 
-    from softarm.logs import ExperimentLog
-    from softarm.study import Scenario, run_study
+    from softarm.io.logs import ExperimentLog
+    from softarm.experiments.study import Scenario, run_study
 
     args = ["track", "--controller", "ap", "--omega", "3", "--payload", "0.2", "--duration",
             "3.5", "--seed", "4"]
@@ -177,8 +177,8 @@ def test_report_lists_every_controller_setup(tmp_path):
 
 
 def _signatures_after_job(task):
-    from softarm import simulation
-    from softarm.study import _job
+    from softarm.twin import simulation
+    from softarm.experiments.study import _job
 
     _job(task)
     return len(simulation._closed_loop.signatures)
@@ -187,8 +187,9 @@ def _signatures_after_job(task):
 def test_workers_reuse_the_loop_the_parent_compiled():
     """Workers get the jobs' arguments by fork, not by pickle: an unpickled read-only parameter
     array comes back writeable, a new numba signature that every worker compiled again."""
-    from softarm import simulation, study
-    from softarm.plant import RigModel
+    from softarm.twin import simulation
+    from softarm.experiments import study
+    from softarm.twin.plant import RigModel
 
     rig, model = RigModel.preset("paper-rig"), RigModel.preset("nominal").arm
     tasks = [(sc, rig, model, 0.5, i, {}) for i, sc in enumerate(paper_scenarios()[:3])]
@@ -201,7 +202,7 @@ def test_paper_cost_measures_the_paper_pipeline_and_leaves_nothing_behind(tmp_pa
                                                                           monkeypatch):
     import tempfile
 
-    from softarm.study import paper_cost
+    from softarm.experiments.study import paper_cost
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     cost = paper_cost(duration=3.5, jobs=2)

@@ -25,11 +25,11 @@ pytest.importorskip("distributed")
 pytest.importorskip("pyarrow")
 
 from softarm.cli import main  # noqa: E402
-from softarm.plant import RigModel, load_rig  # noqa: E402
-from softarm.simulation import STATUS  # noqa: E402
-from softarm.study import Scenario, run_scenario  # noqa: E402
-from softarm.sweep import (Engine, SweepSpec, SweepSpecError, load_spec, run_row,  # noqa: E402
-                           run_seed, run_sweep)
+from softarm.twin.plant import RigModel, load_rig  # noqa: E402
+from softarm.twin.simulation import STATUS  # noqa: E402
+from softarm.experiments.study import Scenario, run_scenario  # noqa: E402
+from softarm.experiments.sweep import (Engine, SweepSpec, SweepSpecError, load_spec, run_row,  # noqa: E402
+                                       run_seed, run_sweep)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -223,7 +223,7 @@ def test_a_row_is_the_run_it_describes():
     got = run_row(rig, RigModel.preset("nominal").arm, "ap", row["omega"], 0.5, True, {}, 4.0,
                   int(row["seed"]))
     assert got["mean_task_mm"] == r.metrics()["mean_task_mm"]
-    from softarm.sweep import _sweep_batch
+    from softarm.experiments.sweep import _sweep_batch
     ctx = {"base": base, "model": RigModel.preset("nominal").arm, "duration": 4.0,
            "fixed": spec.fixed, "targets": [(a.target, a.factor) for a in spec.axes]}
     batch = _sweep_batch(ctx, [(5, int(row["seed"]), tuple(row[a.column] for a in spec.axes))])
@@ -347,8 +347,8 @@ def test_resume_survives_a_write_killed_midway_and_refuses_a_changed_rig(referen
 
 
 def test_engine_errors_name_the_extra_or_the_cluster():
-    from softarm.commands._options import engine_error
-    from softarm.sweep import EngineError
+    from softarm.cli._options import engine_error
+    from softarm.experiments.sweep import EngineError
     msg = engine_error(ImportError("No module named 'distributed'"), None).message
     assert "[sweep] extra" in msg and "pip install" in msg
     msg = engine_error(EngineError("batch 3 failed"), "tcp://10.0.0.5:8786").message
@@ -394,7 +394,7 @@ def test_engine_refuses_bad_addresses_and_unreachable_schedulers():
 
 # ------------------------------------------------------------------ robustness, calibrate
 def test_robustness_on_the_engine_matches_in_process(cluster, tmp_path):
-    from softarm.robustness import run_robustness
+    from softarm.experiments.robustness import run_robustness
 
     kw = dict(samples=3, spread=0.2, duration=4.0, seed=3)
     a = run_robustness(**kw, jobs=1)
@@ -402,7 +402,7 @@ def test_robustness_on_the_engine_matches_in_process(cluster, tmp_path):
     pd.testing.assert_frame_equal(a.table, b.table, check_exact=True)
     assert b.run_info["engine"] == "remote" and b.run_info["workers"] == 2
     # the sampled rigs are those of sample_rigs, with seed + i per sample
-    from softarm.robustness import sample_rigs
+    from softarm.experiments.robustness import sample_rigs
     rigs = sample_rigs(load_rig("paper-rig"), 3, 0.2, 3)
     assert a.table["mass"].tolist() == [r.arm.mass for r in rigs for _ in range(2)]
     assert a.table["seed"].tolist() == [3, 3, 4, 4, 5, 5]
@@ -411,7 +411,7 @@ def test_robustness_on_the_engine_matches_in_process(cluster, tmp_path):
 
 
 def test_calibrate_on_the_engine_matches_in_process(cluster):
-    from softarm.calibration import calibrate
+    from softarm.experiments.calibration import calibrate
 
     kw = dict(free="mass,stiffness", duration=3.5, seed=1, budget=5,
               observed={"AP-F-1": 5.0, "PDFL-F-1": 20.0})
@@ -425,7 +425,7 @@ def test_calibrate_on_the_engine_matches_in_process(cluster):
 
 def test_workers_of_another_softarm_version_are_refused(cluster, monkeypatch):
     import softarm._version
-    from softarm.sweep import EngineError
+    from softarm.experiments.sweep import EngineError
 
     monkeypatch.setattr(softarm._version, "__version__", "0.0.0-other")
     with pytest.raises(EngineError, match="do not run softarm 0.0.0-other"):

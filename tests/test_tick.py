@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 import reference_model as ref
-from softarm.controllers import AdaptivePassivity
-from softarm.payloads import Payload
-from softarm.plant import NX, RigModel, plant_rhs, plant_workspace
-from softarm.references import Circle
+from softarm.control import AdaptivePassivity
+from softarm.model.payloads import Payload
+from softarm.twin.plant import NX, RigModel, plant_rhs, plant_workspace
+from softarm.model.references import Circle
 from softarm.rig.base import Sample
 from softarm.rig.policy import TrackingPolicy
-from softarm.sensing import velocity_update
-from softarm.simulation import simulate, simulate_open_loop
+from softarm.twin.sensing import velocity_update
+from softarm.twin.simulation import simulate, simulate_open_loop
 
 
 def test_velocity_filter_is_3_db_down_at_its_cutoff():
@@ -156,7 +156,7 @@ def test_policy_differentiates_a_fresh_sample_over_the_gap():
 
 
 def test_fractional_dead_time_is_the_same_in_simulator_and_identification():
-    from softarm.identification import load_experiment, simulate_response
+    from softarm.experiments.identification import load_experiment, simulate_response
     # identification's model has no friction, area mismatch or repeatability noise
     base = RigModel.preset("paper-rig-idealised")
     rig = base.replace(regulator=dataclasses.replace(base.regulator, dead_time=2.5e-3))

@@ -6,8 +6,8 @@ import pytest
 from click.testing import CliRunner
 
 from softarm.cli import main
-from softarm.parameters import Arm
-from softarm.plant import load_rig
+from softarm.model.parameters import Arm
+from softarm.twin.plant import load_rig
 
 
 @pytest.mark.parametrize("text, field", [
@@ -131,7 +131,7 @@ def test_commands_refuse_an_impossible_rig_naming_the_file(tmp_path, monkeypatch
                                 {"mass": 0.5, "offset": (0.0, float("inf"), 0.0)},
                                 {"mass": 0.5, "string_length": "x"}])
 def test_payload_values_are_checked(kw):
-    from softarm.payloads import Payload
+    from softarm.model.payloads import Payload
 
     with pytest.raises(ValueError, match="payload"):
         Payload(mode="loose", **kw)

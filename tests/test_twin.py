@@ -6,9 +6,9 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from softarm.calibration import apply_free, resolve_free
-from softarm.plant import RigModel
-from softarm.reports import _twin_section, twin_provenance
+from softarm.experiments.calibration import apply_free, resolve_free
+from softarm.twin.plant import RigModel
+from softarm.io.reports import _twin_section, twin_provenance
 
 DATA = resources.files("softarm").joinpath("data")
 EXAMPLES = __import__("pathlib").Path(__file__).resolve().parents[1] / "examples"
@@ -73,7 +73,7 @@ def test_a_rig_file_can_name_its_base_preset(tmp_path):
 def test_twin_reproduces_the_papers_orderings_it_is_claimed_to():
     """The README's and the report's claims on the default twin, on the paper's own seeds:
     PDFL-L5-3 diverges, AP-L5-3 does not, AP beats PDFL and its error grows with speed."""
-    from softarm.study import paper_scenarios, run_scenario
+    from softarm.experiments.study import paper_scenarios, run_scenario
     rig = RigModel.preset("paper-rig")
     model = RigModel.preset("nominal").arm
     scen = {sc.label: (i, sc) for i, sc in enumerate(paper_scenarios())}

@@ -11,8 +11,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from tolerances import EXACT  # noqa: E402
 
-from softarm.logs import ExperimentLog  # noqa: E402
-from softarm.validation import from_log, register, validate_kinematics  # noqa: E402
+from softarm.io.logs import ExperimentLog  # noqa: E402
+from softarm.experiments.validation import from_log, register, validate_kinematics  # noqa: E402
 
 L0, R_ACT = 0.15, 0.025  # MODEL.md §5 defaults
 FS, FS_CAM = 1000.0, 16.0

@@ -3,11 +3,11 @@
 :func:`run_experiment` runs a controller on a rig server (``softarm rig serve --sim`` or
 firmware speaking ``docs/rig-protocol.md``) through :func:`~softarm.rig.loop.run_loop` and
 :class:`~softarm.rig.policy.TrackingPolicy`, turns the loop's log into a
-:class:`RigTrackingResult` (a :class:`~softarm.simulation.TrackingResult` without the truth
-signals, so :func:`softarm.metrics.tracking_metrics` and the report code take it as they take
+:class:`RigTrackingResult` (a :class:`~softarm.twin.simulation.TrackingResult` without the truth
+signals, so :func:`softarm.experiments.metrics.tracking_metrics` and the report code take it as they take
 a simulated run) and writes, in ``out_dir``:
 
-* what ``softarm track`` writes (:func:`softarm.reports.write_study`): ``runs/<label>.csv`` +
+* what ``softarm track`` writes (:func:`softarm.io.reports.write_study`): ``runs/<label>.csv`` +
   ``.json`` (the loop's experiment log: every scheduled tick, timing columns and the policy's
   ``q_ref_*``, ``qd_ref_*``, ``qd_*``, ``tau_*``, ``saturated`` and controller-state columns;
   written by the loop itself, so it is flushed however the run ends), ``runs/<label>-metrics.json``,
@@ -34,12 +34,12 @@ from typing import Any, Callable
 import numpy as np
 
 from .._version import __version__
-from ..controllers import Controller
-from ..kinematics import tip_positions
-from ..payloads import Payload
-from ..plant import RigModel
-from ..references import Circle, TaskPath
-from ..simulation import TRACKING_SIGNALS, TrackingResult
+from softarm.control import Controller
+from softarm.model.kinematics import tip_positions
+from softarm.model.payloads import Payload
+from softarm.twin.plant import RigModel
+from softarm.model.references import Circle, TaskPath
+from softarm.twin.simulation import TRACKING_SIGNALS, TrackingResult
 from .base import RigError
 from .loop import InterruptGuard, LoopResult, StopConditions, run_loop
 from .policy import TrackingPolicy
@@ -93,7 +93,7 @@ class RigTrackingResult(TrackingResult):
         From :class:`~softarm.rig.loop.LoopResult`.
     timing : dict
         :func:`timing_summary` of the loop.
-    log : softarm.logs.ExperimentLog or None
+    log : softarm.io.logs.ExperimentLog or None
         The loop's log (what :meth:`to_log` returns).
     loop : LoopResult or None
         The loop's full result (not saved).
@@ -113,7 +113,7 @@ class RigTrackingResult(TrackingResult):
         self.loop = loop
 
     def to_log(self):
-        """The loop's experiment log (:class:`softarm.logs.ExperimentLog`)."""
+        """The loop's experiment log (:class:`softarm.io.logs.ExperimentLog`)."""
         if self.log is None:
             raise RigError("this rig run has no log (no tick was logged)")
         return self.log
@@ -121,7 +121,7 @@ class RigTrackingResult(TrackingResult):
     def save(self, directory) -> dict:
         """Write ``<label>.csv`` + ``.json`` (the log), ``<label>-metrics.json``, ``<label>-timing.json``.
 
-        The files of :meth:`TrackingResult.save <softarm.simulation.TrackingResult.save>` plus
+        The files of :meth:`TrackingResult.save <softarm.twin.simulation.TrackingResult.save>` plus
         the timing; the log is not rewritten where the loop already wrote it.
 
         Parameters
@@ -167,14 +167,14 @@ def _write_timing(result: RigTrackingResult, out_dir: Path) -> Path:
 
 
 def _write_outputs(result: RigTrackingResult, out_dir: Path, settings: dict, print_fn) -> dict:
-    """``softarm track``'s outputs (``softarm.reports.write_study``) plus ``timing.json``."""
+    """``softarm track``'s outputs (``softarm.io.reports.write_study``) plus ``timing.json``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     tpath = _write_timing(result, out_dir)
     fallback = None
     try:
-        from ..reports import write_study
+        from softarm.io.reports import write_study
     except ImportError:
-        fallback = "softarm.reports is not available: figures and report skipped"
+        fallback = "softarm.io.reports is not available: figures and report skipped"
     else:
         try:
             written = dict(write_study([result], out_dir, settings=settings))
@@ -543,8 +543,8 @@ def bench_rig(quick: bool = False, *, realtime: bool = True,
     dict
         Figures named as in :data:`BENCH_UNITS`.
     """
-    from ..controllers import make_controller
-    from ..simulation import simulate
+    from softarm.control import make_controller
+    from softarm.twin.simulation import simulate
     from .realtime import realtime_section
     from .server import spawn_server
     from .sim_plant import SimPlant

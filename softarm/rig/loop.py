@@ -22,7 +22,7 @@ A *policy* is any object with
   new rig measurement the previous one is passed again); returns three pressures [Pa];
 * optionally ``log_columns`` (sequence of column names) and ``log_values() -> (k,)``, called
   once after ``reset()`` and after each ``update``: extra per-tick values to log (e.g.
-  ``q_ref_1..3``, ``tau_1..3``; canonical names of ``softarm.logs`` are recognised by the log
+  ``q_ref_1..3``, ``tau_1..3``; canonical names of ``softarm.io.logs`` are recognised by the log
   writer). Rows of missed ticks repeat the previous values.
 """
 
@@ -41,7 +41,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..sensing import encoder_elongations
+from softarm.twin.sensing import encoder_elongations
 from .base import N_ACTUATORS, AbstractRig, RigError, Sample, Status
 from .protocol import seq_diff
 from .realtime import RealtimeStatus, realtime_section
@@ -125,7 +125,7 @@ class StopConditions:
 class ElongationFromCounts:
     """Actuator elongations [m] (3,) from string-encoder counts (3,) (docs/model.md §4).
 
-    The compiled sensing kernel :func:`softarm.sensing.encoder_elongations` with the rig
+    The compiled sensing kernel :func:`softarm.twin.sensing.encoder_elongations` with the rig
     description's encoder (resolution, string radius) and arm geometry (actuator radius): the
     same numbers as the policy's own sensing. Used by the loop's range check and its ``q_*``
     log columns.
@@ -134,11 +134,11 @@ class ElongationFromCounts:
     ----------
     rig_model : str or Path or RigModel
         The rig's sensing description (preset name, TOML file or
-        :class:`~softarm.plant.RigModel`); its encoder must quantise (``pulses_per_rev > 0``).
+        :class:`~softarm.twin.plant.RigModel`); its encoder must quantise (``pulses_per_rev > 0``).
     """
 
     def __init__(self, rig_model="paper-rig"):
-        from ..plant import load_rig
+        from softarm.twin.plant import load_rig
 
         rm = load_rig(rig_model)
         if not rm.encoder.resolution > 0:
@@ -224,7 +224,7 @@ class LoopResult:
     realtime : RealtimeStatus
     columns : dict of str to ndarray
         The per-tick log, one 1-D array per column (``tick`` contiguous from 0).
-    log : softarm.logs.ExperimentLog or None
+    log : softarm.io.logs.ExperimentLog or None
         The same as an experiment log (None if nothing was logged or it could not be built).
     log_paths : tuple of Path or None
         CSV and JSON files written, if ``log_path`` was given.
@@ -488,7 +488,7 @@ class _TickLog:
     Rows live in two preallocated matrices (floats, ints; the per-column arrays are views, so
     the loop writes in place and nothing allocates per tick). A row is final at the end of its
     tick (or when missed ticks are filled); final rows are formatted into the
-    :class:`~softarm.logs.LogStream` in the idle time before the next deadline (a row of ~50
+    :class:`~softarm.io.logs.LogStream` in the idle time before the next deadline (a row of ~50
     floats at shortest round-trip precision costs ~0.1 ms: kept off the sample-to-actuation
     path), and the stream is flushed at least every 100 ms, so a killed process leaves a log
     valid up to the last flush. If the loop has no idle time (a rate too high for the machine)
@@ -531,7 +531,7 @@ class _TickLog:
         self._row_ns = 400_000  # cost estimate of formatting one row (updated as measured)
         self._backlog = max(1, int(round(0.1 / dt)))
         if path is not None:
-            from softarm.logs import LogStream  # pandas: not imported before the loop needs it
+            from softarm.io.logs import LogStream  # pandas: not imported before the loop needs it
 
             self.stream = LogStream(path, self.float_names + self.int_names, meta=meta,
                                     units=dict(_EXTRA_UNITS, **{k: "" for k in extra_names}))
@@ -625,7 +625,7 @@ class _TickLog:
 
     def finish(self, m: int):
         """Stream every row, flush, and read the file back (the result's columns and log)."""
-        from softarm.logs import ExperimentLog
+        from softarm.io.logs import ExperimentLog
 
         self.commit(m)
         while self.written < self.final:
@@ -1018,7 +1018,7 @@ def _close_log(ticks: _Ticks, m: int, *, reason, detail, rate_hz, counters0, rt_
                    "rig_counters": result.rig_counters, "signals_ignored": signals_ignored}
         try:
             result.log_paths = log.close(closing, m)
-            from softarm.logs import ExperimentLog
+            from softarm.io.logs import ExperimentLog
 
             meta = dict(log.stream.meta)
             meta["units"] = disk.meta["units"]
@@ -1059,8 +1059,8 @@ def _loop_result(columns: dict, *, m, dt, reason, detail, err, rate_hz, n, execu
 
 
 def _memory_log(columns, log_meta, result, rt_status, extra_names, reason, detail):
-    """The log as an :class:`softarm.logs.ExperimentLog` (same rows as the streamed file)."""
-    from softarm.logs import ExperimentLog
+    """The log as an :class:`softarm.io.logs.ExperimentLog` (same rows as the streamed file)."""
+    from softarm.io.logs import ExperimentLog
 
     cols = dict(columns)
     t = cols.pop("t")

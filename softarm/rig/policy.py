@@ -1,6 +1,6 @@
 """Host side of the tracking experiment: a :func:`~softarm.rig.loop.run_loop` policy.
 
-Per tick, exactly the host half of :func:`softarm.simulation.simulate`'s chain:
+Per tick, exactly the host half of :func:`softarm.twin.simulation.simulate`'s chain:
 
     counts --encoder_elongations--> q_meas --velocity_update--> qd_meas
     reference sample k (precomputed) --controller.step--> tau --controller.pressures--> p_cmd
@@ -26,12 +26,12 @@ import numba as nb
 import numpy as np
 
 from .._jit import hot
-from ..controllers import CompiledController, Controller
-from ..controllers._kernels import ctrl_workspace
-from ..plant import RigModel, load_rig, static_equilibrium
-from ..references import Circle, TaskPath, blend_reference, path_reference
-from ..sensing import Sensing, sensed_elongations, velocity_gain
-from ..tick import Ctrl, Estimate, Ref, command, control, estimate
+from softarm.control import CompiledController, Controller
+from softarm.control._kernels import ctrl_workspace
+from softarm.twin.plant import RigModel, load_rig, static_equilibrium
+from softarm.model.references import Circle, TaskPath, blend_reference, path_reference
+from softarm.twin.sensing import Sensing, sensed_elongations, velocity_gain
+from softarm.twin.tick import Ctrl, Estimate, Ref, command, control, estimate
 from .base import Sample
 from .protocol import seq_diff
 
@@ -81,8 +81,8 @@ class TrackingPolicy:
     Parameters
     ----------
     controller : Controller
-        :class:`~softarm.controllers.AdaptivePassivity`, :class:`~softarm.controllers.PDFL` or
-        any :class:`~softarm.controllers.PythonController`. Its ``model`` is the nominal model
+        :class:`~softarm.control.AdaptivePassivity`, :class:`~softarm.control.PDFL` or
+        any :class:`~softarm.control.PythonController`. Its ``model`` is the nominal model
         (reference IK, start pose); its ``p_range`` bounds the pressures.
     path : TaskPath or None
         Task-space path (default the paper's circle at 1 rad/s).

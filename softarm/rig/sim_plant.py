@@ -1,14 +1,14 @@
 """The simulated soft-arm rig as a :class:`~softarm.rig.server.RigServer` plant.
 
-This is the rig side of the sampled-data chain of :func:`softarm.simulation.simulate`, cut at
+This is the rig side of the sampled-data chain of :func:`softarm.twin.simulation.simulate`, cut at
 the UDP link: what arrives from the host are pressure setpoints [Pa]; each server tick
 
-1. runs the rig side of the shared tick (:func:`softarm.tick.apply`): DAC + regulator
+1. runs the rig side of the shared tick (:func:`softarm.twin.tick.apply`): DAC + regulator
    quantisation and clamping, the valves' static errors, the dead-time line
    (``rig.regulator.dead_time``), and the truth plant (arm + pneumatics + payload) in RK4 steps
    of ``dt`` over the elapsed tick time (several periods at once when the server fell behind),
    checking for divergence after every step,
-2. and :meth:`SimPlant.read` returns what the rig's sensors would (:func:`softarm.tick.sense`):
+2. and :meth:`SimPlant.read` returns what the rig's sensors would (:func:`softarm.twin.tick.sense`):
    integer string-encoder counts and noisy, quantised regulator pressure readings.
 
 The host side of the chain (counts -> elongations -> velocity filter -> controller -> pressures)
@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..payloads import Payload
-from ..plant import NX, RigModel, initial_state, load_rig, plant_workspace
-from ..tick import STATUS, Plant, apply, make_valves, sense
+from softarm.model.payloads import Payload
+from softarm.twin.plant import NX, RigModel, initial_state, load_rig, plant_workspace
+from softarm.twin.tick import STATUS, Plant, apply, make_valves, sense
 from .base import N_ACTUATORS, SAFE_PRESSURE_PA
 
 __all__ = ["SimPlant", "PlantFault"]
@@ -53,14 +53,14 @@ class SimPlant:
     ----------
     rig : str or Path or RigModel
         Truth rig: preset name (``nominal``, ``paper-rig``), TOML file (values over
-        ``paper-rig``) or a :class:`~softarm.plant.RigModel`.
+        ``paper-rig``) or a :class:`~softarm.twin.plant.RigModel`.
     payload : Payload or None
         What hangs from the end plate (default none). It lives here, on the rig: a host cannot
         see or change it (label its runs to match, see ``docs/rig-howto.md``).
     seed : int
         Seeds the pressure-sensor noise and the initial swing of a loose payload, re-seeded at
         every :meth:`reset` so each session is reproducible (same stream layout as
-        :func:`~softarm.simulation.simulate` with the same seed).
+        :func:`~softarm.twin.simulation.simulate` with the same seed).
     dt : float
         RK4 step of the plant [s]; the tick period should be a multiple of it (a remainder is
         carried over to the next tick, so time is never lost).
@@ -98,7 +98,7 @@ class SimPlant:
         self.rig = load_rig(rig)
         self.payload = payload if payload is not None else Payload.none()
         if not isinstance(self.payload, Payload):
-            raise TypeError(f"payload must be a softarm.payloads.Payload (got {type(payload).__name__})")
+            raise TypeError(f"payload must be a softarm.model.payloads.Payload (got {type(payload).__name__})")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive step [s] (got {dt!r})")
         if self.rig.encoder.resolution <= 0:

@@ -2,7 +2,7 @@
 
 ``viewer.js`` is a small hand-written canvas-2D renderer (orthographic projection, orbit by
 mouse drag), so the report stays self-contained and works without network access.
-`softarm.reports` inlines both files into ``report.html``.
+`softarm.io.reports` inlines both files into ``report.html``.
 """
 
 from importlib import resources

@@ -1,6 +1,6 @@
 /* softarm report viewer: a replay of each run's arm in 3-D, drawn on a 2-D canvas.
  *
- * Data: the JSON in <script id="softarm-viewer-data">, written by softarm.reports. Every
+ * Data: the JSON in <script id="softarm-viewer-data">, written by softarm.io.reports. Every
  * point was computed in Python with softarm's own PCC forward kinematics; this file only
  * projects and draws them. Per run and frame: nxi backbone points, each with the three
  * actuator points around it (int16 in 0.1 mm, delta-coded along the frames as zigzag varints:
@@ -18,7 +18,7 @@
   var ACT_COLORS = ["#ff7f0e", "#2ca02c", "#9467bd"];
   var SPEEDS = [0.25, 0.5, 1, 2];
 
-  // inverse of softarm.reports._int16_b64: base64 of zigzag LEB128 varints, the int16 values
+  // inverse of softarm.io.reports._int16_b64: base64 of zigzag LEB128 varints, the int16 values
   // delta-coded along the n frames; returns value * scale, (n, m) flattened
   function decode(b64, scale, n) {
     var bin = atob(b64), len = bin.length, vals = new Int32Array(len), count = 0;
