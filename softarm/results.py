@@ -215,8 +215,6 @@ class TimeResponse:
         sigs = self.__dict__.get("_signals")
         if sigs is not None and (name in sigs or name in SIGNALS) and name != "t":
             self._put(name, value)
-            if name in self.__dict__:          # a dataclass field of a subclass: kept in step
-                object.__setattr__(self, name, value)
             return
         object.__setattr__(self, name, value)
 
@@ -323,8 +321,10 @@ class TimeResponse:
         ``t_stop`` replaced (as `dataclasses.replace`: arrays not replaced are shared).
 
         A new nonzero ``status`` without a ``reason`` takes the class's text of that status
-        (`TrackingResult`: `softarm.twin.simulation.STATUS`) and, without ``t_stop``, the last
-        sample's time.
+        (`TrackingResult`: `softarm.twin.simulation.STATUS`) and, without ``t_stop``, the time
+        a run of the class that logged every sample of ``t`` would have stopped at with that
+        status (`_stop_time`: a simulator's plant check ran on the state after the last tick's
+        period, ``t[-1] + dt``, as `softarm.twin.simulation.simulate` reports it).
         """
         import copy
 
@@ -352,7 +352,7 @@ class TimeResponse:
             if new.status and reason is None:
                 reason = new._status_text(new.status)
             if new.status and t_stop is None:
-                t_stop = float(new.t[-1]) if new.t.size else 0.0
+                t_stop = new._stop_time(new.status)
         if reason is not None:
             object.__setattr__(new, "reason", str(reason) if new.status else "")
         if t_stop is not None or new.status == 0:
@@ -363,6 +363,12 @@ class TimeResponse:
     def _status_text(self, status: int) -> str:
         """The reason a run of this class stopped with `status` (none known here)."""
         return f"status {status}"
+
+    def _stop_time(self, status: int) -> float:
+        """When a run of this class whose last logged sample is ``t[-1]`` stopped with
+        `status` [s]. Here the last sample (a source whose check ran on the sample itself, as a
+        rig's loop does); a simulator's result adds its tick (`stop_time`)."""
+        return stop_time(self.t, status, 0.0, at_last_tick=True)
 
     # ---- how the run ended -----------------------------------------------------------------
     @property

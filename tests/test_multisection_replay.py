@@ -4,7 +4,6 @@ The browser test needs a Chromium binary, as tests/test_report_browser.py (whose
 flags it reuses); Playwright drives it and never downloads a browser of its own.
 """
 
-import dataclasses
 import json
 import re
 
@@ -133,7 +132,7 @@ def test_replay_data_is_the_chained_kinematics_decimated(study):
 
 def test_runs_without_samples_or_rig_have_no_replay(study):
     results, _ = study
-    no_rig = [dataclasses.replace(r, rig={}) for r in results[:2]]
+    no_rig = [r.replace(rig={}) for r in results[:2]]
     assert viewer_data(no_rig)["groups"] == []
     assert viewer_data(results[:1] + no_rig[1:])["groups"][0]["runs"][0]["label"] == \
         results[0].label

@@ -4,7 +4,6 @@ every former result class is now this type."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
@@ -281,12 +280,49 @@ def test_every_former_result_class_is_the_one_type(sim, rig):
     np.testing.assert_array_equal(ms.saturated, [2] * 5)
     assert np.all(ms.saturated_ticks())
     assert ms.to_pandas().attrs["units"]["p_cmd_s2_3"] == "Pa"
-    # a dataclass still: replace rebuilds the signals of the new fields
-    other = dataclasses.replace(ms, tip_meas=np.zeros((5, 3)))
-    assert np.all(other["tip_meas"] == 0.0) and other.rig == {}
     bad = _ms_result("left the elongation range")
-    assert (bad.stable, bad.status, bad.message) == (False, 1, "left the elongation range")
+    assert (bad.stable, bad.status, bad.reason) == (False, 1, "left the elongation range")
     assert bad.t_stop == pytest.approx(5e-3)
+    # the message says why and when, as every other result's does
+    assert ms.message == "completed"
+    assert bad.message == ("unstable: left the elongation range at t = 0.005 s "
+                           "(log kept up to there)")
+
+
+def test_an_ms_result_replaces_signals_and_status_as_every_result_does():
+    ms = _ms_result()
+    q = np.zeros((5, 6))
+    other = ms.replace(q_meas=q)
+    assert type(other) is MSResult and other.q_meas is q and ms.q_meas is not q
+    assert other.run.q_measured is q                      # the run is a view of the signals
+    np.testing.assert_array_equal(other.errors()["actuator"], np.linalg.norm(ms.q_ref, axis=1))
+    assert other.scenario is ms.scenario and other.label == ms.label
+    stopped = ms.replace(status=1)
+    assert type(stopped) is MSResult and not stopped.stable and ms.stable
+    assert stopped.reason == "left the elongation range"
+    assert stopped.run.status == "left the elongation range" and not stopped.run.stable
+    # a plant check on the state after the last tick's period, as simulate_multisection's
+    assert stopped.t_stop == pytest.approx(ms.t[-1] + 1e-3)
+    assert stopped.metrics()["stable"] is False
+    assert stopped.metrics()["status"] == "left the elongation range"
+    with pytest.raises(TypeError, match="'colour': not a signal"):
+        ms.replace(colour=1)
+
+
+def test_setting_an_ms_signal_is_what_its_errors_and_log_read():
+    ms = _ms_result()
+    tip = np.ones((5, 3))
+    ms["tip_meas"] = tip
+    assert ms.tip_meas is tip
+    np.testing.assert_allclose(ms.errors()["task"], np.linalg.norm(tip - ms.p_ref, axis=1))
+    log = ms.to_log()
+    np.testing.assert_array_equal(log.data[["tip_x", "tip_y", "tip_z"]].to_numpy(), tip)
+    q = np.full((5, 6), 0.25)
+    ms.q_meas = q
+    np.testing.assert_array_equal(ms.to_log().data["q_s2_3"].to_numpy(), q[:, 5])
+    np.testing.assert_allclose(ms.errors()["actuator"], np.linalg.norm(q - ms.q_ref, axis=1))
+    # no field of its own can fall out of step with a signal: they are not stored twice
+    assert not {"tip_meas", "run"} & set(vars(ms))
 
 
 def test_replace_makes_a_copy_with_signals_and_status_changed(sim):
@@ -296,8 +332,11 @@ def test_replace_makes_a_copy_with_signals_and_status_changed(sim):
     assert other.q_meas[10, 0] == 0.5 and sim.q_meas[10, 0] != 0.5     # the original is kept
     assert other.p_cmd is sim.p_cmd                                     # the rest is shared
     assert type(other) is TrackingResult and sim.stable and not other.stable
-    assert other.reason == STATUS[3] and other.t_stop == sim.t[-1]
-    assert other.message.startswith(f"unstable: {STATUS[3]} at t = 3.999 s")
+    # as `simulate` says it: the plant check ran on the state after the last tick's period
+    assert other.reason == STATUS[3] and other.t_stop == pytest.approx(sim.t[-1] + 1e-3)
+    assert other.message.startswith(f"unstable: {STATUS[3]} at t = 4.000 s")
+    # a non-finite controller output is seen at the tick itself
+    assert sim.replace(status=4).t_stop == sim.t[-1]
     slow = sim.replace(t=sim.t * 5.0)
     assert slow.t[-1] == pytest.approx(5 * sim.t[-1]) and slow.q_meas is sim.q_meas
     with pytest.raises(TypeError, match="'colour': not a signal"):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import html
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -172,87 +172,132 @@ def _section_components(n_sections: int) -> tuple:
     return tuple(f"s{j + 1}_{i + 1}" for j in range(n_sections) for i in range(3))
 
 
-@dataclass
 class MSResult(TimeResponse):
     """One N-section run with what its outputs need: a `~softarm.results.TimeResponse`.
 
-    Signals (built from `run`; units in `softarm.results.SIGNALS`): ``q`` true, ``q_meas``
-    encoder-measured and ``q_ref`` reference elongations (K, 3N) [m], ``tau`` (K, 3N) [N],
-    ``p_cmd`` and ``p_meas`` (K, 3N) [Pa], with components ``s<j>_<i>`` (section j from the
-    base, actuator i); ``tip_true`` the rig's tip, ``p_ref`` the reference tip and
-    ``tip_meas`` (K, 3) [m]; ``saturated`` (K,) commands at a bound of the pressure range.
+    Signals (units in `softarm.results.SIGNALS`): ``q`` true, ``q_meas`` encoder-measured
+    and ``q_ref`` reference elongations (K, 3N) [m], ``tau`` (K, 3N) [N], ``p_cmd`` and
+    ``p_meas`` (K, 3N) [Pa], with components ``s<j>_<i>`` (section j from the base, actuator
+    i); ``tip_true`` the rig's tip, ``p_ref`` the reference tip and ``tip_meas`` (K, 3) [m]
+    (forward kinematics of the encoder-measured elongations on the controllers' model: what
+    the task-space error is computed from, as in the paper); ``saturated`` (K,) commands at a
+    bound of the pressure range (when the controller's description gives that range).
+
+    The signals are the run's only copy: `errors`, `metrics` and `to_log` read them, so
+    ``res["tip_meas"] = ...`` or ``res.replace(q_meas=...)`` is what they see (a signal
+    derived from another, ``tip_meas`` from ``q_meas`` or ``saturated`` from ``p_cmd``, is
+    not recomputed). `run` is a view of them as a `MultiSectionRun`.
+
+    Parameters
+    ----------
+    scenario : MSScenario
+    run : MultiSectionRun
+        The simulator's arrays: they become the signals (shared, not copied), its status the
+        result's ``status`` (0: done) and ``reason``.
+    tip_meas : (K, 3) [m]
+    seed : int
+        The run's seed (its pressure-sensor noise).
+    rig : dict, optional
+        The rig (`MultiSectionRig.to_dict`).
 
     Attributes
     ----------
     scenario : MSScenario
-    run : MultiSectionRun
-        The simulator's arrays (true, measured and reference q, tips, forces, pressures).
-    tip_meas : (K, 3) [m]
-        Forward kinematics of the encoder-measured elongations on the controllers' model
-        (what the task-space error is computed from, as in the paper).
-    seed : int
-        The run's seed (its pressure-sensor noise).
     rig : dict
-        The rig (`MultiSectionRig.to_dict`).
+    saturated_commands : int
+        Commands clipped to the pressure range over the whole run.
+    loop_cpu_s, loop_wall_s : float
+        CPU and wall time of the compiled loop [s].
     """
 
-    scenario: MSScenario
-    run: MultiSectionRun
-    tip_meas: np.ndarray
-    seed: int = 0
-    rig: dict = field(default_factory=dict)
+    _done_text = "completed"
+    _stop_word = "unstable"
 
-    def __post_init__(self):
-        r = self.run
+    def __init__(self, scenario: MSScenario, run: MultiSectionRun, tip_meas: np.ndarray,
+                 seed: int = 0, rig: dict | None = None):
+        r = run
         comps = _section_components(r.q.shape[1] // 3)
         signals = {"q": r.q, "q_meas": r.q_measured, "q_ref": r.q_ref, "tau": r.tau,
                    "p_cmd": r.p_cmd, "p_meas": r.p_measured, "tip_true": r.tip,
-                   "p_ref": r.tip_ref, "tip_meas": self.tip_meas}
+                   "p_ref": r.tip_ref, "tip_meas": tip_meas}
         p_range = (r.meta.get("controller") or {}).get("p_range")
         if p_range is not None:
             lo, hi = p_range
             signals["saturated"] = np.count_nonzero((r.p_cmd <= lo) | (r.p_cmd >= hi), axis=1)
         code = _STATUS_CODE.get(r.status, -1)
         TimeResponse.__init__(
-            self, r.t, signals, meta={**r.meta, "label": self.scenario.label, "seed": self.seed},
+            self, r.t, signals, meta={**r.meta, "label": scenario.label, "seed": int(seed)},
             status=code, reason=r.status, t_stop=stop_time(r.t, code, r.meta.get("dt", 1e-3)),
             components={k: comps for k in ("q", "q_meas", "q_ref", "tau", "p_cmd", "p_meas")})
+        self.scenario = scenario
+        self.rig = dict(rig or {})
+        self.saturated_commands = int(r.saturated)
+        self.loop_cpu_s = float(r.loop_cpu_s)
+        self.loop_wall_s = float(r.loop_wall_s)
+
+    def _status_text(self, status: int) -> str:
+        return _RUN_STATUS.get(status, f"status {status}")
+
+    def _stop_time(self, status: int) -> float:
+        # as `simulate_multisection`: its checks ran on the state after the tick's period
+        return stop_time(self.t, status, self.meta.get("dt", 1e-3))
 
     @property
     def label(self) -> str:
         return self.scenario.label
 
     @property
-    def stable(self) -> bool:
-        return self.run.stable
+    def seed(self) -> int:
+        """The run's seed (its pressure-sensor noise; ``meta["seed"]``)."""
+        return int(self.meta.get("seed", 0))
 
     @property
-    def message(self) -> str:
-        return self.run.status
+    def run_status(self) -> str:
+        """The simulator's word for how the run ended: "done" or the reason it stopped."""
+        return _RUN_STATUS[0] if self.stable else self.reason
+
+    @property
+    def run(self) -> MultiSectionRun:
+        """The run as the simulator returns it, built from the signals (arrays shared)."""
+        return MultiSectionRun(
+            t=self.t, q=self["q"], q_measured=self["q_meas"], q_ref=self["q_ref"],
+            tip=self["tip_true"], tip_ref=self["p_ref"], tau=self["tau"], p_cmd=self["p_cmd"],
+            p_measured=self["p_meas"], saturated=self.saturated_commands,
+            status=self.run_status, loop_cpu_s=self.loop_cpu_s, loop_wall_s=self.loop_wall_s,
+            meta={k: v for k, v in self.meta.items() if k != "label"})
 
     @property
     def n_sections(self) -> int:
-        return self.run.q.shape[1] // 3
+        return self["q_meas"].shape[1] // 3
 
     def replace(self, **changes) -> "MSResult":
-        """A copy with some of the dataclass fields replaced (`dataclasses.replace`: the
-        signals are built from `run` and `tip_meas`)."""
-        import dataclasses
-        return dataclasses.replace(self, **changes)
+        """`TimeResponse.replace` (signals by name, ``t``, ``meta``, ``status``, ``reason``,
+        ``t_stop``), and ``scenario``, ``seed`` and ``rig``."""
+        scenario = changes.pop("scenario", None)
+        seed = changes.pop("seed", None)
+        rig = changes.pop("rig", None)
+        new = super().replace(**changes)
+        if scenario is not None:
+            new.scenario = scenario
+            new.meta["label"] = scenario.label
+        if seed is not None:
+            new.meta["seed"] = int(seed)
+        if rig is not None:
+            new.rig = dict(rig)
+        return new
 
     def errors(self) -> dict:
         """Per-sample L2 errors [m], (K,) each: ``task`` (FK of the measured q), ``task_true``
         (the rig's tip) and ``actuator`` (norm of the 3N elongation errors, measured q)."""
-        r = self.run
-        return {"task": np.linalg.norm(self.tip_meas - r.tip_ref, axis=1),
-                "task_true": np.linalg.norm(r.tip - r.tip_ref, axis=1),
-                "actuator": np.linalg.norm(r.q_measured - r.q_ref, axis=1)}
+        ref = self["p_ref"]
+        return {"task": np.linalg.norm(self["tip_meas"] - ref, axis=1),
+                "task_true": np.linalg.norm(self["tip_true"] - ref, axis=1),
+                "actuator": np.linalg.norm(self["q_meas"] - self["q_ref"], axis=1)}
 
     def saturated_ticks(self) -> np.ndarray:
-        """(K,) bool: ticks with at least one command clipped to the pressure range."""
-        lo, hi = self.run.meta["controller"]["p_range"]
-        p = self.run.p_cmd
-        return np.any((p <= lo) | (p >= hi), axis=1)
+        """(K,) bool: ticks with at least one command at a bound of the pressure range (the
+        ``saturated`` signal; `~softarm.results.MissingSignalError` without it)."""
+        return np.asarray(self["saturated"]) > 0
 
     def metrics(self, transient: float = TRANSIENT_S) -> dict:
         return ms_metrics(self, transient)
@@ -265,36 +310,40 @@ class MSResult(TimeResponse):
         (encoders), ``q_ref`` [m], ``q_true`` [m], ``tau`` [N], ``p_cmd`` [Pa], ``p_meas``
         [Pa] (pressure-sensor readings); and
         ``tip_x/y/z`` (FK of the measured q on the model), ``tip_true_x/y/z``,
-        ``tip_ref_x/y/z`` [m], ``saturated`` (0/1). The one-section canonical columns
-        (``q_1`` ...) are not written: a one-section tool cannot mistake the log for its own.
+        ``tip_ref_x/y/z`` [m], ``saturated`` (0/1; absent when the result has no
+        ``saturated`` signal). The one-section canonical columns (``q_1`` ...) are not
+        written: a one-section tool cannot mistake the log for its own.
         """
         from softarm.io.logs import ExperimentLog
 
-        r = self.run
         cols, units = {}, {}
-        for name, arr, unit in (("q", r.q_measured, "m"), ("q_ref", r.q_ref, "m"),
-                                ("q_true", r.q, "m"), ("tau", r.tau, "N"),
-                                ("p_cmd", r.p_cmd, "Pa"), ("p_meas", r.p_measured, "Pa")):
+        for name, sig, unit in (("q", "q_meas", "m"), ("q_ref", "q_ref", "m"),
+                                ("q_true", "q", "m"), ("tau", "tau", "N"),
+                                ("p_cmd", "p_cmd", "Pa"), ("p_meas", "p_meas", "Pa")):
+            arr = self[sig]
             for j in range(self.n_sections):
                 for i in range(3):
                     key = f"{name}_s{j + 1}_{i + 1}"
                     cols[key] = arr[:, 3 * j + i]
                     units[key] = unit
-        for name, arr in (("tip", self.tip_meas), ("tip_true", r.tip), ("tip_ref", r.tip_ref)):
+        for name, sig in (("tip", "tip_meas"), ("tip_true", "tip_true"), ("tip_ref", "p_ref")):
+            arr = self[sig]
             for i, ax in enumerate("xyz"):
                 cols[f"{name}_{ax}"] = arr[:, i]
                 units[f"{name}_{ax}"] = "m"
-        cols["saturated"] = self.saturated_ticks().astype(float)
-        units["saturated"] = ""
-        meta_extra = {k: v for k, v in r.meta.items() if k not in ("final_state",)}
+        if "saturated" in self:
+            cols["saturated"] = self.saturated_ticks().astype(float)
+            units["saturated"] = ""
+        meta_extra = {k: v for k, v in self.meta.items() if k not in ("final_state",)}
         meta_extra.update(label=self.label, n_sections=self.n_sections,
                           columns="<name>_s<section>_<actuator>, sections from the base",
-                          status=r.status, saturated_commands=r.saturated, rig_model=self.rig)
-        meta = {"source": "simulated", "rig": f"{r.meta.get('rig', 'custom')} (simulated, "
+                          status=self.run_status, saturated_commands=self.saturated_commands,
+                          rig_model=self.rig)
+        meta = {"source": "simulated", "rig": f"{self.meta.get('rig', 'custom')} (simulated, "
                 f"{self.n_sections} sections)", "seed": self.seed,
-                "sample_rate_hz": 1.0 / r.meta.get("dt", 1e-3), "units": units,
+                "sample_rate_hz": 1.0 / self.meta.get("dt", 1e-3), "units": units,
                 "extra": meta_extra}
-        return ExperimentLog.from_arrays(r.t, meta=meta, **cols)
+        return ExperimentLog.from_arrays(self.t, meta=meta, **cols)
 
     def save(self, directory, log_format: str = "parquet",
              log_precision: str | None = None) -> dict:
@@ -325,20 +374,21 @@ def _stats(e_mm: np.ndarray, name: str) -> dict:
 def ms_metrics(result: MSResult, transient: float = TRANSIENT_S) -> dict:
     """Error statistics of a run after `transient` [s]: mean/std/rms/max of the ``task``,
     ``task_true`` and ``actuator`` errors [mm] (`MSResult.errors`), each section's mean
-    actuator error, saturated ticks (over the same samples), stable, status."""
-    r = result.run
-    keep = r.t >= transient
+    actuator error, saturated ticks (over the same samples; None without a ``saturated``
+    signal), stable, status."""
+    keep = result.t >= transient
     out = {"transient_s": float(transient), "samples": int(keep.sum())}
     for name, e in result.errors().items():
         out.update(_stats(e[keep] * 1e3, name))
-    dq = (r.q_measured - r.q_ref)[keep]
+    dq = (result["q_meas"] - result["q_ref"])[keep]
     for j in range(result.n_sections):
         e = np.linalg.norm(dq[:, 3 * j:3 * j + 3], axis=1) * 1e3
         out[f"mean_actuator_s{j + 1}_mm"] = float(np.mean(e)) if e.size else math.nan
-    out["saturated_ticks"] = int(np.count_nonzero(result.saturated_ticks()[keep]))
-    out["saturated_commands_total"] = int(r.saturated)
-    out["stable"] = bool(r.stable)
-    out["status"] = r.status
+    out["saturated_ticks"] = (int(np.count_nonzero(result.saturated_ticks()[keep]))
+                              if "saturated" in result else None)
+    out["saturated_commands_total"] = int(result.saturated_commands)
+    out["stable"] = bool(result.stable)
+    out["status"] = result.run_status
     return out
 
 

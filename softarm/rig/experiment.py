@@ -40,6 +40,7 @@ from softarm.model.payloads import Payload
 from softarm.twin.plant import RigModel
 from softarm.model.references import Circle, TaskPath
 from softarm.twin.simulation import TRACKING_SIGNALS, TrackingResult
+from softarm.results import TimeResponse
 from .base import RigError
 from .loop import InterruptGuard, LoopResult, StopConditions, run_loop
 from .policy import TrackingPolicy
@@ -101,6 +102,10 @@ class RigTrackingResult(TrackingResult):
 
     _done_text = "completed"
     _stop_word = "stopped"
+
+    def _stop_time(self, status: int) -> float:
+        # the loop checks the tick it logged last (`result_from_loop`)
+        return TimeResponse._stop_time(self, status)
 
     def __init__(self, t, signals, *, stop_reason: str = "completed", stop_detail: str = "",
                  timing: dict | None = None, log: Any = None, loop: Any = None, **kw):

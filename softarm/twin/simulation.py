@@ -178,6 +178,11 @@ class TrackingResult(TimeResponse):
     def _status_text(self, status: int) -> str:
         return STATUS.get(status, f"status {status}")
 
+    def _stop_time(self, status: int) -> float:
+        # as `simulate`: the plant's checks (1-3) ran on the state after the tick's period,
+        # the controller's (4) on the tick itself
+        return stop_time(self.t, status, self.meta.get("dt", 1e-3), at_last_tick=status == 4)
+
     @property
     def ctrl_state_names(self) -> tuple:
         """Names of the controller-state columns (the components of ``ctrl_state``)."""
@@ -467,6 +472,10 @@ class OpenLoopResult(TimeResponse):
 
     def _status_text(self, status: int) -> str:
         return STATUS.get(status, f"status {status}")
+
+    def _stop_time(self, status: int) -> float:
+        # as `simulate_open_loop` (the same checks as `simulate`'s)
+        return stop_time(self.t, status, self.meta.get("dt", 1e-3), at_last_tick=status == 4)
 
     def to_log(self, camera_xyz=None):
         """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""
