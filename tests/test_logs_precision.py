@@ -5,6 +5,7 @@ study's numbers do not depend on it."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -107,7 +108,10 @@ def test_study_log_precision_defaults():
     assert study_log_precision("parquet") == "float32"
     assert study_log_precision("csv") == "float64"
     assert study_log_precision("parquet", "float64") == "float64"
-    with pytest.raises(ValueError, match="needs --log-format parquet"):
+    # worded for both an API caller (keywords) and the command line (options)
+    with pytest.raises(ValueError, match=re.escape(
+            "log_precision='float32' (--log-precision float32) needs log_format='parquet' "
+            "(--log-format parquet)")):
         study_log_precision("csv", "float32")
     with pytest.raises(ValueError, match="log precision must be one of"):
         study_log_precision("parquet", "double")

@@ -127,7 +127,8 @@ def test_track_log_precision_is_a_checked_choice(tmp_path):
     result = CliRunner().invoke(main, ["track", "--log-precision", "float32", "--log-format",
                                        "csv", "--out", str(out)])
     assert result.exit_code == 2
-    assert "--log-precision float32 needs --log-format parquet" in result.output
+    assert "(--log-precision float32) needs log_format='parquet' (--log-format parquet)" \
+        in result.output
     assert not out.exists()
 
 

@@ -612,7 +612,9 @@ def study_log_precision(log_format: str, log_precision: str | None = None) -> st
         raise ValueError(f"log precision must be one of {', '.join(LOG_PRECISIONS)}, got"
                          f" {log_precision!r}")
     if log_format == "csv" and log_precision != "float64":
-        raise ValueError("--log-precision float32 needs --log-format parquet: CSV logs are"
+        # read by API callers (the keywords) and on the command line (the options) alike
+        raise ValueError(f"log_precision={log_precision!r} (--log-precision {log_precision})"
+                         " needs log_format='parquet' (--log-format parquet): CSV logs are"
                          " always float64 (bit-exact text)")
     return log_precision
 
