@@ -4,6 +4,7 @@ every former result class is now this type."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -357,3 +358,34 @@ def test_a_rig_run_of_a_controller_without_state_has_an_empty_state_signal():
              for i in (1, 2, 3)}
     assert list(r.to_pandas().columns) == [c for c in sim.to_pandas().columns
                                            if c not in truth]
+
+
+def test_saturated_ticks_of_a_run_that_did_not_log_them_print_as_not_logged(sim, monkeypatch,
+                                                                           capsys):
+    from softarm.cli import _print_summary
+    from softarm.rig.experiment import summary_line
+
+    bare = TrackingResult(sim.t, {k: v for k, v in sim.signals.items() if k != "saturated"},
+                          meta=sim.meta, components={"ctrl_state": sim.ctrl_state_names})
+    m = bare.metrics()
+    assert m["saturated_ticks"] is None                  # unknown, not zero
+    assert summary_line(bare, m).endswith("; saturated ticks n/a (not logged)")
+    n = sim.metrics()["saturated_ticks"]
+    assert isinstance(n, int) and summary_line(sim).endswith(f"; {n} ticks saturated")
+    monkeypatch.setenv("COLUMNS", "200")                 # one table row per run, unwrapped
+    _print_summary([bare, sim])
+    out = capsys.readouterr().out
+    assert "None" not in out
+    rows = [ln for ln in out.splitlines() if sim.label in ln]
+    assert len(rows) == 2 and "n/a (not logged)" in rows[0] and f" {n} " in rows[1]
+    # the N-section table: a run without the pressure range in its controller's description
+    ms = _ms_result()
+    ms_bare = MSResult(ms.scenario, dataclasses.replace(ms.run, meta={"dt": 1e-3}),
+                       ms.tip_meas)
+    assert "saturated" not in ms_bare and ms_bare.metrics()["saturated_ticks"] is None
+    assert ms.metrics(transient=0.0)["saturated_ticks"] == 5     # 2 bound commands a tick
+    assert "saturated" not in ms_bare.to_log().data.columns
+    from softarm.cli.multisection import _summary
+    _summary([ms_bare, ms], "N-section")
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ms.label in ln]
+    assert len(rows) == 2 and "n/a (not logged)" in rows[0] and "None" not in rows[1]

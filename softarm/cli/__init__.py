@@ -119,13 +119,14 @@ def _print_summary(results, metrics=None):
     from rich.table import Table
 
     from softarm.io.reports import _paper_text
+    from softarm.experiments.metrics import saturated_text
 
     table = Table(title=escape("mean task-space L2 error after the transient [mm]"))
     for col in ("data ID", "simulated", "paper", "actuator", "saturated ticks", "status"):
         table.add_column(col, justify="right" if col not in ("data ID", "status") else "left")
     for r, m in zip(results, metrics or [r.metrics() for r in results]):
         table.add_row(escape(r.label), f"{m['mean_task_mm']:.2f}", escape(_paper_text(r.label)),
-                      f"{m['mean_actuator_mm']:.2f}", str(m["saturated_ticks"]),
+                      f"{m['mean_actuator_mm']:.2f}", saturated_text(m["saturated_ticks"]),
                       "ok" if r.stable else escape(str(r.message)))
     Console().print(table)
 

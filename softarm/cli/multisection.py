@@ -38,6 +38,7 @@ def _summary(results, title: str) -> None:
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
+    from softarm.experiments.metrics import saturated_text
 
     table = Table(title=escape(title))
     for col in ("data ID", "task [mm]", "task, true tip [mm]", "actuator [mm]",
@@ -47,7 +48,7 @@ def _summary(results, title: str) -> None:
         m = r.metrics()
         table.add_row(escape(r.label), f"{m['mean_task_mm']:.2f}",
                       f"{m['mean_task_true_mm']:.2f}", f"{m['mean_actuator_mm']:.2f}",
-                      str(m["saturated_ticks"]), "ok" if r.stable else escape(r.message))
+                      saturated_text(m["saturated_ticks"]), "ok" if r.stable else escape(r.message))
     Console().print(table)
 
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tracking_metrics", "error_series", "DEFAULT_SETTLE", "SERIES"]
+__all__ = ["tracking_metrics", "error_series", "saturated_text", "DEFAULT_SETTLE",
+           "SERIES"]
 
 #: seconds after the end of the start-up ramp that are still counted as transient
 DEFAULT_SETTLE = 1.0
@@ -84,3 +85,14 @@ def tracking_metrics(result, transient: float | None = None) -> dict:
     out["stable"] = bool(result.stable)
     out["status"] = result.message
     return out
+
+
+#: printed for a count the run did not log (``saturated_ticks`` None: no ``saturated`` signal)
+NOT_LOGGED = "n/a (not logged)"
+
+
+def saturated_text(n: int | None) -> str:
+    """A metrics count for a table or a summary line: the number, or ``n/a (not logged)`` for
+    a run without the signal it counts (`tracking_metrics`'s ``saturated_ticks`` is None
+    then: unknown, not zero)."""
+    return NOT_LOGGED if n is None else str(int(n))

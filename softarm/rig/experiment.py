@@ -45,8 +45,8 @@ from .base import RigError
 from .loop import InterruptGuard, LoopResult, StopConditions, run_loop
 from .policy import TrackingPolicy
 
-__all__ = ["RigTrackingResult", "run_experiment", "result_from_loop", "timing_summary",
-           "bench_rig", "BENCH_UNITS"]
+__all__ = ["RigTrackingResult", "run_experiment", "result_from_loop", "summary_line",
+           "timing_summary", "bench_rig", "BENCH_UNITS"]
 
 #: status codes of a RigTrackingResult (``TrackingResult.status`` uses 0-4 of
 #: ``simulation.STATUS``; the loop's other stop reasons have no simulator counterpart)
@@ -469,15 +469,7 @@ def run_experiment(
                                         "payload": pay_meta, **(meta or {})})
         if out_dir is not None:
             _write_timing(result, Path(out_dir))
-    m = result.metrics()
-    if m["samples"]:
-        err = (f"mean task error {m['mean_task_mm']:.3f} mm (rms {m['rms_task_mm']:.3f}, max "
-               f"{m['max_task_mm']:.3f}) over {m['samples']} ticks after {m['transient_s']:g} s; "
-               f"actuator {m['mean_actuator_mm']:.3f} mm")
-    else:
-        err = (f"no error statistics: the run ended within the {m['transient_s']:g} s transient "
-               f"(ramp + settling)")
-    out(f"rig: {label}: {result.message}; {err}; {m['saturated_ticks']} ticks saturated")
+    out(summary_line(result))
     out(timing_line(result.timing))
     if out_dir is not None:
         settings = {"rig": url, "rig_model": policy.rig_model.name, "duration_s": duration,
@@ -485,6 +477,24 @@ def run_experiment(
         written = _write_outputs(result, Path(out_dir), settings, print_fn)
         out(f"rig: wrote {len(written)} files to {out_dir}/ (timing: {written['timing.json']})")
     return result
+
+
+def summary_line(result, metrics: dict | None = None) -> str:
+    """The line `run_experiment` prints at the end of a run: how it ended, its errors [mm] and
+    its saturated ticks ("n/a (not logged)" for a run without the ``saturated`` signal)."""
+    from softarm.experiments.metrics import NOT_LOGGED
+
+    m = metrics if metrics is not None else result.metrics()
+    if m["samples"]:
+        err = (f"mean task error {m['mean_task_mm']:.3f} mm (rms {m['rms_task_mm']:.3f}, max "
+               f"{m['max_task_mm']:.3f}) over {m['samples']} ticks after {m['transient_s']:g} s; "
+               f"actuator {m['mean_actuator_mm']:.3f} mm")
+    else:
+        err = (f"no error statistics: the run ended within the {m['transient_s']:g} s transient "
+               f"(ramp + settling)")
+    n = m["saturated_ticks"]
+    sat = f"saturated ticks {NOT_LOGGED}" if n is None else f"{n} ticks saturated"
+    return f"rig: {result.label}: {result.message}; {err}; {sat}"
 
 
 def timing_line(timing: dict) -> str:
