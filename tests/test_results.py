@@ -168,6 +168,62 @@ def test_the_consumers_of_a_rig_run_handle_its_missing_truth(rig, tmp_path):
     assert metrics["mean_task_true_mm"] is None and metrics["mean_task_mm"] > 0
 
 
+@pytest.fixture(scope="module")
+def thin(sim):
+    """A rig run whose policy wrapper logged only the loop's own groups: no reference."""
+    loop = _loop_of(sim)
+    for k in list(loop.columns):
+        if k not in ("t", "q", "counts", "p_meas", "p_cmd"):
+            del loop.columns[k]
+    policy = TrackingPolicy(make_controller("ap"), Circle(omega=1.0), "paper-rig",
+                            duration=DURATION)
+    return result_from_loop(loop, policy, label="AP-F-1")
+
+
+def test_a_rig_run_without_the_reference_is_plotted_and_reported(sim, rig, thin, tmp_path):
+    from softarm.io.reports import boxplot_figure, tracking_figure, write_study
+    from softarm.rig.experiment import _write_outputs
+
+    assert "q_ref" not in thin and "p_ref" not in thin and error_series(thin) == {}
+    # the tracking figure: the measured traces, no desired one (it had raised on r.q_ref)
+    fig = tracking_figure([thin])
+    for ax in fig.axes[:4]:
+        labels = [ln.get_label() for ln in ax.lines]
+        assert "desired" not in labels and len(labels) == 1, labels
+    line = fig.axes[0].lines[0]                       # l_1 measured, at the samples drawn
+    idx = np.searchsorted(thin.t, line.get_xdata())
+    np.testing.assert_array_equal(line.get_ydata(), thin.q_meas[idx, 0] * 1e3)
+    # next to a run with the reference, that one's reference is drawn
+    fig = tracking_figure([thin, rig])
+    assert [ln.get_label() for ln in fig.axes[0].lines][0] == "desired"
+    # the boxplot: the thin run's box is empty and marked, the other's is its errors (it had
+    # raised on es["actuator"])
+    other = rig.replace(meta={**rig.meta, "label": "PDFL-F-1"})
+    fig = boxplot_figure([thin, other])
+    keep = other.t >= other.metrics()["transient_s"]
+    for ax, key in zip(fig.axes, ("actuator", "task")):
+        assert [t.get_text() for t in ax.texts] == ["no reference"]
+        med = [ln.get_ydata()[0] for ln in ax.lines if ln.get_color() == "C1"]   # medians
+        assert len(med) == 2 and math.isnan(med[0])
+        assert med[1] == pytest.approx(np.median(error_series(other)[key][keep]) * 1e3,
+                                       rel=1e-12)
+    # write_study: every output, the thin run's statistics NaN (not a number made up)
+    out = write_study([thin], tmp_path / "study", save_runs=True)
+    for key in ("fig-F-1", "boxplot", "table.csv", "report.html", "study.json"):
+        assert out[key].exists(), key
+    import pandas as pd
+    row = pd.read_csv(out["table.csv"]).iloc[0]
+    assert row["label"] == "AP-F-1" and math.isnan(row["mean_task_mm"])
+    # the rig experiment's report path: the report, not its fallback
+    said = []
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        written = _write_outputs(thin, tmp_path / "rig", {}, said.append)
+    assert said == [] and written["report.html"].exists()
+    assert "AP-F-1" in written["report.html"].read_text()
+
+
 def test_a_rig_stop_is_the_status_of_the_response(sim):
     policy = TrackingPolicy(make_controller("ap"), Circle(omega=1.0), "paper-rig",
                             duration=DURATION)

@@ -100,7 +100,9 @@ def tracking_figure(runs: Sequence, title: str | None = None) -> Figure:
     Parameters
     ----------
     runs : sequence of TrackingResult
-        Typically (AP, PDFL) of the same scenario; the first run's reference is drawn.
+        Typically (AP, PDFL) of the same scenario; the reference of the first run that has
+        one is drawn. A run without the reference signals (a rig run whose policy wrapper
+        did not log ``q_ref``) draws its measured traces alone.
     """
     fig = _tracking_layout(title)
     _tracking_data(fig.axes, runs)
@@ -139,12 +141,17 @@ def _tracking_layout(title: str | None = None) -> Figure:
 
 def _tracking_data(axes, runs: Sequence) -> None:
     """Draw the runs into the axes of `_tracking_layout` (empty of lines) and scale them."""
-    ref = runs[0]
+    # the first run's reference, else the first one that has each (a rig run whose policy
+    # wrapper logged no reference has none: its measured traces are drawn without it)
+    q_run = next((r for r in runs if "q_ref" in r), None)
+    p_run = next((r for r in runs if "p_ref" in r), None)
     # decimated by min/max per bin: the figure cannot show more, and the peaks stay
     for i, ax in enumerate(axes[:3]):
-        ri = minmax_indices(ref.q_ref[:, i])
-        ax.plot(ref.t[ri], ref.q_ref[ri, i] * 1e3, color="black", lw=1.6, ls="--",
-                label="desired")
+        if q_run is not None:
+            q_ref = q_run["q_ref"]
+            ri = minmax_indices(q_ref[:, i])
+            ax.plot(q_run.t[ri], q_ref[ri, i] * 1e3, color="black", lw=1.6, ls="--",
+                    label="desired")
         for run in runs:
             ri = minmax_indices(run.q_meas[:, i])
             ax.plot(run.t[ri], run.q_meas[ri, i] * 1e3, color=_color(run), lw=1.0,
@@ -153,9 +160,12 @@ def _tracking_data(axes, runs: Sequence) -> None:
         ax.autoscale_view()
     axes[0].legend(loc="best", fontsize=8)
     ax = axes[3]
-    ref_p = ref.p_ref[minmax_indices(ref.p_ref)] * 1e3
+    ref_p = None
+    if p_run is not None:
+        ref_p = p_run["p_ref"][minmax_indices(p_run["p_ref"])] * 1e3
     tips = [run.tip_meas[minmax_indices(run.tip_meas)] * 1e3 for run in runs]
-    ax.plot(ref_p[:, 0], ref_p[:, 1], color="black", ls="--", lw=1.6, label="desired")
+    if ref_p is not None:
+        ax.plot(ref_p[:, 0], ref_p[:, 1], color="black", ls="--", lw=1.6, label="desired")
     for run, tip in zip(runs, tips):
         ax.plot(tip[:, 0], tip[:, 1], color=_color(run), lw=0.9, label=_name(run))
     ax.relim()
@@ -163,7 +173,8 @@ def _tracking_data(axes, runs: Sequence) -> None:
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax = axes[4]
     # an axes without data rescales to the first line it gets (Axes3D.auto_scale_xyz)
-    ax.plot(ref_p[:, 0], ref_p[:, 1], ref_p[:, 2], color="black", ls="--", lw=1.6)
+    if ref_p is not None:
+        ax.plot(ref_p[:, 0], ref_p[:, 1], ref_p[:, 2], color="black", ls="--", lw=1.6)
     for run, tip in zip(runs, tips):
         ax.plot(tip[:, 0], tip[:, 1], tip[:, 2], color=_color(run), lw=0.9)
     if not ax.zaxis_inverted():
@@ -217,7 +228,9 @@ def boxplot_figure(results: Sequence, transient: float | None = None,
                    metrics: Sequence | None = None) -> Figure:
     """Fig. 11: boxplots of the per-sample L2 error, actuator space and task space [mm].
 
-    `metrics` (optional) are the runs' `TrackingResult.metrics()`, if already computed.
+    `metrics` (optional) are the runs' `TrackingResult.metrics()`, if already computed. A
+    run without an error series (no reference logged: `error_series` leaves it out) gets an
+    empty box, marked "no reference".
     """
     fig = Figure(figsize=(13, 7))
     fig.subplots_adjust(left=0.06, right=0.99, top=0.93, bottom=0.14, hspace=0.5)
@@ -231,16 +244,18 @@ def boxplot_figure(results: Sequence, transient: float | None = None,
     for ax, key, name in ((axes[0], "actuator", "actuator space"), (axes[1], "task", "task space")):
         data, colors = [], []
         for r, tr, es in zip(results, starts, series):
-            e = es[key][r.t >= tr] * 1e3
+            e = es.get(key)
+            e = e[r.t >= tr] * 1e3 if e is not None else np.zeros(0)
             data.append(e if e.size else np.array([np.nan]))
             colors.append(_color(r))
         bp = ax.boxplot(data, tick_labels=labels, showfliers=False, patch_artist=True)
         for patch, c in zip(bp["boxes"], colors):
             patch.set_facecolor(c)
             patch.set_alpha(0.35)
-        for i, r in enumerate(results):
-            if not r.stable:
-                ax.annotate("unstable", (i + 1, 0.95), xycoords=("data", "axes fraction"),
+        for i, (r, es) in enumerate(zip(results, series)):
+            note = "no reference" if key not in es else "" if r.stable else "unstable"
+            if note:
+                ax.annotate(note, (i + 1, 0.95), xycoords=("data", "axes fraction"),
                             ha="center", va="top", color="black", fontsize=8, rotation=90)
         ax.set_ylabel(f"L2 error, {name} [mm]")
         ax.grid(axis="y", alpha=0.3)

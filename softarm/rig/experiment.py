@@ -82,7 +82,9 @@ class RigTrackingResult(TrackingResult):
     controller's model. The rig cannot report the truth: ``q``, ``qd``, ``h``, ``p``,
     ``payload_pos`` and ``tip_true`` are absent (``"q" in res`` is False, ``res.q`` raises
     `~softarm.results.MissingSignalError`), and the ``*_true`` metrics are NaN. A policy
-    wrapper that does not log its columns leaves those signals out too.
+    wrapper that does not log its columns leaves those signals out too: without ``q_ref``
+    there is no ``p_ref`` and no error series, so the metrics are NaN and the figures and
+    report draw the measured traces without a reference (empty boxes, marked so).
 
     ``status`` is 0 when the loop completed, 3 when it stopped on the elongation range, 4 on a
     non-finite controller output, -1 on any other safe stop; :attr:`stop_reason` says which.
