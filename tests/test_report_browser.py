@@ -86,6 +86,23 @@ def test_viewer_data_is_the_kinematics_decimated(study):
     np.testing.assert_allclose(pay[:, 1], results[0].payload_pos[idx], atol=0.5e-4 + 1e-12)
 
 
+def _jumpy(frames: int = 300):
+    """A smooth motion [m], shape (frames, 9, 4, 3), with the largest jumps between frames
+    (+-9 m, clipped to +-32767 units of 0.1 mm: deltas of 65534, 3-byte varints) and a NaN."""
+    rng = np.random.default_rng(5)
+    x = np.cumsum(rng.normal(0, 2e-4, (frames, 9, 4, 3)), axis=0)
+    x[7, 0, 0, 0], x[8, 0, 0, 0], x[9, 1, 2, 0] = 9.0, -9.0, np.nan  # clipped jumps, NaN
+    return x
+
+
+def _varint_lengths(b64) -> np.ndarray:
+    """Bytes of each varint of an `_int16_b64` string."""
+    import base64
+
+    raw = np.frombuffer(base64.b64decode(b64), np.uint8)
+    return np.diff(np.r_[-1, np.flatnonzero(raw < 0x80)])
+
+
 def test_replay_encoding_is_lossless_for_the_int16_values_and_smaller():
     """`_int16_b64` (delta-coded zigzag varints) decodes to round(x / unit) exactly, clipped
     to +-32767, NaN as 0, including the largest jumps between frames (3-byte varints)."""
@@ -93,11 +110,10 @@ def test_replay_encoding_is_lossless_for_the_int16_values_and_smaller():
 
     from softarm.io.reports import _int16_b64, _replay_decode
 
-    rng = np.random.default_rng(5)
-    x = np.cumsum(rng.normal(0, 2e-4, (300, 9, 4, 3)), axis=0)     # a smooth motion [m]
-    x[7, 0, 0, 0], x[8, 0, 0, 0], x[9, 1, 2, 0] = 9.0, -9.0, np.nan  # clipped jumps, NaN
+    x = _jumpy(300)
     want = np.clip(np.round(np.nan_to_num(x / 1e-4)), -32767, 32767).reshape(300, -1)
     b64 = _int16_b64(x, 1e-4)
+    assert _varint_lengths(b64).max() == 3
     assert np.array_equal(np.round(_replay_decode(b64, 1e-4, 300) / 1e-4), want)
     assert np.array_equal(np.round(_replay_decode(_int16_b64(x[:1], 1e-4), 1e-4, 1) / 1e-4),
                           want[:1])
@@ -176,6 +192,19 @@ def test_report_in_headless_chromium(study, tmp_path):
                 py = _decode(spec[key], unit, spec["n"]) * 1e3          # [mm], as viewer.js
                 assert js.shape == py.shape and js.size > 0, key
                 np.testing.assert_allclose(js, py, rtol=2.0**-23, atol=1e-9, err_msg=key)
+        # ... and so it does for the largest jumps (3-byte varints, which a replay's smooth
+        # motion never has): a synthetic vector through the page's own decoder (Run's)
+        from softarm.io.reports import _int16_b64
+
+        b64 = _int16_b64(_jumpy(40), 1e-4)
+        assert _varint_lengths(b64).max() == 3
+        js = np.asarray(page.evaluate("""(b64) => {
+            const Run = window.softarmViewers[0].runs[0].constructor;
+            return Array.from(new Run({n: 40, pts: b64}, 9).pts); }""", b64))
+        py = _decode(b64, 1e-4, 40) * 1e3                               # [mm], as viewer.js
+        assert js.shape == py.shape == (40 * 9 * 4 * 3,)
+        assert np.abs(py).max() == pytest.approx(3276.7)                # the clipped jumps
+        np.testing.assert_allclose(js, py, rtol=2.0**-23, atol=1e-9)
 
         page.locator(".softarm-viewer").first.screenshot(path=str(tmp_path / "viewer.png"))
     assert not problems, problems
