@@ -120,6 +120,16 @@ def test_replay_encoding_is_lossless_for_the_int16_values_and_smaller():
     assert len(base64.b64decode(b64)) < 0.65 * want.size * 2    # int16 would take 2 bytes
 
 
+def test_replay_encoding_of_zero_frames_is_empty():
+    from softarm.io.reports import _int16_b64, _replay_decode
+
+    for shape in ((0, 9, 4, 3), (0, 3), (0,)):
+        assert _int16_b64(np.zeros(shape), 1e-4) == "", shape    # had raised in reshape
+    assert _replay_decode("", 1e-4, 0).shape == (0, 0)
+    with pytest.raises(ValueError, match="empty but should hold 5 frames"):
+        _replay_decode("", 1e-4, 5)
+
+
 def test_viewer_data_stays_small_for_long_runs(study):
     results, _ = study
     # a 20 s run is decimated to VIEWER_MAX_FRAMES frames, not 20 x 30

@@ -615,6 +615,8 @@ def _int16_b64(x: np.ndarray, unit: float) -> str:
     byte instead of two; lossless for the int16 values (`_replay_decode`, ``viewer.js``).
     """
     x = np.asarray(x, float)
+    if x.ndim and x.shape[0] == 0:
+        return ""                  # no frames (reshape(0, -1) cannot infer the row length)
     v = np.clip(np.round(np.nan_to_num(x / unit)), -32767, 32767).astype(np.int32)
     v = v.reshape(v.shape[0], -1) if v.ndim else v.reshape(1, 1)
     d = np.diff(v, axis=0, prepend=np.zeros((1, v.shape[1]), np.int32)).ravel()
@@ -628,8 +630,13 @@ def _int16_b64(x: np.ndarray, unit: float) -> str:
 
 def _replay_decode(b64: str, unit: float, n: int) -> np.ndarray:
     """Inverse of `_int16_b64`: the values (float, in the unit of ``unit``'s scale: value *
-    unit), shape (n, m) for n frames (as ``viewer.js`` decodes them)."""
+    unit), shape (n, m) for n frames (as ``viewer.js`` decodes them; (0, 0) for the ""
+    of zero frames)."""
     raw = np.frombuffer(base64.b64decode(b64), np.uint8).astype(np.int64)
+    if raw.size == 0:
+        if n:
+            raise ValueError(f"replay data is empty but should hold {n} frames")
+        return np.zeros((0, 0))
     ends = np.flatnonzero(raw < 0x80)             # the last byte of each varint
     starts = np.r_[0, ends[:-1] + 1]
     z = np.zeros(ends.size, np.int64)
