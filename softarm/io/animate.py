@@ -155,9 +155,12 @@ class Scene:
         arm = rig.arm
         model = _model_of(meta.get("controller"), arm)
         payload = _payload_of(meta.get("payload"))
+        # a rig cannot see its payload: a rig run has no payload_pos signal (getattr gives
+        # None: MissingSignalError is an AttributeError); one with non-finite values (a
+        # result built by hand, an old log's NaN columns) is drawn as if it had none
         ppos = _opt(getattr(result, "payload_pos", None))
         if ppos is not None and not np.all(np.isfinite(ppos)):
-            ppos = None    # a rig cannot see its payload: NaN
+            ppos = None
         q = getattr(result, "q_meas", None)
         q = q if q is not None else result.q
         return cls(t=np.asarray(result.t, float), q=np.asarray(q, float),
