@@ -110,6 +110,48 @@ def test_scene_from_log_reads_the_rig_reference_and_errors(run, log_path):
     np.testing.assert_allclose(scene.payload_pos, direct.payload_pos, rtol=0, atol=1e-12)
 
 
+#: float32's unit roundoff: round to nearest moves a (normal) value x by at most 2**-24 |x|
+F32 = 2.0 ** -24
+
+
+def _jacobian_norms(model, q, h=1e-6):
+    """Frobenius norm of d tip / d q [m/m] per sample (central differences, O(h**2))."""
+    cols = [(tip_positions(model.vector, q + h * e) - tip_positions(model.vector, q - h * e))
+            / (2 * h) for e in np.eye(3)]
+    return np.linalg.norm(np.stack(cols, axis=-1), axis=(1, 2))
+
+
+def test_scene_from_the_default_float32_log_is_the_run_to_float32_rounding(run, tmp_path):
+    """The study's default log (float32 Parquet) shows the run's errors to within what
+    rounding q and q_ref to float32 can change, a bound derived per sample below."""
+    from softarm.io.logs import ExperimentLog
+
+    path = run.save(tmp_path)["log"]                       # the default: float32
+    assert ExperimentLog.read(path).meta["precision"] == "float32"
+    scene = Scene.from_log(path)
+    direct = Scene.from_result(run)
+    # the logged values are the run's rounded to the nearest float32, exactly
+    np.testing.assert_array_equal(scene.q, direct.q.astype(np.float32).astype(float))
+    assert not np.array_equal(scene.q, direct.q)           # the rounding is real
+    ref, err = error_series(run), scene.errors()
+    # actuator error | |a'| - |a| | <= |a' - a| <= |dq| + |dq_ref| <= 2**-24 (|q| + |q_ref|)
+    # (each component rounded by at most 2**-24 of itself); + 1e-15 for float64's own sums
+    q, q_ref = run.q_meas, run.q_ref
+    bound = F32 * (np.linalg.norm(q, axis=1) + np.linalg.norm(q_ref, axis=1))
+    dev = np.abs(err["actuator"] - ref["actuator"])
+    assert np.all(dev <= bound + 1e-15) and dev.max() > 0
+    # task error: FK moves by at most |J| |dq| (J = d tip / d q, linear at 1e-9 m steps; the
+    # Frobenius norm bounds the spectral one), at q and at q_ref, + 1e-12 for FK(q_ref) vs
+    # the path's point (IK accuracy, the float64 test's tolerance); x 2 for the difference
+    # quotient's O(h**2) and the dropped second-order terms
+    jq, jr = _jacobian_norms(scene.model, q), _jacobian_norms(scene.model, q_ref)
+    bound = 2 * F32 * (jq * np.linalg.norm(q, axis=1) + jr * np.linalg.norm(q_ref, axis=1))
+    dev = np.abs(err["task"] - ref["task"])
+    assert np.all(dev <= bound + 1e-12), (dev / (bound + 1e-12)).max()
+    # the payload's logged position: each component within its own float32 half step
+    np.testing.assert_allclose(scene.payload_pos, direct.payload_pos, rtol=F32, atol=0)
+
+
 def test_scene_uses_logged_payload_columns(run, tmp_path):
     log = run.to_log()
     cols = {f"payload_pos_{i + 1}": run.payload_pos[:, i] for i in range(3)}
