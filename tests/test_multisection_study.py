@@ -33,6 +33,25 @@ def _mean_task_from_log(log: ExperimentLog, transient: float = 3.0) -> float:
     return float(1e3 * np.mean(np.linalg.norm(tip - ref, axis=1)))
 
 
+def _float32_slack(log: ExperimentLog, transient: float = 3.0) -> float:
+    """How far [mm] `_mean_task_from_log` of a float32 log may be from the run's own mean.
+
+    Round to nearest moves each logged component x by at most 2**-24 |x|, so per sample
+    | |a'| - |a| | <= |a' - a| <= 2**-24 (|tip| + |tip_ref|) (a = tip - tip_ref, triangle
+    inequality), and the mean of those bounds bounds the change of the mean. The tip sits
+    ~0.33 m from the base, so this is 3.7e-5 - 4e-5 mm, 1.5e-6 - 1.2e-5 of the means of the
+    study: a flat rtol of 1e-6 is not a bound (measured: PDFL-C-F-1 is off by 1.9e-6, as its
+    tip_z, nearly constant on a circle, is rounded the same way at every sample, so the
+    rounding does not average out).
+    """
+    d = log.data
+    keep = d["t"].to_numpy() >= transient
+    tip = d[["tip_x", "tip_y", "tip_z"]].to_numpy()[keep]
+    ref = d[["tip_ref_x", "tip_ref_y", "tip_ref_z"]].to_numpy()[keep]
+    return float(1e3 * 2.0 ** -24 * np.mean(np.linalg.norm(tip, axis=1)
+                                             + np.linalg.norm(ref, axis=1)))
+
+
 def _q(log: ExperimentLog, name: str, n: int = 2) -> np.ndarray:
     return log.data[[f"{name}_s{j}_{i}" for j in range(1, n + 1)
                      for i in (1, 2, 3)]].to_numpy()
@@ -73,6 +92,33 @@ def test_track_two_section_figure8_outputs(tmp_path):
     assert metrics["stable"] and metrics["samples"] == 1000
     table = pd.read_csv(out / "table.csv")
     assert list(table["label"]) == ["AP-8-L5-3"]
+    assert table["mean_task_mm"][0] == pytest.approx(metrics["mean_task_mm"], rel=1e-12)
+
+
+def test_track_two_section_default_float32_log_holds_the_metrics(tmp_path):
+    """The default log (float32 Parquet) gives back the run's metrics within float32
+    rounding (`_float32_slack`); the float64 test above checks them bit for bit."""
+    out = tmp_path / "t"
+    res = _invoke(["track", "--rig", "two-section", "--path", "figure8", "--payload", "0.5",
+                   "--omega", "3", "--duration", "3.5", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    log = ExperimentLog.read(out / "runs" / "AP-8-L5-3.parquet")
+    assert log.meta["precision"] == "float32" and len(log) == 3500
+    q = _q(log, "q")
+    assert np.array_equal(q, q.astype(np.float32))         # float32 values, widened
+    metrics = json.loads((out / "runs" / "AP-8-L5-3-metrics.json").read_text())
+    slack = _float32_slack(log)
+    assert 0 < slack < 1e-5 * metrics["mean_task_mm"]       # a bound, and a tight one
+    assert abs(metrics["mean_task_mm"] - _mean_task_from_log(log)) <= slack
+    # the actuator mean, by the same argument on (q, q_ref), (N, 6)
+    keep = log.t >= 3.0
+    q_ref = _q(log, "q_ref")
+    dq = np.linalg.norm(q - q_ref, axis=1)[keep] * 1e3
+    slack = 1e3 * 2.0 ** -24 * float(np.mean((np.linalg.norm(q, axis=1)
+                                              + np.linalg.norm(q_ref, axis=1))[keep]))
+    assert abs(metrics["mean_actuator_mm"] - float(np.mean(dq))) <= slack
+    assert metrics["stable"] and metrics["samples"] == 500
+    table = pd.read_csv(out / "table.csv")
     assert table["mean_task_mm"][0] == pytest.approx(metrics["mean_task_mm"], rel=1e-12)
 
 
@@ -167,6 +213,26 @@ def test_study_multisection_short(tmp_path):
         assert (out / f"fig-{key}.png").is_file()
     assert (out / "boxplot.png").is_file()
     assert "AP lower than PDFL in every scenario" in res.output
+
+
+def test_study_multisection_default_float32_logs_hold_the_table(tmp_path):
+    """The study's default logs (float32 Parquet): the table is still its runs' metrics
+    exactly, and each log gives back its run's mean within float32 rounding
+    (`_float32_slack`); the float64 test above checks the logs bit for bit."""
+    out = tmp_path / "s"
+    res = _invoke(["study", "multisection", "--out", str(out), "--duration", "3.5",
+                   "--jobs", "2", "--seed", "7"])
+    assert res.exit_code == 0, res.output
+    table = pd.read_csv(out / "table.csv").set_index("label")
+    assert list(table.index) == [s.label for s in multisection_scenarios()]
+    for lab, row in table.iterrows():
+        m = json.loads((out / "runs" / f"{lab}-metrics.json").read_text())
+        assert row["mean_task_mm"] == pytest.approx(m["mean_task_mm"], rel=1e-12), lab
+        log = ExperimentLog.read(out / "runs" / f"{lab}.parquet")
+        assert log.meta["precision"] == "float32", lab
+        slack = _float32_slack(log)
+        assert 0 < slack < 2e-5 * row["mean_task_mm"], lab
+        assert abs(row["mean_task_mm"] - _mean_task_from_log(log)) <= slack, lab
 
 
 class _R:
