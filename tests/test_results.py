@@ -214,6 +214,9 @@ def test_a_rig_run_without_the_reference_is_plotted_and_reported(sim, rig, thin,
     import pandas as pd
     row = pd.read_csv(out["table.csv"]).iloc[0]
     assert row["label"] == "AP-F-1" and math.isnan(row["mean_task_mm"])
+    # the thin run logged no saturation flag: its table says so, never "None"
+    md = out["table.md"].read_text()
+    assert "n/a (not logged)" in md and "None" not in md
     # the rig experiment's report path: the report, not its fallback
     said = []
     import warnings

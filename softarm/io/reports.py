@@ -27,7 +27,7 @@ from matplotlib.figure import Figure
 
 from softarm._forking import fresh_fonts_after_fork, on_fork
 from softarm._version import __version__
-from softarm.experiments.metrics import error_series
+from softarm.experiments.metrics import error_series, saturated_text
 
 __all__ = ["tracking_figure", "boxplot_figure", "study_table", "write_study", "orderings",
            "COLORS", "minmax_indices", "FIGURE_DPI", "PLOT_BINS"]
@@ -324,6 +324,13 @@ def _paper_text(label: str) -> str:
     return "unstable" if value is None else f"{value:.2f}"
 
 
+def _saturated_cell(v) -> str:
+    """A table's saturated-ticks cell: the count, or "n/a (not logged)" for a run without the
+    signal (None, or NaN once pandas has put it in a numeric column)."""
+    missing = v is None or (isinstance(v, float) and v != v)
+    return saturated_text(None if missing else int(v))
+
+
 def _markdown(df) -> str:
     cols = ["label", "mean_task_mm", "paper_mean_task_mm", "std_task_mm", "rms_task_mm",
             "max_task_mm", "mean_actuator_mm", "saturated_ticks", "stable"]
@@ -334,7 +341,7 @@ def _markdown(df) -> str:
         ptxt = _paper_text(row["label"])
         vals = [row["label"], f"{row['mean_task_mm']:.2f}", ptxt, f"{row['std_task_mm']:.2f}",
                 f"{row['rms_task_mm']:.2f}", f"{row['max_task_mm']:.2f}",
-                f"{row['mean_actuator_mm']:.2f}", str(row["saturated_ticks"]),
+                f"{row['mean_actuator_mm']:.2f}", _saturated_cell(row["saturated_ticks"]),
                 "yes" if row["stable"] else "**no**"]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
