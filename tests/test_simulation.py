@@ -127,6 +127,35 @@ def test_python_controller_path_matches_compiled():
     np.testing.assert_allclose(b.tau, a.tau, atol=1e-6)
 
 
+class PythonAP(PythonController):
+    """The compiled AP law called from Python, its 6-entry state left unnamed (a user's
+    controller need not name its state; `softarm bench` does this)."""
+
+    def __init__(self, model):
+        super().__init__(model)
+        self._ap = AdaptivePassivity(model)
+
+    def initial_state(self):
+        return self._ap.initial_state()
+
+    def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
+        return self._ap.step(state, t, dt, q, qd, q_ref, qd_ref, qdd_ref)
+
+
+def test_python_controller_with_an_unnamed_state_runs_and_logs_it(tmp_path):
+    model = RigModel.preset("nominal").arm
+    kw = dict(duration=0.3, seed=1)
+    a = simulate(AdaptivePassivity(model), "paper-rig", Circle(omega=1.0), **kw)
+    b = simulate(PythonAP(model), "paper-rig", Circle(omega=1.0), **kw)
+    # the state is kept, its columns named state_1..6 (the controller gave no names)
+    assert b.ctrl_state.shape == a.ctrl_state.shape == (b.t.size, 6)
+    assert b.ctrl_state_names == tuple(f"state_{j}" for j in range(1, 7))
+    np.testing.assert_allclose(b.ctrl_state, a.ctrl_state, rtol=1e-9, atol=1e-12)
+    from softarm.io.logs import ExperimentLog
+    log = ExperimentLog.read(b.save(tmp_path, log_precision="float64")["log"])
+    np.testing.assert_array_equal(log.data["state_6"].to_numpy(), b.ctrl_state[:, 5])
+
+
 def test_divergence_stops_with_message_and_keeps_partial_log(tmp_path):
     class FullPressure(PythonController):
         """Commands the maximum force for ever: the actuators run out of their range."""

@@ -395,7 +395,17 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         t[:k], {name: signals[name] for name in TRACKING_SIGNALS}, meta=meta,
         status=int(status), reason=STATUS[status] if status else "",
         t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4),
-        components={"ctrl_state": tuple(controller.state_names)})
+        components={"ctrl_state": state_columns(controller, logs["cs"].shape[1])})
+
+
+def state_columns(controller, width: int) -> tuple[str, ...]:
+    """Names of a controller's ``width`` state entries: its ``state_names``, or
+    ``state_1..state_<width>`` when it gives none that fit (a plain-Python controller need not
+    name its state; the state is still kept and logged)."""
+    names = tuple(getattr(controller, "state_names", ()) or ())
+    if len(names) == width:
+        return names
+    return tuple(f"state_{j}" for j in range(1, width + 1))
 
 
 def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
