@@ -67,6 +67,20 @@ def _helper_code(controller: str, payload_mode: str) -> str:
             f"p._compile_closed_loop({controller!r}, {payload_mode!r})")
 
 
+def _helper_command(code: str) -> tuple[list[str], dict]:
+    """argv and environment of a helper Python that imports this very softarm.
+
+    Its numba cache is keyed on these files, so the helper must not import another copy: ``-P``
+    keeps ``python -c`` from putting the working directory first on sys.path (run from a
+    source checkout with softarm installed, it would import the checkout and compile into
+    the checkout's cache, all for nothing), and this package's root goes first on PYTHONPATH.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.environ.get("PYTHONPATH")
+    env = {**os.environ, "PYTHONPATH": root + (os.pathsep + path if path else "")}
+    return [sys.executable, "-P", "-c", code], env
+
+
 @contextlib.contextmanager
 def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
     """On a cold numba cache, compile the closed loop in a helper process while the body of
@@ -85,13 +99,10 @@ def compile_in_parallel(controller: str = "ap", payload_mode: str = "loose"):
     """
     helper = None
     if not closed_loop_cached() and _usable_cores() >= 2:
-        # the helper imports this very softarm (its cache is keyed on these files)
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        path = os.environ.get("PYTHONPATH")
-        env = {**os.environ, "PYTHONPATH": root + (os.pathsep + path if path else "")}
+        argv, env = _helper_command(_helper_code(controller, payload_mode))
         try:
             helper = subprocess.Popen(
-                [sys.executable, "-c", _helper_code(controller, payload_mode)], env=env,
+                argv, env=env,
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError:
             helper = None

@@ -170,3 +170,19 @@ def test_closed_loop_cached_sees_numbas_index(tmp_path):
                          timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "False"
+
+
+def test_helper_imports_this_softarm_even_from_a_checkout_directory(tmp_path, monkeypatch):
+    """README line 1 runs `softarm paper` inside the source clone: the helper must import
+    the installed package (the parent's, whose cache the run reads), not the clone's copy
+    that `python -c` would find first in the working directory."""
+    import subprocess
+
+    decoy = tmp_path / "softarm"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy softarm was imported')\n")
+    monkeypatch.chdir(tmp_path)
+    argv, env = prewarm._helper_command("import softarm; print(softarm.__file__)")
+    out = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == softarm.__file__
