@@ -144,7 +144,7 @@ class PythonAP(PythonController):
 
 def test_python_controller_with_an_unnamed_state_runs_and_logs_it(tmp_path):
     model = RigModel.preset("nominal").arm
-    kw = dict(duration=0.3, seed=1)
+    kw = dict(duration=3.2, seed=1)      # past the metrics' 3 s transient: save() has stats
     a = simulate(AdaptivePassivity(model), "paper-rig", Circle(omega=1.0), **kw)
     b = simulate(PythonAP(model), "paper-rig", Circle(omega=1.0), **kw)
     # the state is kept, its columns named state_1..6 (the controller gave no names)
