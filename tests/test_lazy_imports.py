@@ -50,3 +50,22 @@ def test_streaming_a_log_needs_no_pandas(tmp_path):
             f"s = LogStream({str(tmp_path / 'live.csv')!r}, ['t', 'q_1'])\n"
             "s.write_row([0.0, 0.01]); s.close()\n")
     assert not _modules_after(code) & set(HEAVY)
+
+
+def test_the_rig_entry_point_loads_the_rig_commands_alone():
+    """`python -m softarm.cli.rig` is what a rig's real-time machine runs: it must not load the
+    full command line (study, calibration, plotting) nor warn about its own import."""
+    import subprocess
+    import sys
+
+    code = ("import sys, softarm.cli.rig\n"
+            "heavy = [m for m in ('softarm.experiments.study', 'softarm.experiments.calibration',"
+            " 'softarm.cli._main', 'matplotlib') if m in sys.modules]\n"
+            "assert not heavy, heavy\n")
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    out = subprocess.run([sys.executable, "-P", "-W", "error::RuntimeWarning", "-m",
+                          "softarm.cli.rig", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "rig" in out.stdout, out.stderr
