@@ -49,6 +49,51 @@ class PyPD(PythonController):
         return 538.0 * q_ref + 3e3 * (q_ref - q) + 80.0 * (qd_ref - qd) + 1.5
 
 
+def test_policy_logs_an_unnamed_python_controller_state_as_simulate_does():
+    """A plain-Python controller need not name its state: on the rig path too its columns
+    are state_1..n (they crashed the policy's log row before), the same values as simulate's."""
+    from softarm.control import AdaptivePassivity
+
+    class PythonAP(PythonController):
+        def __init__(self, model):
+            super().__init__(model)
+            self._ap = AdaptivePassivity(model)
+
+        def initial_state(self):
+            return self._ap.initial_state()
+
+        def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
+            return self._ap.step(state, t, dt, q, qd, q_ref, qd_ref, qdd_ref)
+
+    model, rig, duration, seed = Arm.paper(), "paper-rig", 0.2, 3
+    plant = SimPlant(rig, Payload.none(), seed=seed)
+    policy = TrackingPolicy(PythonAP(model), Circle(omega=1.0), rig, duration=duration).prepare()
+    names = tuple(f"state_{j}" for j in range(1, 7))
+    assert policy.log_columns[-6:] == names
+    sim = simulate(PythonAP(model), rig, Circle(omega=1.0), duration=duration, seed=seed)
+    assert sim.ctrl_state_names == names
+    plant.reset()
+    policy.reset()
+    for k in range(sim.t.size):
+        counts, pressure = plant.read()
+        u = policy.update(k * DT, Sample(t=k * DT, seq=k, counts=counts, pressure=pressure))
+        assert np.array_equal(policy.log_values()[-6:], sim.ctrl_state[k]), k
+        plant.advance(DT, u)
+
+
+def test_a_controller_naming_the_wrong_number_of_state_entries_is_refused():
+    from softarm.control.base import state_columns
+
+    class Odd(PythonController):
+        state_names = ("a", "b")
+
+        def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
+            return np.zeros(3)
+
+    with pytest.raises(ValueError, match="state_names has 2 names but its state has 6"):
+        state_columns(Odd(Arm.paper()), 6)
+
+
 @pytest.mark.parametrize("controller, payload, omega, rig", [
     ("ap", Payload.loose(0.2), 3.0, "paper-rig-idealised"), ("ap", Payload.loose(0.5), 3.0, "paper-rig"),
     ("pdfl", Payload.none(), 1.0, "paper-rig"), ("python", Payload.rigid(0.5), 1.0, "paper-rig")])

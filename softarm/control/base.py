@@ -24,7 +24,8 @@ import numpy as np
 from softarm.twin.actuation import Regulator, force_to_pressure
 from softarm.model.parameters import Arm
 
-__all__ = ["Controller", "CompiledController", "PythonController", "DEFAULT_P_RANGE"]
+__all__ = ["Controller", "CompiledController", "PythonController", "DEFAULT_P_RANGE",
+           "state_columns"]
 
 #: realisable pressure range of the ITV1031 regulators [Pa] (the `Regulator` defaults: one
 #: place for the 5 kPa - 0.5 MPa range)
@@ -120,3 +121,23 @@ class PythonController(Controller):
 
     def initial_state(self) -> np.ndarray:
         return np.zeros(0)
+
+
+def state_columns(controller, width: int) -> tuple[str, ...]:
+    """Names of a controller's ``width`` state entries, as the simulator and the rig policy
+    log them: its ``state_names``, or ``state_1..state_<width>`` when it names none (a
+    plain-Python controller need not; its state is still kept and logged).
+
+    Raises
+    ------
+    ValueError
+        If the controller names its state but not ``width`` entries.
+    """
+    names = tuple(getattr(controller, "state_names", ()) or ())
+    if not names:
+        return tuple(f"state_{j}" for j in range(1, width + 1))
+    if len(names) != width:
+        raise ValueError(f"controller {getattr(controller, 'name', type(controller).__name__)!r}:"
+                         f" state_names has {len(names)} names but its state has {width}"
+                         f" entries ({names!r})")
+    return names

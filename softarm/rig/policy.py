@@ -28,6 +28,7 @@ import numpy as np
 from .._jit import hot
 from softarm.control import CompiledController, Controller
 from softarm.control._kernels import ctrl_workspace
+from softarm.control.base import state_columns
 from softarm.twin.plant import RigModel, load_rig, static_equilibrium
 from softarm.model.references import Circle, TaskPath, blend_reference, path_reference
 from softarm.twin.sensing import Sensing, sensed_elongations, velocity_gain
@@ -149,7 +150,7 @@ class TrackingPolicy:
         self._alpha = np.ascontiguousarray(
             [[g * self.dt, velocity_gain(g * self.dt, fc) if fc > 0 else 1.0]
              for g in range(_MAX_GAP + 1)])
-        self.state_names = tuple(controller.state_names)
+        self.state_names = state_columns(controller, len(controller.initial_state()))
         self.log_columns = (
             *(f"q_ref_{i}" for i in (1, 2, 3)), *(f"qd_ref_{i}" for i in (1, 2, 3)),
             *(f"qd_{i}" for i in (1, 2, 3)), *(f"tau_{i}" for i in (1, 2, 3)), "saturated",

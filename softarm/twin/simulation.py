@@ -32,6 +32,7 @@ from softarm._version import __version__
 from softarm._jit import hot, inline
 from softarm.control import CompiledController, Controller
 from softarm.control._kernels import FEEDFORWARD_KIND, ctrl_workspace
+from softarm.control.base import state_columns
 from softarm.model.kinematics import tip_positions
 from softarm.model.payloads import Payload
 from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state
@@ -397,15 +398,6 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4),
         components={"ctrl_state": state_columns(controller, logs["cs"].shape[1])})
 
-
-def state_columns(controller, width: int) -> tuple[str, ...]:
-    """Names of a controller's ``width`` state entries: its ``state_names``, or
-    ``state_1..state_<width>`` when it gives none that fit (a plain-Python controller need not
-    name its state; the state is still kept and logged)."""
-    names = tuple(getattr(controller, "state_names", ()) or ())
-    if len(names) == width:
-        return names
-    return tuple(f"state_{j}" for j in range(1, width + 1))
 
 
 def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
