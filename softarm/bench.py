@@ -257,12 +257,12 @@ def bench_paper(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as out:
         # a short run first, so that the numba cache is warm whatever ran before (the shortest
         # duration accepted: just over the 3 s transient the statistics leave out)
-        subprocess.run([sys.executable, "-m", "softarm.cli", "paper", "--out", out + "/warm",
+        subprocess.run([sys.executable, "-P", "-m", "softarm.cli", "paper", "--out", out + "/warm",
                         "--duration", "3.5"], check=True, capture_output=True)
         shutil.rmtree(out + "/warm")
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        args = [sys.executable, "-m", "softarm.cli", "paper", "--out", out]
+        args = [sys.executable, "-P", "-m", "softarm.cli", "paper", "--out", out]
         if quick:
             args += ["--duration", "4"]
         subprocess.run(args, check=True, capture_output=True)
@@ -340,7 +340,7 @@ def bench_cold(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         env = first_run_env(tmp)
         for name in ("cold", "warm"):
-            args = [sys.executable, "-m", "softarm.cli", "track", "--out", f"{tmp}/{name}"]
+            args = [sys.executable, "-P", "-m", "softarm.cli", "track", "--out", f"{tmp}/{name}"]
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             subprocess.run(args, env=env, check=True, capture_output=True)

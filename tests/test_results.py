@@ -217,6 +217,8 @@ def test_a_rig_run_without_the_reference_is_plotted_and_reported(sim, rig, thin,
     # the thin run logged no saturation flag: its table says so, never "None"
     md = out["table.md"].read_text()
     assert "n/a (not logged)" in md and "None" not in md
+    page = out["report.html"].read_text()
+    assert "n/a (not logged)" in page and ">None<" not in page   # (the stats are nan: no reference)
     # the rig experiment's report path: the report, not its fallback
     said = []
     import warnings

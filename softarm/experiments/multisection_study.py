@@ -821,12 +821,15 @@ def _markdown(df) -> str:
 def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -> Path:
     from softarm.io.reports import _CSS, _table
 
+    from softarm.io.reports import _saturated_cell
+
     esc = html.escape
     show = ["label", "mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",
             "mean_task_true_mm", "mean_actuator_mm"]
     show += [c for c in df.columns if c.startswith("mean_actuator_s")] + ["saturated_ticks",
                                                                            "stable"]
     rows = [[("yes" if row[c] else "NO") if c == "stable" else
+             _saturated_cell(row[c]) if c == "saturated_ticks" else
              round(float(row[c]), 2) if isinstance(row[c], float) else row[c] for c in show]
             for _, row in df.iterrows()]
     table = _table(show, rows, "Mean per-sample L2 errors after the transient [mm]")

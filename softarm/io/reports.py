@@ -914,7 +914,7 @@ def _html(results, figs, box, df, checks, settings, path: Path,
             r["label"], f"{r['mean_task_mm']:.2f}",
             _paper_text(r["label"]),
             f"{r['std_task_mm']:.2f}", f"{r['rms_task_mm']:.2f}", f"{r['max_task_mm']:.2f}",
-            f"{r['mean_actuator_mm']:.2f}", r["saturated_ticks"],
+            f"{r['mean_actuator_mm']:.2f}", _saturated_cell(r["saturated_ticks"]),
             "yes" if r["stable"] else "NO")) + "</tr>"
         for _, r in df.iterrows())
     check_rows = "".join(
