@@ -34,7 +34,8 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["Signal", "SIGNALS", "TimeResponse", "MissingSignalError", "ACTUATORS", "AXES"]
+__all__ = ["Signal", "SIGNALS", "TimeResponse", "MissingSignalError", "ACTUATORS", "AXES",
+           "json_default"]
 
 #: component names of a per-actuator signal of one section (the log format's ``_1.._3``)
 ACTUATORS = ("1", "2", "3")
@@ -122,7 +123,9 @@ class MissingSignalError(KeyError, AttributeError):
         return str(self.args[0])
 
 
-def _json_default(o):
+def json_default(o):
+    """`json.dumps` default for results' metadata: numpy arrays and scalars as their values,
+    tuples as lists, anything else as its text (softarm's one copy)."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, (np.floating, np.integer, np.bool_)):
@@ -430,7 +433,7 @@ class TimeResponse:
                              for k, s in self._registry.items() if SIGNALS.get(k) != s},
                 "signals": list(self._signals), "meta": self.meta}
         arrays = {f"s_{k}": v for k, v in self._signals.items()}
-        np.savez(path, t=self.t, __head__=np.array(json.dumps(head, default=_json_default)),
+        np.savez(path, t=self.t, __head__=np.array(json.dumps(head, default=json_default)),
                  **arrays)
         return path
 

@@ -52,18 +52,7 @@ class PyPD(PythonController):
 def test_policy_logs_an_unnamed_python_controller_state_as_simulate_does():
     """A plain-Python controller need not name its state: on the rig path too its columns
     are state_1..n (they crashed the policy's log row before), the same values as simulate's."""
-    from softarm.control import AdaptivePassivity
-
-    class PythonAP(PythonController):
-        def __init__(self, model):
-            super().__init__(model)
-            self._ap = AdaptivePassivity(model)
-
-        def initial_state(self):
-            return self._ap.initial_state()
-
-        def step(self, state, t, dt, q, qd, q_ref, qd_ref, qdd_ref):
-            return self._ap.step(state, t, dt, q, qd, q_ref, qd_ref, qdd_ref)
+    from test_simulation import PythonAP   # the AP law called from Python, state unnamed
 
     model, rig, duration, seed = Arm.paper(), "paper-rig", 0.2, 3
     plant = SimPlant(rig, Payload.none(), seed=seed)

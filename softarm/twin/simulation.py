@@ -37,7 +37,7 @@ from softarm.model.kinematics import tip_positions
 from softarm.model.payloads import Payload
 from .plant import NX, RigModel, initial_state, load_rig, plant_workspace, rest_state
 from softarm.model.references import Circle, TaskPath, actuator_reference
-from softarm.results import TimeResponse, loadable, stop_time
+from softarm.results import TimeResponse, json_default, loadable, stop_time
 from .sensing import S_RES, sensed_counts, sensed_elongations, velocity_update
 from .tick import (STATUS, Ctrl, Estimate, Plant, Ref, apply, command, control, estimate,
                    make_valves, sense)
@@ -153,8 +153,23 @@ TRACKING_SIGNALS = ("q", "qd", "h", "p", "q_meas", "qd_meas", "counts", "p_meas"
                     "payload_pos", "saturated", "ctrl_state")
 
 
+class _SimulatedRun(TimeResponse):
+    """How a run of the simulator ends (`simulate`, `simulate_open_loop`): `STATUS` texts,
+    and the stop time of their checks (the plant's, 1-3, ran on the state after the tick's
+    period; the controller's, 4, on the tick itself)."""
+
+    _done_text = STATUS[0]
+    _stop_word = "unstable"
+
+    def _status_text(self, status: int) -> str:
+        return STATUS.get(status, f"status {status}")
+
+    def _stop_time(self, status: int) -> float:
+        return stop_time(self.t, status, self.meta.get("dt", 1e-3), at_last_tick=status == 4)
+
+
 @loadable
-class TrackingResult(TimeResponse):
+class TrackingResult(_SimulatedRun):
     """One closed-loop run: a `~softarm.results.TimeResponse` of one row per control tick.
 
     Signals (units and meaning in `softarm.results.SIGNALS`; N <= the planned number of ticks
@@ -172,17 +187,6 @@ class TrackingResult(TimeResponse):
     ``status`` is a `STATUS` code (0: completed); ``reason`` and ``t_stop`` say what failed
     and when.
     """
-
-    _done_text = STATUS[0]
-    _stop_word = "unstable"
-
-    def _status_text(self, status: int) -> str:
-        return STATUS.get(status, f"status {status}")
-
-    def _stop_time(self, status: int) -> float:
-        # as `simulate`: the plant's checks (1-3) ran on the state after the tick's period,
-        # the controller's (4) on the tick itself
-        return stop_time(self.t, status, self.meta.get("dt", 1e-3), at_last_tick=status == 4)
 
     @property
     def ctrl_state_names(self) -> tuple:
@@ -240,7 +244,7 @@ class TrackingResult(TimeResponse):
         log, side = self.to_log().write(d / self.label, format=log_format, precision=precision)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, "status": self.message,
-                                     **self.metrics()}, indent=2, default=_json_default))
+                                     **self.metrics()}, indent=2, default=json_default))
         out = {"log": log, "metrics": mpath}
         if side is not None:
             out.update(csv=log, json=side)
@@ -259,16 +263,6 @@ class TrackingResult(TimeResponse):
         from softarm.io.reports import tracking_figure
         runs = [self] if other is None else [self, other]
         return tracking_figure(runs)
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, tuple):
-        return list(o)
-    return str(o)
 
 
 def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
@@ -463,21 +457,11 @@ def _python_loop(controller, plant, valves, sens, alpha, ctrl, cfg, ref, inputs,
 
 
 @loadable
-class OpenLoopResult(TimeResponse):
+class OpenLoopResult(_SimulatedRun):
     """An open-loop (pressure-programme) run on the simulated rig: a
     `~softarm.results.TimeResponse` with the signals ``q``, ``qd``, ``h``, ``p``, ``q_meas``,
     ``qd_meas``, ``counts``, ``p_meas``, ``p_cmd``, ``p_set`` and ``tip_true`` (as in
     `TrackingResult`)."""
-
-    _done_text = STATUS[0]
-    _stop_word = "unstable"
-
-    def _status_text(self, status: int) -> str:
-        return STATUS.get(status, f"status {status}")
-
-    def _stop_time(self, status: int) -> float:
-        # as `simulate_open_loop` (the same checks as `simulate`'s)
-        return stop_time(self.t, status, self.meta.get("dt", 1e-3), at_last_tick=status == 4)
 
     def to_log(self, camera_xyz=None):
         """As an `ExperimentLog`; `camera_xyz` (N, 3) with NaN rows adds tracker columns."""

@@ -13,6 +13,7 @@ import pandas as pd
 from softarm._version import __version__
 from softarm.model.parameters import Arm
 from softarm.twin.plant import RigModel
+from softarm.results import json_default
 from .covariance import _acf
 
 __all__ = ["IdentificationResult", "POOR_FIT_NRMSE"]
@@ -259,7 +260,7 @@ class IdentificationResult:
                "diagnostics": self.diagnostics,
                "channels": self.fit.to_dict(orient="records"),
                "estimates": self.estimates.to_dict(orient="records")}
-        out["fit.json"].write_text(json.dumps(fit, indent=2, default=_json_default) + "\n")
+        out["fit.json"].write_text(json.dumps(fit, indent=2, default=json_default) + "\n")
         if figures:
             for k in range(len(self.experiments)):
                 name = "identification.png" if k == 0 else f"identification-{k + 1}.png"
@@ -270,11 +271,3 @@ class IdentificationResult:
         return out
 
 
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return str(o)
-    return str(o)
