@@ -29,3 +29,46 @@ def test_circle_is_the_papers():
     p, pd, pdd = Circle(omega=1.0).sample(np.array([0.0, np.pi / 2]))
     np.testing.assert_allclose(p, [[0, 0.05, 0.19], [0.05, 0, 0.19]], atol=1e-15)
     np.testing.assert_allclose(np.linalg.norm(pd, axis=1), 0.05)
+
+
+def test_path_reference_cache_returns_fresh_copies_of_the_same_ik():
+    from softarm.model import references as refs
+
+    arm = Arm.paper()
+    t = np.linspace(0.0, 3.0, 301)
+    refs._IK_CACHE.clear()
+    first = refs.path_reference(arm, Circle(omega=3.0), t)
+    first.q[:] = 0.0          # a caller's edit must not reach the next caller
+    again = refs.path_reference(arm, Circle(omega=3.0), t)
+    fresh = refs._path_reference(arm, Circle(omega=3.0), t)
+    assert len(refs._IK_CACHE) == 1
+    for name in ("q", "qd", "qdd"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(fresh, name))
+    assert np.abs(again.q).max() > 0.01
+    # another path, model or time grid is another entry, never a stale hit
+    other = refs.path_reference(arm, Circle(omega=1.0), t)
+    assert not np.array_equal(other.q, again.q)
+    soft = arm.replace(stiffness=(300.0, 300.0, 300.0))
+    refs.path_reference(soft, Circle(omega=1.0), t[:100])
+    assert len(refs._IK_CACHE) == 3
+
+
+def test_path_reference_does_not_cache_a_user_path():
+    from softarm.model import references as refs
+
+    class Drifting(Circle):
+        # a user's path whose samples depend on more than its fields
+        calls = 0
+
+        def sample(self, t):
+            type(self).calls += 1
+            p, pd, pdd = super().sample(t)
+            return p + [0.0, 0.0, 0.001 * type(self).calls], pd, pdd
+
+    arm = Arm.paper()
+    t = np.linspace(0.0, 1.0, 101)
+    refs._IK_CACHE.clear()
+    a = refs.path_reference(arm, Drifting(), t)
+    b = refs.path_reference(arm, Drifting(), t)
+    assert Drifting.calls == 2 and not refs._IK_CACHE
+    assert not np.array_equal(a.q, b.q)

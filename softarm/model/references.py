@@ -135,8 +135,18 @@ class PathReference:
     qdd: np.ndarray
 
 
+#: recent IKs of the built-in paths (`path_reference`): a study runs the same circle for every
+#: controller and payload. Keyed on the path (a frozen dataclass of its parameters), the
+#: model's parameter vector and the sample times; a few entries only.
+_IK_CACHE: dict = {}
+_IK_CACHE_SIZE = 4
+
+
 def path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
     """Closed-form IK of `path` at times t (N,) with analytic rates and accelerations.
+
+    The IK of a built-in path (`Circle`, `FigureEight`) is kept for the next call with the
+    same path, model and times (the arrays returned are copies either way).
 
     Raises
     ------
@@ -144,6 +154,21 @@ def path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
         If a point of the path is out of reach (with its time and position).
     """
     t = np.ascontiguousarray(t, dtype=float)
+    # only the built-in paths: their samples are a function of their fields alone (a user's
+    # TaskPath may sample anything)
+    key = ((path, arm.vector.tobytes(), t.tobytes()) if type(path) in (Circle, FigureEight)
+           else None)
+    hit = _IK_CACHE.get(key) if key is not None else None
+    if hit is None:
+        hit = _path_reference(arm, path, t)
+        if key is not None:
+            if len(_IK_CACHE) >= _IK_CACHE_SIZE:
+                _IK_CACHE.pop(next(iter(_IK_CACHE)))
+            _IK_CACHE[key] = hit
+    return PathReference(t=t, q=hit.q.copy(), qd=hit.qd.copy(), qdd=hit.qdd.copy())
+
+
+def _path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
     p, pd, pdd = (np.ascontiguousarray(a) for a in path.sample(t))
     n = t.size
     q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
