@@ -27,6 +27,9 @@ from softarm.twin.plant import rk4_step
 #: registry of benchmark functions: name -> (callable(quick) -> dict of figures, description)
 BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
 
+#: measured runs of `softarm paper` whose median the paper figures are
+PAPER_RUNS = 3
+
 UNITS = {
     "forward_dynamics_us": "µs per evaluation, compiled loop",
     "forward_dynamics_call_us": "µs per Arm.forward_dynamics Python call",
@@ -47,9 +50,10 @@ UNITS = {
     "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations (CPU)",
     "plant_step_us": "µs CPU per plant RK4 step (twin, loose 0.5 kg payload), compiled loop",
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
-    "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache",
-    "paper_warm_cpu_s": "s CPU (all processes) of that run",
-    "paper_output_mb": "MB (1e6 bytes) written by that run (default: float32 Parquet logs)",
+    "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache, median of 3 runs",
+    "paper_warm_cpu_s": "s CPU (all processes) of those runs, median",
+    "paper_warm_cpu_range_s": "s CPU, smallest and largest of those runs",
+    "paper_output_mb": "MB (1e6 bytes) written by one run (default: float32 Parquet logs)",
     "identify_60s_wall_s": "s wall, identification from 60 s of 1 kHz data (compiled)",
     "identify_60s_cpu_s": "s CPU (all threads) of that identification",
     "identify_60s_nfev": "model simulations (function evaluations) of that fit",
@@ -250,28 +254,36 @@ def _plant_step_us(quick: bool) -> float:
     return cpu / n * 1e6
 
 
-@benchmark("paper", "`softarm paper` end to end (warm), default duration")
+@benchmark("paper", "`softarm paper` end to end (warm), default duration; median of 3 runs")
 def bench_paper(quick: bool = False) -> dict:
     import resource
 
+    runs = 1 if quick else PAPER_RUNS
+    walls, cpus, sizes = [], [], []
     with tempfile.TemporaryDirectory() as out:
         # a short run first, so that the numba cache is warm whatever ran before (the shortest
         # duration accepted: just over the 3 s transient the statistics leave out)
         subprocess.run([sys.executable, "-P", "-m", "softarm.cli", "paper", "--out", out + "/warm",
                         "--duration", "3.5"], check=True, capture_output=True)
         shutil.rmtree(out + "/warm")
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        args = [sys.executable, "-P", "-m", "softarm.cli", "paper", "--out", out]
-        if quick:
-            args += ["--duration", "4"]
-        subprocess.run(args, check=True, capture_output=True)
-        wall = time.perf_counter() - t0
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
-    # the CLI process and any processes it started (reaped children: RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"paper_warm_s": wall, "paper_warm_cpu_s": cpu, "paper_output_mb": size / 1e6}
+        # several runs: one run's CPU time moves by 10-20 % with what the shared host does
+        for k in range(runs):
+            target = f"{out}/run{k}"
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            args = [sys.executable, "-P", "-m", "softarm.cli", "paper", "--out", target]
+            if quick:
+                args += ["--duration", "4"]
+            subprocess.run(args, check=True, capture_output=True)
+            walls.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            # the CLI process and any processes it started (reaped children: RUSAGE_CHILDREN)
+            cpus.append((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+            sizes.append(sum(f.stat().st_size for f in Path(target).rglob("*") if f.is_file()))
+            shutil.rmtree(target)
+    return {"paper_warm_s": float(np.median(walls)), "paper_warm_cpu_s": float(np.median(cpus)),
+            "paper_warm_cpu_range_s": [min(cpus), max(cpus)],
+            "paper_output_mb": float(np.median(sizes)) / 1e6}
 
 
 @benchmark("sweep", "the sweep engine on a local Dask cluster (one worker per core): 10 s runs "

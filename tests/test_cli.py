@@ -17,3 +17,16 @@ def test_bench_rejects_unknown_group():
     result = CliRunner().invoke(main, ["bench", "--only", "nope"])
     assert result.exit_code != 0
     assert "unknown benchmark" in result.output
+
+
+def test_bench_paper_reports_median_cpu_with_its_range_and_the_output_size():
+    import json
+
+    result = CliRunner().invoke(main, ["bench", "--json", "--quick", "--only", "paper"])
+    assert result.exit_code == 0, result.output
+    fig = json.loads(result.output)
+    lo, hi = fig["paper_warm_cpu_range_s"]
+    assert 0 < lo <= fig["paper_warm_cpu_s"] <= hi
+    assert fig["paper_warm_s"] > 0
+    # a 4 s study still writes its 12 logs, figures and report
+    assert 1.0 < fig["paper_output_mb"] < 20.0
