@@ -209,9 +209,14 @@ def test_study_multisection_short(tmp_path):
         log = ExperimentLog.read(out / "runs" / f"{lab}.parquet")
         row = table.set_index("label").loc[lab]
         assert row["mean_task_mm"] == pytest.approx(_mean_task_from_log(log), rel=1e-12)
+    from PIL import Image
+
     for key in ("C-F-1", "C-F-3", "C-L5-1", "C-L5-3", "8-F-1", "8-F-3", "8-L5-1", "8-L5-3"):
         assert (out / f"fig-{key}.png").is_file()
-    assert (out / "boxplot.png").is_file()
+    # 256-colour PNGs, as softarm paper writes (a third of the bytes; the report embeds them)
+    for name in ("fig-C-L5-3.png", "boxplot.png"):
+        with Image.open(out / name) as img:
+            assert img.mode == "P" and img.width > 1000, (name, img.mode, img.size)
     assert "AP lower than PDFL in every scenario" in res.output
 
 

@@ -413,14 +413,17 @@ def _group_job(args):
     if out is not None:
         for r in results:
             r.save(Path(out) / "runs", log_format=log_format, log_precision=log_precision)
-        fig = tracking_figure(results)
-        fig.savefig(Path(out) / f"fig-{key}.png", dpi=_dpi())
+        _write_png(tracking_figure(results), Path(out) / f"fig-{key}.png")
     return [(i, r) for (i, _), r in zip(scs, results)]
 
 
-def _dpi() -> int:
-    from softarm.io.reports import FIGURE_DPI
-    return FIGURE_DPI
+def _write_png(fig, path: Path) -> None:
+    """The figure as a 256-colour PNG, as `softarm paper` writes its figures
+    (`softarm.io.reports.png_bytes`): a third of the bytes of matplotlib's RGBA file, which
+    the report embeds again."""
+    from softarm.io.reports import png_bytes
+
+    Path(path).write_bytes(png_bytes(fig, palette=True))
 
 
 def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="nominal",
@@ -789,7 +792,7 @@ def write_outputs(results: Sequence[MSResult], out_dir, *, settings: dict | None
             raise FileNotFoundError(f"{path}: the tracking figure was not written")
         written[f"fig-{key}"] = path
     box = boxplot_figure(results)
-    box.savefig(out / "boxplot.png", dpi=_dpi())
+    _write_png(box, out / "boxplot.png")
     written["boxplot"] = out / "boxplot.png"
     df = study_table(results, metrics)
     df.to_csv(out / "table.csv", index=False)
@@ -967,7 +970,7 @@ class MultiSectionStudy:
                 r.save(Path(stage) / "runs", log_format=log_format,
                        log_precision=log_precision)
             for key, runs in groups.items():
-                tracking_figure(runs).savefig(Path(stage) / f"fig-{key}.png", dpi=_dpi())
+                _write_png(tracking_figure(runs), Path(stage) / f"fig-{key}.png")
             written = write_outputs(self.results, stage, settings=self.settings,
                                     title=_study_title(self.results))
         return {k: Path(out_dir) / Path(v).relative_to(stage) for k, v in written.items()}
