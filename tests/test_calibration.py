@@ -97,6 +97,37 @@ def test_study_loss_is_the_mean_over_the_chosen_cells():
     assert cal.study_loss(obs, sim, ["AP-F-3"]) == 0.0
 
 
+def test_worst_loss_is_the_largest_agreeing_cell_plus_the_mean_penalty():
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 10.0, "AP-F-3": 10.0, "PDFL-F-1": 20.0,
+                                          "PDFL-L5-3": None})
+    sim = {"AP-F-1": (30.0, True), "AP-F-3": (12.0, True), "PDFL-F-1": (None, False),
+           "PDFL-L5-3": (None, False)}
+    worst = cal.study_loss(obs, sim, norm="worst")
+    assert worst == pytest.approx(math.log(3) ** 2 + cal.STABILITY_PENALTY / 4)
+    # an unstable observed cell that the rig also calls unstable costs nothing either way
+    assert cal.study_loss(obs, sim, ["PDFL-L5-3"], norm="worst") == 0.0
+    # the worst of agreeing cells, not their mean: halving the best cell's error is no gain
+    better = {**sim, "AP-F-3": (10.0, True)}
+    assert cal.study_loss(obs, better, norm="worst") == worst
+    assert cal.study_loss(obs, better) < cal.study_loss(obs, sim)
+    with pytest.raises(ValueError, match="loss norm must be one of mean, worst"):
+        cal.study_loss(obs, sim, norm="max")
+
+
+def test_calibrate_with_the_worst_loss_minimises_and_records_it():
+    base = RigModel.preset("nominal")
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5, "AP-F-3": 4.0})
+    res = cal.calibrate(obs, rig=base, free=["stiffness"], budget=4, duration=4.0, loss="worst",
+                        check_seeds=0)
+    assert res.settings["loss"] == "worst"
+    for e in res.evaluations:
+        assert e["loss"] == pytest.approx(cal.study_loss(obs, e["cells"], norm="worst"))
+    assert res.loss == min(e["loss"] for e in res.evaluations)
+    assert "; worst loss " in res.rig_toml().split("# Values without")[0]
+    with pytest.raises(ValueError, match="loss must be one of mean, worst"):
+        cal.calibrate(obs, rig=base, free=["stiffness"], budget=2, duration=4.0, loss="l2")
+
+
 # ---------------------------------------------------------------- free parameters
 @pytest.mark.parametrize("name, words", [
     ("piston_aera", ["unknown free parameter 'piston_aera'", "did you mean 'piston_area'"]),

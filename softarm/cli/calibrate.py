@@ -49,9 +49,14 @@ __all__ = ["calibrate"]
 @click.option("--check-seeds", default=3, show_default=True, type=click.IntRange(0, 100),
               help="After the fit, rerun the best point's cells at N more seeds and report "
                    "which verdicts depend on the seed (0 = no check).")
+@click.option("--loss", "loss", default="mean", show_default=True,
+              type=click.Choice(["mean", "worst"]),
+              help="What the search minimises: the mean of the cells' squared log-ratios "
+                   "(and stability penalties), or the worst cell's (for every cell within a "
+                   "factor of the observed).")
 @SCHEDULER_OPTION
 def calibrate(observed, paper, out_dir, *, rig, free, hold_out, duration, jobs, seed, budget,
-              polish, seeds, check_seeds, scheduler):
+              polish, seeds, check_seeds, loss, scheduler):
     """Fit bounded rig-mismatch parameters so that the simulated study reproduces OBSERVED.csv.
 
     OBSERVED.csv has the columns of `softarm paper`'s table.csv: label (AP-L5-3 ...),
@@ -91,7 +96,7 @@ def calibrate(observed, paper, out_dir, *, rig, free, hold_out, duration, jobs, 
                                                      else _with_bounds(p) for p in params],
                                 hold_out=hold_out, duration=duration, jobs=jobs, seed=seed,
                                 budget=budget, polish=polish, scheduler=scheduler,
-                                seeds=seeds, check_seeds=check_seeds,
+                                seeds=seeds, check_seeds=check_seeds, loss=loss,
                                 progress=lambda done, total: bar.update(task, completed=done))
             bar.update(task, total=len(res.evaluations), completed=len(res.evaluations))
     except ValueError as exc:

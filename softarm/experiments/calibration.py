@@ -53,6 +53,7 @@ from .study import Scenario, paper_scenarios, run_scenario
 __all__ = ["ObservedCell", "ObservedTable", "ObservedTableError", "read_observed",
            "paper_observed", "Bound", "REGISTRY", "DEFAULT_FREE", "FreeParameter",
            "resolve_free", "apply_free", "cell_loss", "study_loss", "STABILITY_PENALTY",
+           "LOSS_NORMS",
            "CalibrationResult", "calibrate", "DEFAULT_BUDGET", "DEFAULT_DURATION",
            "DEFAULT_BASE"]
 
@@ -551,24 +552,45 @@ def cell_loss(obs_mm: float | None, obs_stable: bool, sim_mm: float | None,
     return float(penalty)
 
 
+#: the loss norms of `study_loss` (``calibrate(loss=...)``, ``softarm calibrate --loss``)
+LOSS_NORMS = ("mean", "worst")
+
+
 def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=None,
-               penalty: float = STABILITY_PENALTY) -> float:
-    """Mean `cell_loss` over `labels` (default: every observed cell).
+               penalty: float = STABILITY_PENALTY, norm: str = "mean") -> float:
+    """`cell_loss` over `labels` (default: every observed cell), as their mean or worst.
 
     Parameters
     ----------
     simulated : mapping
         ``{label: (mean_task_mm or None, stable)}``.
+    norm : {"mean", "worst"}
+        ``"mean"``: the mean of the cells' losses (squared log-ratios and penalties).
+        ``"worst"``: the largest squared log-ratio of the cells whose stability agrees, plus
+        the penalties of those that disagree averaged over all cells (as in the mean). So it
+        fits for "every cell within a factor" (the largest ratio) and, where stability
+        disagrees, still ranks the candidates by their worst error instead of a flat penalty.
     """
+    if norm not in LOSS_NORMS:
+        raise ValueError(f"loss norm must be one of {', '.join(LOSS_NORMS)} (got {norm!r})")
     labels = observed.labels if labels is None else list(labels)
     if not labels:
         return float("nan")
-    total = 0.0
+    total, worst, penalties = 0.0, 0.0, 0.0
     for lab in labels:
         o = observed[lab]
         mm, st = simulated[lab][:2]
-        total += cell_loss(o.mean_task_mm, o.stable, mm, st, penalty)
-    return total / len(labels)
+        c = cell_loss(o.mean_task_mm, o.stable, mm, st, penalty)
+        total += c
+        agrees = (o.stable and st and mm is not None and math.isfinite(mm) and mm > 0) or (
+            not o.stable and not st)
+        if agrees:
+            worst = max(worst, c)
+        else:
+            penalties += c
+    if norm == "mean":
+        return total / len(labels)
+    return worst + penalties / len(labels)
 
 
 # =========================================================================== evaluation
@@ -593,6 +615,7 @@ class _Problem:
     duration: float
     seed: int
     seeds: int = 1
+    norm: str = "mean"
 
     def simulate(self, x, labels=None, seed_offset: int = 0, rig=None) -> dict[str, tuple]:
         """``{label: (mean_task_mm or None, stable, message)}`` of the rig at x.
@@ -627,10 +650,10 @@ class _Problem:
             why = f"invalid rig: {exc}"
             return INVALID_LOSS, {lab: (None, False, why) for lab in self.fitted + self.held_out}
         cells = self.simulate(x, rig=rig)
-        loss = study_loss(self.observed, cells, self.fitted)
+        loss = study_loss(self.observed, cells, self.fitted, norm=self.norm)
         for k in range(1, self.seeds):
             more = self.simulate(x, self.fitted, seed_offset=SEED_STRIDE * k, rig=rig)
-            loss += study_loss(self.observed, more, self.fitted)
+            loss += study_loss(self.observed, more, self.fitted, norm=self.norm)
         return loss / self.seeds, cells
 
 
@@ -868,8 +891,8 @@ class CalibrationResult:
             "not a measurement.",
             f"# {self.provenance()}.",
             f"# Base rig: {self.base.name}; free parameters: "
-            f"{', '.join(p.name for p in self.free)}; loss {self.loss:.4g} on "
-            f"{len(self.fitted)} cells"
+            f"{', '.join(p.name for p in self.free)}; {self.settings.get('loss', 'mean')} "
+            f"loss {self.loss:.4g} on {len(self.fitted)} cells"
             + (f", held out: {', '.join(self.held_out)}" if self.held_out else "") + ".",
             "# Values without a 'fitted' comment are the base rig's.",
         ]
@@ -1023,9 +1046,7 @@ td:first-child,td:last-child{{text-align:left}}img{{max-width:100%}}</style></he
 <p>The values below are a <b>fit</b> to {esc(self.observed.source)}, not measurements. Base rig
 {esc(self.base.name)}; {len(self.evaluations)} study evaluations (differential evolution, seed
 {esc(str(s.get('seed')))}), {esc(str(s.get('duration_s')))} s per run, wall time
-{s.get('wall_s', float('nan')):.0f} s. Loss = mean over the fitted cells of
-(log(simulated/observed))<sup>2</sup>, plus {STABILITY_PENALTY:g} per cell whose stability
-verdict disagrees: {self.loss:.4g}.</p>
+{s.get('wall_s', float('nan')):.0f} s. {_loss_text(s.get('loss', 'mean'))}: {self.loss:.4g}.</p>
 <h3>Fitted cells</h3><table>{head}{cell_rows(fitted)}</table>
 {held_html}
 <h3>Free parameters</h3>
@@ -1036,6 +1057,16 @@ verdict disagrees: {self.loss:.4g}.</p>
 {self._seed_html()}
 <h3>Convergence</h3><img src="data:image/png;base64,{png_b64}">
 </section>"""
+
+
+def _loss_text(norm: str) -> str:
+    """What the loss of `study_loss` with this norm is, for the report."""
+    if norm == "worst":
+        return ("Loss (worst cell) = the largest (log(simulated/observed))<sup>2</sup> of the "
+                f"fitted cells whose stability agrees, plus {STABILITY_PENALTY:g} per cell "
+                "whose verdict disagrees, over the number of fitted cells")
+    return ("Loss = mean over the fitted cells of (log(simulated/observed))<sup>2</sup>, plus "
+            f"{STABILITY_PENALTY:g} per cell whose stability verdict disagrees")
 
 
 def _mm(v) -> str:
@@ -1130,7 +1161,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
               budget: int = DEFAULT_BUDGET, model: Arm | None = None,
               polish: bool = False, scheduler: str | None = None,
               progress: Callable[[int, int], None] | None = None, seeds: int = 1,
-              check_seeds: int = 3) -> CalibrationResult:
+              check_seeds: int = 3, loss: str = "mean") -> CalibrationResult:
     """Fit the free rig parameters so that the simulated study reproduces `observed`.
 
     Parameters
@@ -1173,6 +1204,9 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         After the search, simulate every cell of the best point at this many further seeds
         (offsets of `SEED_STRIDE`) and report how robust each verdict and error is
         (`CalibrationResult.seed_check`); 0 = no check.
+    loss : {"mean", "worst"}
+        The norm of `study_loss` the search minimises: the mean over the cells (default) or
+        the worst cell (for "every cell within a factor of the observed").
 
     Returns
     -------
@@ -1191,6 +1225,8 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     for name, v, lo in (("seeds", seeds, 1), ("check_seeds", check_seeds, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 100:
             raise ValueError(f"{name} must be an integer in [{lo}, 100] (got {v!r})")
+    if loss not in LOSS_NORMS:
+        raise ValueError(f"loss must be one of {', '.join(LOSS_NORMS)} (got {loss!r})")
     budget = int(budget)
     if budget < 2:
         raise ValueError(f"budget must be >= 2 study evaluations (got {budget})")
@@ -1217,7 +1253,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                 raise ValueError(f"--free {p.name}: its bound {v:g} gives a rig that is not "
                                  f"valid ({exc}); narrow the bounds (name=LO:HI)") from None
     problem = _Problem(obs, tuple(fitted), tuple(held), base, model, tuple(params),
-                       float(duration), int(seed), int(seeds))
+                       float(duration), int(seed), int(seeds), loss)
     bounds = [(p.lower, p.upper) for p in params]
     x0 = np.array([p.start for p in params])
     import resource
@@ -1291,7 +1327,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     best = rec.records[best_i]
     x = np.array(best["x"])
     cells = best["cells"]
-    loss_h = study_loss(obs, cells, held) if held else float("nan")
+    loss_h = study_loss(obs, cells, held, norm=loss) if held else float("nan")
     rig_fit = apply_free(base, params, x).replace(name=f"calibrated-{base.name}")
     import datetime
     import platform
@@ -1301,7 +1337,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
                 "jobs": jobs, "engine": engine_info, "hold_out": patterns, "polish": polish,
                 "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
-                "seeds": int(seeds), "check_seeds": int(check_seeds),
+                "seeds": int(seeds), "check_seeds": int(check_seeds), "loss": loss,
                 # cpu_s: this process and the local workers it reaped; not a remote cluster's
                 "wall_s": wall, "cpu_s": cpu,
                 "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
