@@ -97,13 +97,13 @@ def test_study_loss_is_the_mean_over_the_chosen_cells():
     assert cal.study_loss(obs, sim, ["AP-F-3"]) == 0.0
 
 
-def test_worst_loss_is_the_largest_agreeing_cell_plus_the_mean_penalty():
+def test_worst_loss_is_the_largest_agreeing_cell_plus_each_penalty():
     obs = cal.ObservedTable.from_mapping({"AP-F-1": 10.0, "AP-F-3": 10.0, "PDFL-F-1": 20.0,
                                           "PDFL-L5-3": None})
     sim = {"AP-F-1": (30.0, True), "AP-F-3": (12.0, True), "PDFL-F-1": (None, False),
            "PDFL-L5-3": (None, False)}
     worst = cal.study_loss(obs, sim, norm="worst")
-    assert worst == pytest.approx(math.log(3) ** 2 + cal.STABILITY_PENALTY / 4)
+    assert worst == pytest.approx(math.log(3) ** 2 + cal.STABILITY_PENALTY)
     # an unstable observed cell that the rig also calls unstable costs nothing either way
     assert cal.study_loss(obs, sim, ["PDFL-L5-3"], norm="worst") == 0.0
     # the worst of agreeing cells, not their mean: halving the best cell's error is no gain

@@ -567,9 +567,11 @@ def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=N
     norm : {"mean", "worst"}
         ``"mean"``: the mean of the cells' losses (squared log-ratios and penalties).
         ``"worst"``: the largest squared log-ratio of the cells whose stability agrees, plus
-        the penalties of those that disagree averaged over all cells (as in the mean). So it
-        fits for "every cell within a factor" (the largest ratio) and, where stability
-        disagrees, still ranks the candidates by their worst error instead of a flat penalty.
+        the penalty of each cell that disagrees. So it fits for "every cell within a factor,
+        every verdict the same": a disagreeing verdict costs as much as a cell off by a factor
+        e (as in the mean, where every term is divided by the number of cells), and where
+        verdicts disagree the candidates are still ranked by their worst error rather than
+        by a flat penalty.
     """
     if norm not in LOSS_NORMS:
         raise ValueError(f"loss norm must be one of {', '.join(LOSS_NORMS)} (got {norm!r})")
@@ -590,7 +592,7 @@ def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=N
             penalties += c
     if norm == "mean":
         return total / len(labels)
-    return worst + penalties / len(labels)
+    return worst + penalties
 
 
 # =========================================================================== evaluation
@@ -1064,7 +1066,7 @@ def _loss_text(norm: str) -> str:
     if norm == "worst":
         return ("Loss (worst cell) = the largest (log(simulated/observed))<sup>2</sup> of the "
                 f"fitted cells whose stability agrees, plus {STABILITY_PENALTY:g} per cell "
-                "whose verdict disagrees, over the number of fitted cells")
+                "whose verdict disagrees")
     return ("Loss = mean over the fitted cells of (log(simulated/observed))<sup>2</sup>, plus "
             f"{STABILITY_PENALTY:g} per cell whose stability verdict disagrees")
 
