@@ -31,6 +31,10 @@ BENCHMARKS: dict[str, tuple[Callable[[bool], dict], str]] = {}
 PAPER_RUNS = 3
 
 UNITS = {
+    "host_reference_cpu_s": "s CPU of a fixed Python + numpy + memory workload, median of 3 "
+                            "(compare the CPU figures of two runs on one machine by it)",
+    "host_load_1min": "1-minute load average when the benchmarks started",
+    "host_cpus": "logical CPUs",
     "forward_dynamics_us": "µs per evaluation, compiled loop",
     "forward_dynamics_call_us": "µs per Arm.forward_dynamics Python call",
     "multisection_forward_dynamics_us": "µs per evaluation, 2 sections, compiled loop (wall)",
@@ -76,6 +80,35 @@ def benchmark(name: str, description: str):
         BENCHMARKS[name] = (fn, description)
         return fn
     return deco
+
+
+def _host_workload() -> None:
+    """A fixed mix of what the commands spend CPU on: a Python loop, numpy matrix products
+    and fresh memory (page faults)."""
+    acc = 0
+    for i in range(2_000_000):
+        acc += i * i
+    a = np.random.default_rng(0).random((400, 400))
+    for _ in range(20):
+        a = a @ a
+        a /= np.abs(a).max()
+    for _ in range(30):
+        b = np.ones(4_000_000)
+        b += 1.0
+        del b
+
+
+@benchmark("host", "the shared host's speed: CPU time of a fixed workload (a yardstick for "
+           "the CPU figures, which move with the host) and the load average")
+def bench_host(quick: bool = False) -> dict:
+    times = []
+    for _ in range(1 if quick else 3):
+        t0 = time.process_time()
+        _host_workload()
+        times.append(time.process_time() - t0)
+    return {"host_reference_cpu_s": float(np.median(times)),
+            "host_load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"),
+            "host_cpus": os.cpu_count() or 0}
 
 
 @nb.njit(cache=True)

@@ -30,3 +30,13 @@ def test_bench_paper_reports_median_cpu_with_its_range_and_the_output_size():
     assert fig["paper_warm_s"] > 0
     # a 4 s study still writes its 12 logs, figures and report
     assert 1.0 < fig["paper_output_mb"] < 20.0
+
+
+def test_bench_host_reports_the_yardstick_and_the_load():
+    import json
+
+    result = CliRunner().invoke(main, ["bench", "--json", "--quick", "--only", "host"])
+    assert result.exit_code == 0, result.output
+    fig = json.loads(result.output)
+    assert fig["host_reference_cpu_s"] > 0 and fig["host_cpus"] >= 1
+    assert fig["host_load_1min"] >= 0
