@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import abc
 import math
+import threading
 from dataclasses import dataclass
 
 import numba as nb
@@ -65,6 +66,16 @@ class Circle(TaskPath):
             raise ValueError(f"circle radius must be > 0 [m] (got {self.radius!r})")
         if not math.isfinite(self.omega):
             raise ValueError(f"omega must be finite [rad/s] (got {self.omega!r})")
+        # a tuple of two floats whatever was given (a list from `describe()`, an array): the
+        # circle stays hashable, which `path_reference`'s cache keys on
+        try:
+            cx, cy = (float(v) for v in self.center)
+        except (TypeError, ValueError):
+            raise ValueError(f"circle center must be two numbers (cx, cy) [m] "
+                             f"(got {self.center!r})") from None
+        if not (math.isfinite(cx) and math.isfinite(cy)):
+            raise ValueError(f"circle center must be finite [m] (got {self.center!r})")
+        object.__setattr__(self, "center", (cx, cy))
 
     def sample(self, t):
         t = np.asarray(t, dtype=float)
@@ -135,18 +146,21 @@ class PathReference:
     qdd: np.ndarray
 
 
-#: recent IKs of the built-in paths (`path_reference`): a study runs the same circle for every
-#: controller and payload. Keyed on the path (a frozen dataclass of its parameters), the
-#: model's parameter vector and the sample times; a few entries only.
+#: the last IKs of the built-in paths (`path_reference`), first in, first out: a study runs
+#: the same circle for every controller and payload. Keyed on the path (a frozen dataclass of
+#: its parameters), the model's parameter vector and the sample times; (q, qd, qdd) of a few
+#: runs of at most `_IK_CACHE_MAX_SAMPLES` samples (20 s at 1 kHz: 1.4 MB each).
 _IK_CACHE: dict = {}
 _IK_CACHE_SIZE = 4
+_IK_CACHE_MAX_SAMPLES = 100_000
+_IK_CACHE_LOCK = threading.Lock()    # a user's thread pool, a Dask worker with threads
 
 
 def path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
     """Closed-form IK of `path` at times t (N,) with analytic rates and accelerations.
 
-    The IK of a built-in path (`Circle`, `FigureEight`) is kept for the next call with the
-    same path, model and times (the arrays returned are copies either way).
+    The IK of a built-in path (`Circle`, `FigureEight`) of up to 100 000 samples is kept for
+    the next calls with the same path, model and times (they get copies of it).
 
     Raises
     ------
@@ -156,16 +170,26 @@ def path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
     t = np.ascontiguousarray(t, dtype=float)
     # only the built-in paths: their samples are a function of their fields alone (a user's
     # TaskPath may sample anything)
-    key = ((path, arm.vector.tobytes(), t.tobytes()) if type(path) in (Circle, FigureEight)
-           else None)
-    hit = _IK_CACHE.get(key) if key is not None else None
+    key = None
+    if type(path) in (Circle, FigureEight) and t.size <= _IK_CACHE_MAX_SAMPLES:
+        key = (path, arm.vector.tobytes(), t.tobytes())
+        try:
+            hash(key)
+        except TypeError:          # a field that does not hash (a FigureEight given a list)
+            key = None
+    if key is None:
+        return _path_reference(arm, path, t)
+    with _IK_CACHE_LOCK:
+        hit = _IK_CACHE.get(key)
     if hit is None:
-        hit = _path_reference(arm, path, t)
-        if key is not None:
-            if len(_IK_CACHE) >= _IK_CACHE_SIZE:
-                _IK_CACHE.pop(next(iter(_IK_CACHE)))
-            _IK_CACHE[key] = hit
-    return PathReference(t=t, q=hit.q.copy(), qd=hit.qd.copy(), qdd=hit.qdd.copy())
+        ref = _path_reference(arm, path, t)
+        with _IK_CACHE_LOCK:
+            while len(_IK_CACHE) >= _IK_CACHE_SIZE:
+                _IK_CACHE.pop(next(iter(_IK_CACHE)), None)
+            _IK_CACHE[key] = (ref.q.copy(), ref.qd.copy(), ref.qdd.copy())
+        return ref
+    q, qd, qdd = hit
+    return PathReference(t=t, q=q.copy(), qd=qd.copy(), qdd=qdd.copy())
 
 
 def _path_reference(arm: Arm, path: TaskPath, t: np.ndarray) -> PathReference:
