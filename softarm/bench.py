@@ -54,7 +54,8 @@ UNITS = {
     "closed_loop_tick_floor_ratio": "that tick over its floor, 4 forward-dynamics evaluations (CPU)",
     "plant_step_us": "µs CPU per plant RK4 step (twin, loose 0.5 kg payload), compiled loop",
     "closed_loop_python_rtf": "simulated s per wall s, same run with a plain-Python controller",
-    "paper_warm_s": "s wall, `softarm paper` (default duration), warm cache, median of 3 runs",
+    "paper_warm_s": f"s wall, `softarm paper` (default duration), warm cache, median of "
+                    f"{PAPER_RUNS} runs (1 with --quick)",
     "paper_warm_cpu_s": "s CPU (all processes) of those runs, median",
     "paper_warm_cpu_range_s": "s CPU, smallest and largest of those runs",
     "paper_output_mb": "MB (1e6 bytes) written by one run (default: float32 Parquet logs)",
@@ -287,7 +288,8 @@ def _plant_step_us(quick: bool) -> float:
     return cpu / n * 1e6
 
 
-@benchmark("paper", "`softarm paper` end to end (warm), default duration; median of 3 runs")
+@benchmark("paper", f"`softarm paper` end to end (warm), default duration; median of {PAPER_RUNS} "
+           "runs (1 with --quick)")
 def bench_paper(quick: bool = False) -> dict:
     import resource
 
@@ -314,8 +316,14 @@ def bench_paper(quick: bool = False) -> dict:
             cpus.append((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
             sizes.append(sum(f.stat().st_size for f in Path(target).rglob("*") if f.is_file()))
             shutil.rmtree(target)
+    return _paper_summary(walls, cpus, sizes)
+
+
+def _paper_summary(walls, cpus, sizes) -> dict:
+    """The paper figures of several runs: median wall and CPU [s], the CPU range, the median
+    output [MB]."""
     return {"paper_warm_s": float(np.median(walls)), "paper_warm_cpu_s": float(np.median(cpus)),
-            "paper_warm_cpu_range_s": [min(cpus), max(cpus)],
+            "paper_warm_cpu_range_s": [float(min(cpus)), float(max(cpus))],
             "paper_output_mb": float(np.median(sizes)) / 1e6}
 
 

@@ -49,7 +49,12 @@ def bench(as_json: bool, quick: bool, only: tuple[str, ...]) -> None:
     table.add_column("value", justify="right")
     table.add_column("unit / meaning")
     for key, value in figures.items():
-        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        if isinstance(value, float):
+            text = f"{value:.4g}"
+        elif isinstance(value, (list, tuple)) and all(isinstance(v, float) for v in value):
+            text = "–".join(f"{v:.4g}" for v in value)       # a range: smallest–largest
+        else:
+            text = str(value)
         table.add_row(escape(key), escape(text), escape(b.UNITS.get(key, "")))
     console.print(table)
 
