@@ -114,7 +114,7 @@ def test_worst_loss_is_the_largest_agreeing_cell_plus_each_penalty():
         cal.study_loss(obs, sim, norm="max")
 
 
-def test_calibrate_with_the_worst_loss_minimises_and_records_it():
+def test_calibrate_with_the_worst_loss_minimises_and_records_it(tmp_path):
     base = RigModel.preset("nominal")
     obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5, "AP-F-3": 4.0})
     res = cal.calibrate(obs, rig=base, free=["stiffness"], budget=4, duration=4.0, loss="worst",
@@ -124,6 +124,8 @@ def test_calibrate_with_the_worst_loss_minimises_and_records_it():
         assert e["loss"] == pytest.approx(cal.study_loss(obs, e["cells"], norm="worst"))
     assert res.loss == min(e["loss"] for e in res.evaluations)
     assert "; worst loss " in res.rig_toml().split("# Values without")[0]
+    res.save(tmp_path)
+    assert "Loss (worst cell)" in (tmp_path / "report.html").read_text()
     with pytest.raises(ValueError, match="loss must be one of mean, worst"):
         cal.calibrate(obs, rig=base, free=["stiffness"], budget=2, duration=4.0, loss="l2")
 

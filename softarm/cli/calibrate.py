@@ -11,7 +11,8 @@ import click
 
 from ._options import SEED, engine_error
 from .sweep import SCHEDULER_OPTION
-from softarm.experiments.calibration import DEFAULT_BASE, DEFAULT_BUDGET, DEFAULT_DURATION, DEFAULT_FREE
+from softarm.experiments.calibration import (DEFAULT_BASE, DEFAULT_BUDGET, DEFAULT_DURATION,
+                                             DEFAULT_FREE, LOSS_NORMS)
 
 __all__ = ["calibrate"]
 
@@ -50,10 +51,11 @@ __all__ = ["calibrate"]
               help="After the fit, rerun the best point's cells at N more seeds and report "
                    "which verdicts depend on the seed (0 = no check).")
 @click.option("--loss", "loss", default="mean", show_default=True,
-              type=click.Choice(["mean", "worst"]),
+              type=click.Choice(LOSS_NORMS),
               help="What the search minimises: the mean of the cells' squared log-ratios "
-                   "(and stability penalties), or the worst cell's (for every cell within a "
-                   "factor of the observed).")
+                   "(and stability penalties), or the worst cell's squared log-ratio plus 1 "
+                   "per disagreeing stability verdict (for every cell within a factor of the "
+                   "observed).")
 @SCHEDULER_OPTION
 def calibrate(observed, paper, out_dir, *, rig, free, hold_out, duration, jobs, seed, budget,
               polish, seeds, check_seeds, loss, scheduler):
@@ -137,7 +139,8 @@ def print_result(res, console) -> None:
                 ratio = "stability differs"
             t.add_row(r.label, _mm(r.observed_mm), _mm(r.simulated_mm), ratio)
         console.print(t)
-    t = Table(title=escape(f"free parameters (loss {res.loss:.4g} on {len(res.fitted)} cells"
+    t = Table(title=escape(f"free parameters ({res.settings.get('loss', 'mean')} loss "
+                           f"{res.loss:.4g} on {len(res.fitted)} cells"
                            + (f", {res.loss_held_out:.4g} held out" if res.held_out else "")
                            + f", {len(res.evaluations)} evaluations)"))
     for col in ("name", "unit", "start", "bounds", "fitted", "change", "near-best spread",

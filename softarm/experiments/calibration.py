@@ -544,12 +544,22 @@ def cell_loss(obs_mm: float | None, obs_stable: bool, sim_mm: float | None,
 
     A simulated divergence is a result (a verdict), not an error of the search.
     """
-    if obs_stable and sim_stable and sim_mm is not None and math.isfinite(sim_mm) \
-            and sim_mm > 0:
+    if _both_stable(obs_stable, sim_mm, sim_stable):
         return math.log(sim_mm / obs_mm) ** 2
     if not obs_stable and not sim_stable:
         return 0.0
     return float(penalty)
+
+
+def _both_stable(obs_stable: bool, sim_mm: float | None, sim_stable: bool) -> bool:
+    """Observed and simulated both stable, with a usable simulated error (a ratio exists)."""
+    return bool(obs_stable and sim_stable and sim_mm is not None and math.isfinite(sim_mm)
+                and sim_mm > 0)
+
+
+def _verdicts_agree(obs_stable: bool, sim_mm: float | None, sim_stable: bool) -> bool:
+    """The cell's stability verdicts agree: both stable (with an error) or both unstable."""
+    return _both_stable(obs_stable, sim_mm, sim_stable) or (not obs_stable and not sim_stable)
 
 
 #: the loss norms of `study_loss` (``calibrate(loss=...)``, ``softarm calibrate --loss``)
@@ -584,9 +594,7 @@ def study_loss(observed: ObservedTable, simulated: Mapping[str, tuple], labels=N
         mm, st = simulated[lab][:2]
         c = cell_loss(o.mean_task_mm, o.stable, mm, st, penalty)
         total += c
-        agrees = (o.stable and st and mm is not None and math.isfinite(mm) and mm > 0) or (
-            not o.stable and not st)
-        if agrees:
+        if _verdicts_agree(o.stable, mm, st):
             worst = max(worst, c)
         else:
             penalties += c
@@ -764,7 +772,7 @@ class CalibrationResult:
     x : (n_free,) ndarray
         Best coordinates (values, or factors for ``kind="scale"``).
     loss : float
-        `study_loss` on the fitted cells at x.
+        `study_loss` on the fitted cells at x, of the norm in ``settings["loss"]``.
     loss_held_out : float
         Same on the held-out cells (nan if none).
     cells : dict
@@ -777,7 +785,8 @@ class CalibrationResult:
         Per free parameter: spread of the near-best evaluations relative to the bounds and
         a verdict (see `identifiability`).
     settings : dict
-        Duration, seed, budget, jobs, hold-out pattern, timings, versions.
+        Duration, seed, budget, jobs, hold-out pattern, the loss norm (``"loss"``: "mean" or
+        "worst"), timings, versions.
     seed_check : dict
         `seed_check` of the best point over its own seed and ``check_seeds`` more: per cell
         the number of stable runs, the error range and whether the verdict is robust.
@@ -1207,8 +1216,9 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
         (offsets of `SEED_STRIDE`) and report how robust each verdict and error is
         (`CalibrationResult.seed_check`); 0 = no check.
     loss : {"mean", "worst"}
-        The norm of `study_loss` the search minimises: the mean over the cells (default) or
-        the worst cell (for "every cell within a factor of the observed").
+        The norm of `study_loss` the search minimises: the mean over the cells (default), or
+        the worst cell's squared log-ratio plus the penalty of each disagreeing verdict (for
+        "every cell within a factor of the observed").
 
     Returns
     -------
