@@ -116,12 +116,17 @@ def test_worst_loss_is_the_largest_agreeing_cell_plus_each_penalty():
 
 def test_calibrate_with_the_worst_loss_minimises_and_records_it(tmp_path):
     base = RigModel.preset("nominal")
-    obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5, "AP-F-3": 4.0})
-    res = cal.calibrate(obs, rig=base, free=["stiffness"], budget=4, duration=4.0, loss="worst",
-                        check_seeds=0)
+    obs = cal.ObservedTable.from_mapping({"AP-F-1": 1.5, "AP-F-3": 4.0, "AP-L5-1": 3.0})
+    # a budget with room for the profile (20 per free parameter) and a held-out cell: the
+    # profile's loop once overwrote the norm (settings["loss"] a float, held-out loss refused)
+    res = cal.calibrate(obs, rig=base, free=["stiffness"], budget=20, duration=4.0,
+                        loss="worst", check_seeds=0, hold_out="*-3")
     assert res.settings["loss"] == "worst"
+    assert res.loss_held_out == pytest.approx(
+        cal.study_loss(obs, res.cells, ["AP-F-3"], norm="worst"))
     for e in res.evaluations:
-        assert e["loss"] == pytest.approx(cal.study_loss(obs, e["cells"], norm="worst"))
+        assert e["loss"] == pytest.approx(cal.study_loss(obs, e["cells"], res.fitted,
+                                                         norm="worst"))
     assert res.loss == min(e["loss"] for e in res.evaluations)
     assert "; worst loss " in res.rig_toml().split("# Values without")[0]
     res.save(tmp_path)

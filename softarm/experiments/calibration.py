@@ -1239,6 +1239,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
             raise ValueError(f"{name} must be an integer in [{lo}, 100] (got {v!r})")
     if loss not in LOSS_NORMS:
         raise ValueError(f"loss must be one of {', '.join(LOSS_NORMS)} (got {loss!r})")
+    norm = loss         # the name `loss` is the profile's loop variable below
     budget = int(budget)
     if budget < 2:
         raise ValueError(f"budget must be >= 2 study evaluations (got {budget})")
@@ -1265,7 +1266,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
                 raise ValueError(f"--free {p.name}: its bound {v:g} gives a rig that is not "
                                  f"valid ({exc}); narrow the bounds (name=LO:HI)") from None
     problem = _Problem(obs, tuple(fitted), tuple(held), base, model, tuple(params),
-                       float(duration), int(seed), int(seeds), loss)
+                       float(duration), int(seed), int(seeds), norm)
     bounds = [(p.lower, p.upper) for p in params]
     x0 = np.array([p.start for p in params])
     import resource
@@ -1339,7 +1340,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     best = rec.records[best_i]
     x = np.array(best["x"])
     cells = best["cells"]
-    loss_h = study_loss(obs, cells, held, norm=loss) if held else float("nan")
+    loss_h = study_loss(obs, cells, held, norm=norm) if held else float("nan")
     rig_fit = apply_free(base, params, x).replace(name=f"calibrated-{base.name}")
     import datetime
     import platform
@@ -1349,7 +1350,7 @@ def calibrate(observed, *, rig: RigModel | str = DEFAULT_BASE,
     settings = {"duration_s": float(duration), "seed": int(seed), "budget": budget,
                 "jobs": jobs, "engine": engine_info, "hold_out": patterns, "polish": polish,
                 "de_popsize_multiplier": popsize, "de_maxiter": maxiter,
-                "seeds": int(seeds), "check_seeds": int(check_seeds), "loss": loss,
+                "seeds": int(seeds), "check_seeds": int(check_seeds), "loss": norm,
                 # cpu_s: this process and the local workers it reaped; not a remote cluster's
                 "wall_s": wall, "cpu_s": cpu,
                 "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
