@@ -411,19 +411,12 @@ def _group_job(args):
     key, scs, rig, model, duration, seed0, out, log_format, log_precision = args
     results = [run_scenario(sc, rig, model, duration, seed0 + i) for i, sc in scs]
     if out is not None:
+        from softarm.io.reports import write_png
+
         for r in results:
             r.save(Path(out) / "runs", log_format=log_format, log_precision=log_precision)
-        _write_png(tracking_figure(results), Path(out) / f"fig-{key}.png")
+        write_png(tracking_figure(results), Path(out) / f"fig-{key}.png")
     return [(i, r) for (i, _), r in zip(scs, results)]
-
-
-def _write_png(fig, path: Path) -> None:
-    """The figure as a 256-colour PNG, as `softarm paper` writes its figures
-    (`softarm.io.reports.png_bytes`): a third of the bytes of matplotlib's RGBA file, which
-    the report embeds again."""
-    from softarm.io.reports import png_bytes
-
-    Path(path).write_bytes(png_bytes(fig, palette=True))
 
 
 def run_scenarios(scenarios: Sequence[MSScenario], *, rig="two-section", model="nominal",
@@ -791,8 +784,9 @@ def write_outputs(results: Sequence[MSResult], out_dir, *, settings: dict | None
         if not path.is_file():
             raise FileNotFoundError(f"{path}: the tracking figure was not written")
         written[f"fig-{key}"] = path
-    box = boxplot_figure(results)
-    _write_png(box, out / "boxplot.png")
+    from softarm.io.reports import write_png
+
+    write_png(boxplot_figure(results), out / "boxplot.png")
     written["boxplot"] = out / "boxplot.png"
     df = study_table(results, metrics)
     df.to_csv(out / "table.csv", index=False)
@@ -960,6 +954,7 @@ class MultiSectionStudy:
         ``study.json``, ``report.html``. The folder is replaced as a whole
         (`softarm.io.outputs.staged_dir`). Returns the paths of `write_outputs`."""
         from softarm.io.outputs import check_out_dir, staged_dir
+        from softarm.io.reports import write_png
 
         check_out_dir(out_dir)
         groups: dict[str, list] = {}
@@ -970,7 +965,7 @@ class MultiSectionStudy:
                 r.save(Path(stage) / "runs", log_format=log_format,
                        log_precision=log_precision)
             for key, runs in groups.items():
-                _write_png(tracking_figure(runs), Path(stage) / f"fig-{key}.png")
+                write_png(tracking_figure(runs), Path(stage) / f"fig-{key}.png")
             written = write_outputs(self.results, stage, settings=self.settings,
                                     title=_study_title(self.results))
         return {k: Path(out_dir) / Path(v).relative_to(stage) for k, v in written.items()}

@@ -479,10 +479,17 @@ def _palette_image(img):
     return q
 
 
-def _png(fig: Figure, path: Path) -> str:
+def write_png(fig: Figure, path) -> bytes:
+    """Write the figure to `path` as the study's figures are stored: a 256-colour PNG at
+    `FIGURE_DPI` (`png_bytes` with ``palette=True``, a third of matplotlib's RGBA bytes).
+    Returns the bytes written."""
     data = png_bytes(fig, palette=True)
-    path.write_bytes(data)
-    return base64.b64encode(data).decode("ascii")
+    Path(path).write_bytes(data)
+    return data
+
+
+def _png(fig: Figure, path: Path) -> str:
+    return base64.b64encode(write_png(fig, path)).decode("ascii")
 
 
 def _scenario_groups(results):
