@@ -796,22 +796,23 @@ def _self_gravity(p, u, v, s, gx, gy, gz):
 # The allocating conveniences below are plain Python around the allocation-free kernels: each
 # extra compiled entry point would re-optimise the whole inlined recursion (tens of seconds of
 # cold compilation apiece) for functions that are not on any hot path.
-def mass_matrix(P, q):
-    """M(q) (3N, 3N) [kg]."""
+def _mass_gravity(P, q):
+    """(M(q) (3N, 3N) [kg], G(q) (3N,) [N]): one pass of `mass_gravity_into` gives both."""
     n = P.shape[0]
     work, mz = workspace(n)
     mq, gq = np.empty((3 * n, 3 * n)), np.empty(3 * n)
     mass_gravity_into(P, q, work, mz, mq, gq)
-    return mq
+    return mq, gq
+
+
+def mass_matrix(P, q):
+    """M(q) (3N, 3N) [kg]."""
+    return _mass_gravity(P, q)[0]
 
 
 def gravity_vector(P, q):
     """G(q) = dV/dq (3N,) [N]."""
-    n = P.shape[0]
-    work, mz = workspace(n)
-    mq, gq = np.empty((3 * n, 3 * n)), np.empty(3 * n)
-    mass_gravity_into(P, q, work, mz, mq, gq)
-    return gq
+    return _mass_gravity(P, q)[1]
 
 
 @hot
