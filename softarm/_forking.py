@@ -12,11 +12,46 @@ with `on_fork`), so each worker opens its own font files.
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 
 _RESETS: list = []
 _REGISTERED = False
+#: whether `hold_collector` turned the cyclic garbage collector off (and nothing released it)
+_HELD = False
+
+
+def hold_collector() -> None:
+    """Turn the cyclic garbage collector off for a command's start-up (the ``softarm`` program
+    calls this first; library code never does).
+
+    Start-up makes a few hundred thousand long-lived objects (numba, matplotlib, the kernels'
+    types) and next to no cyclic garbage, yet each of the collector's full passes walks all of
+    them, ever more as they grow: four passes of ~0.04 s in `softarm paper`'s start-up. And a
+    full pass in a forked worker writes to every inherited object's header, copying the
+    parent's memory page by page. `release_collector` ends the hold. Measured on `softarm
+    paper` (2-core VM, 5 interleaved runs each): 4.68 -> 4.10 s of CPU (median).
+    """
+    global _HELD
+    if gc.isenabled():
+        gc.disable()
+        _HELD = True
+
+
+def release_collector() -> None:
+    """End `hold_collector`'s hold: freeze what start-up made (`gc.freeze`: the collector skips
+    those objects from now on, in this process and in workers forked later) and turn the
+    collector on again. Call it once start-up is over, before forking workers.
+
+    A no-op unless `hold_collector` holds the collector: library users' processes are never
+    frozen (their garbage cycles would then live for good).
+    """
+    global _HELD
+    if _HELD:
+        _HELD = False
+        gc.freeze()
+        gc.enable()
 
 
 def on_fork(reset) -> None:

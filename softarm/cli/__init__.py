@@ -3,12 +3,24 @@
 This package's ``__init__`` stays thin: ``python -m softarm.cli.rig`` (the entry point the
 rig's real-time machine runs) then loads the rig commands alone, not the study, calibration
 and plotting code that the full command line registers. ``softarm.cli.main`` (the console
-script ``softarm.cli:main``) and every other name of `_main` are looked up on first use.
+script ``softarm.cli:run`` calls it) and every other name of `_main` are looked up on first use.
 """
 
 from __future__ import annotations
 
 import importlib
+
+
+def run() -> None:
+    """The ``softarm`` program (console script and ``python -m softarm.cli``): the command line
+    with the garbage collector held off during start-up (`softarm._forking.hold_collector`;
+    the group or the command releases it)."""
+    from softarm._forking import hold_collector
+
+    hold_collector()
+    from softarm.cli._main import main
+
+    main()
 
 
 def __getattr__(name: str):

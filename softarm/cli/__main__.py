@@ -2,7 +2,7 @@
 
 import sys
 
-from softarm.cli import main
+from softarm.cli import run
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(run())

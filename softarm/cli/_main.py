@@ -17,8 +17,19 @@ from softarm.cli.sweep import SCHEDULER_OPTION
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="softarm")
-def main() -> None:
+@click.pass_context
+def main(ctx: click.Context) -> None:
     """softarm: dynamic control of pneumatic soft robotic arms."""
+    from softarm._forking import release_collector
+
+    # the start-up hold of the garbage collector (softarm.cli.run) ends here, after the
+    # command line's imports, unless the command ends it itself once its own start-up is over
+    if ctx.invoked_subcommand not in _RELEASE_THEMSELVES:
+        release_collector()
+
+
+#: commands that end the garbage collector's start-up hold themselves (`softarm._forking`)
+_RELEASE_THEMSELVES = frozenset({"paper"})
 
 
 @main.command()
@@ -94,21 +105,29 @@ def paper(out_dir, duration, seed, jobs, rig, log_format, log_precision):
     from softarm.io.reports import orderings
     from softarm.experiments.study import write_paper
 
-    log_precision = log_precision_check(log_format, log_precision)
-    out_dir_option_check(out_dir)
-    with compile_in_parallel():    # a first-ever run compiles on two cores
-        rig_model = _load_rig_option(rig)
-    t0 = time.perf_counter()
-    with _progress() as bar:
-        # each job simulates one scenario and writes its logs and figure
-        task = bar.add_task("simulating, logs and figures", total=12)
-        try:
-            results, written, _ = write_paper(out_dir, duration=duration, seed=seed, jobs=jobs,
-                                              rig=rig_model, log_format=log_format,
-                                              log_precision=log_precision,
-                                              progress=lambda r: bar.advance(task))
-        except ValueError as exc:
-            raise _simulation_error(exc, rig) from None
+    from softarm._forking import release_collector
+
+    try:
+        # the garbage collector's start-up hold lasts until the study has loaded what its
+        # workers inherit (run_study_outputs releases it before forking them)
+        log_precision = log_precision_check(log_format, log_precision)
+        out_dir_option_check(out_dir)
+        with compile_in_parallel():    # a first-ever run compiles on two cores
+            rig_model = _load_rig_option(rig)
+        t0 = time.perf_counter()
+        with _progress() as bar:
+            # each job simulates one scenario and writes its logs and figure
+            task = bar.add_task("simulating, logs and figures", total=12)
+            try:
+                results, written, _ = write_paper(out_dir, duration=duration, seed=seed,
+                                                  jobs=jobs, rig=rig_model,
+                                                  log_format=log_format,
+                                                  log_precision=log_precision,
+                                                  progress=lambda r: bar.advance(task))
+            except ValueError as exc:
+                raise _simulation_error(exc, rig) from None
+    finally:
+        release_collector()
     metrics = [r.metrics() for r in results]
     _print_summary(results, metrics)
     for claim, holds, evidence in orderings(results, metrics):

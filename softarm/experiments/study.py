@@ -14,6 +14,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 import multiprocessing as mp
 
+from softarm._forking import release_collector
 from softarm.control import make_controller
 from softarm.model.parameters import Arm
 from softarm.model.payloads import Payload
@@ -277,6 +278,9 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
     if progress:
         progress(first)
     _preload(first)
+    # start-up is over: the softarm program's hold of the garbage collector ends here, before
+    # the workers fork (see softarm._forking.hold_collector; a no-op in library use)
+    release_collector()
     args = [(key, g, {0: first} if g[0][0] == 0 else {}, out, log_format, log_precision)
             for key, g in groups.items()]
     jobs = max(1, min(int(jobs), len(args), os.cpu_count() or 1))

@@ -1,0 +1,114 @@
+"""softarm._forking: the garbage collector's start-up hold (the softarm program only)."""
+
+import gc
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from softarm import _forking
+
+
+@pytest.fixture
+def collector_state():
+    """Leave the collector as the test found it (on, nothing frozen by the test)."""
+    was = gc.isenabled()
+    frozen = gc.get_freeze_count()
+    yield
+    _forking._HELD = False
+    if gc.get_freeze_count() > frozen:
+        gc.unfreeze()
+    (gc.enable if was else gc.disable)()
+
+
+def test_hold_then_release_freezes_and_turns_the_collector_back_on(collector_state):
+    gc.enable()
+    _forking.hold_collector()
+    assert not gc.isenabled()
+    objects = [[i] for i in range(1000)]          # made during the hold
+    _forking.release_collector()
+    assert gc.isenabled()
+    assert gc.get_freeze_count() >= len(objects)
+    _forking.release_collector()                  # a second release changes nothing
+    assert gc.isenabled()
+
+
+def test_release_without_a_hold_is_a_no_op(collector_state):
+    """Library use: a process that never held the collector is never frozen, and a user's own
+    gc.disable() stays."""
+    gc.disable()
+    frozen = gc.get_freeze_count()
+    _forking.release_collector()
+    assert not gc.isenabled()
+    assert gc.get_freeze_count() == frozen
+    gc.enable()
+    _forking.release_collector()
+    assert gc.isenabled()
+    assert gc.get_freeze_count() == frozen
+
+
+def test_hold_keeps_a_users_disabled_collector_disabled(collector_state):
+    gc.disable()
+    _forking.hold_collector()
+    _forking.release_collector()
+    assert not gc.isenabled()
+
+
+def _run_program(code, tmp_path):
+    """Run `code` in a fresh Python that imports this softarm; its last line of output, JSON."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(_forking.__file__)))
+    env = {**os.environ, "PYTHONPATH": root + (os.pathsep + os.environ["PYTHONPATH"]
+                                               if os.environ.get("PYTHONPATH") else "")}
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True,
+                         env=env, cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _program(args) -> str:
+    """Code that runs the softarm program (softarm.cli.run) with `args`, then prints the
+    collector's state."""
+    return ("import gc, json, sys\n"
+            f"sys.argv = ['softarm'] + {list(args)!r}\n"
+            "from softarm.cli import run\n"
+            "try:\n"
+            "    run()\n"
+            "except SystemExit as e:\n"
+            "    assert not e.code, e.code\n"
+            "print(json.dumps({'enabled': gc.isenabled(), 'frozen': gc.get_freeze_count()}))\n")
+
+
+def test_a_command_runs_with_the_collector_on(tmp_path):
+    """Every command but those that release the hold themselves: released by the group."""
+    state = _run_program(_program(["bench", "--only", "host", "--json"]), tmp_path)
+    assert state["enabled"] and state["frozen"] > 0
+
+
+def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
+    """`softarm paper` holds the collector through its start-up and releases it before the
+    workers fork: the workers collect, and so does the program after the study."""
+    from softarm.cli._main import _RELEASE_THEMSELVES
+
+    assert "paper" in _RELEASE_THEMSELVES
+    spy = ("import json, os, gc\n"
+           "import softarm.experiments.study as study\n"
+           "group_job = study._group_job\n"
+           "def spy(a):\n"
+           f"    with open(os.path.join({str(tmp_path)!r}, 'gc-%d' % os.getpid()), 'w') as fh:\n"
+           "        fh.write(json.dumps(gc.isenabled()))\n"
+           "    return group_job(a)\n"
+           "study._group_job = spy\n"
+           "preload = study._preload\n"
+           "def spy_preload(first):\n"
+           f"    with open(os.path.join({str(tmp_path)!r}, 'preload'), 'w') as fh:\n"
+           "        fh.write(json.dumps(gc.isenabled()))\n"
+           "    return preload(first)\n"
+           "study._preload = spy_preload\n")
+    state = _run_program(spy + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path)
+    assert state["enabled"] and state["frozen"] > 0
+    workers = [json.loads(p.read_text()) for p in tmp_path.glob("gc-*")]
+    assert workers and all(workers)
+    assert json.loads((tmp_path / "preload").read_text()) is False   # held during start-up
+    assert (tmp_path / "out" / "report.html").is_file()
