@@ -89,7 +89,8 @@ def _moment_table():
     return table
 
 
-_MOM = _moment_table()
+#: the shipped `_moment_table` (softarm.model._series_tables; derived afresh in its test)
+_MOM = _series.MOM
 _DCUTS = _series.DYN_CUTS
 
 #: per-section scratch row length (layout: the _W* offsets below)
