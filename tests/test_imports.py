@@ -24,7 +24,8 @@ MAX_POSITIONAL = 12
 LAYERS = [
     ("base", ["softarm.results", "softarm._version", "softarm._forking", "softarm._jit", "softarm.limits",
               "softarm.model", "softarm.twin", "softarm.io", "softarm.experiments",
-              "softarm.model._series", "softarm.model.indices", "softarm.experiments.table2",
+              "softarm.model._series", "softarm.model._series_tables", "softarm.model.indices",
+              "softarm.experiments.table2",
               "softarm.experiments.metrics", "softarm.twin.tracker", "softarm.io.outputs",
               "softarm.viewer", "softarm.presets", "softarm.rig.protocol",
               "softarm.rig.realtime"]),

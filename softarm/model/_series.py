@@ -108,6 +108,21 @@ def _kinematics_table():
     return np.ascontiguousarray(np.array(table).T)
 
 
+def _moment_table():
+    """(N_DYN, 16) coefficients in x of the multi-section model's moment series
+    (softarm.model.multisection_dynamics): F1, F2, F3, F11, F12, F22, G, their x-derivatives,
+    and the second x-derivatives of F1, F2 (exact rationals -> float64)."""
+    base = [f1, f2, f3, f1 * f1, f1 * f2, f2 * f2,
+            f2 * f1x + (-1) * (f1 * f2x)]
+    n = N_DYN
+    ints = [s.integral(n + 2) for s in base]
+    cols = [c[:n] for c in ints] + [_d(c)[:n] for c in ints] \
+        + [_d(_d(ints[0]))[:n], _d(_d(ints[1]))[:n]]
+    table = np.ascontiguousarray(np.array(cols).T)
+    table.setflags(write=False)
+    return table
+
+
 def _shipped(name: str) -> np.ndarray:
     """A table as shipped in `softarm.model._series_tables` (read-only float64).
 
@@ -124,14 +139,12 @@ def _shipped(name: str) -> np.ndarray:
 
 DYN = _shipped("DYN")
 KIN = _shipped("KIN")
-#: the moment series of the multi-section model (`multisection_dynamics._moment_table`)
+#: the moment series of the multi-section model (`_moment_table`)
 MOM = _shipped("MOM")
 
 
 def derived_tables() -> dict[str, np.ndarray]:
     """The tables derived afresh in exact rational arithmetic (what `_shipped` must equal)."""
-    from .multisection_dynamics import _moment_table
-
     return {"DYN": _dynamics_table(), "KIN": _kinematics_table(), "MOM": _moment_table()}
 
 

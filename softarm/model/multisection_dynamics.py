@@ -74,22 +74,8 @@ from softarm._jit import hot  # noqa: E402
 
 
 # --------------------------------------------------------------------------- moment series
-def _moment_table():
-    """(N_DYN, 16) coefficients in x: F1, F2, F3, F11, F12, F22, G, their x-derivatives, and
-    the second x-derivatives of F1, F2 (exact rationals -> float64, as in `_series`)."""
-    S = _series
-    base = [S.f1, S.f2, S.f3, S.f1 * S.f1, S.f1 * S.f2, S.f2 * S.f2,
-            S.f2 * S.f1x + (-1) * (S.f1 * S.f2x)]
-    n = S.N_DYN
-    ints = [s.integral(n + 2) for s in base]
-    cols = [c[:n] for c in ints] + [S._d(c)[:n] for c in ints] \
-        + [S._d(S._d(ints[0]))[:n], S._d(S._d(ints[1]))[:n]]
-    table = np.ascontiguousarray(np.array(cols).T)
-    table.setflags(write=False)
-    return table
-
-
-#: the shipped `_moment_table` (softarm.model._series_tables; derived afresh in its test)
+#: the moment series (`softarm.model._series.MOM`: F1, F2, F3, F11, F12, F22, G, their
+#: x-derivatives, the second x-derivatives of F1, F2)
 _MOM = _series.MOM
 _DCUTS = _series.DYN_CUTS
 
@@ -108,7 +94,7 @@ def workspace(n):
 
 @hot
 def _moments(x):
-    """The 16 moment series of `_moment_table` at x = phi^2 (Horner, scalars)."""
+    """The 16 moment series of `_series._moment_table` at x = phi^2 (Horner, scalars)."""
     n = n_terms(x, _DCUTS)
     k = n - 1
     t = _MOM
