@@ -211,3 +211,28 @@ def test_paper_cost_measures_the_paper_pipeline_and_leaves_nothing_behind(tmp_pa
     assert 0 < cost["simulation_cpu_s"] < cost["cpu_s"] and cost["wall_s"] > 0
     assert cost["output_mb"] > 1.0               # 12 logs, 7 figures and the report
     assert not list(tmp_path.iterdir())          # the temporary output folder is removed
+
+
+def test_the_circles_ik_is_solved_before_the_workers_fork(monkeypatch):
+    """`_shared_references` leaves every scenario's circle in the IK cache under the key the
+    runs look it up with: a run after it solves no IK (the forked workers inherit the cache)."""
+    from softarm.experiments import study as st
+    from softarm.model import references as refs
+    from softarm.twin.plant import RigModel, load_rig
+
+    model = RigModel.preset("nominal").arm
+    scenarios = [s for s in st.paper_scenarios() if s.payload_kg == 0.0]     # both speeds
+    monkeypatch.setattr(refs, "_IK_CACHE", {})
+    st._shared_references(scenarios, model, 4.0, {})
+    assert len(refs._IK_CACHE) == 2
+    solved = []
+    real = refs._path_reference
+    monkeypatch.setattr(refs, "_path_reference", lambda *a: solved.append(a) or real(*a))
+    rig = load_rig("paper-rig")
+    for i, sc in enumerate(scenarios):
+        r = st.run_scenario(sc, rig, model, 4.0, i)
+        assert r.t.size == 4000
+    assert solved == []
+    # another duration or step is another key: solved, not taken from the cache
+    st.run_scenario(scenarios[0], rig, model, 5.0, 0)
+    assert len(solved) == 1

@@ -19,8 +19,8 @@ from softarm.control import make_controller
 from softarm.model.parameters import Arm
 from softarm.model.payloads import Payload
 from softarm.twin.plant import RigModel, load_rig
-from softarm.model.references import Circle
-from softarm.twin.simulation import TrackingResult, simulate
+from softarm.model.references import Circle, path_reference
+from softarm.twin.simulation import TrackingResult, simulate, tick_times
 from .table2 import PAPER_TABLE_II
 
 __all__ = ["Scenario", "paper_scenarios", "run_study", "PAPER_TABLE_II", "run_scenario",
@@ -201,6 +201,18 @@ def _preload(first) -> None:
     fig.savefig(io.BytesIO(), format="png", dpi=20)
 
 
+def _shared_references(scenarios, model: Arm, duration: float, sim_options: dict) -> None:
+    """Compute each distinct circle's IK here, before the workers fork: they find it in their
+    copy of `softarm.model.references`' cache instead of each solving it again (~15 ms of CPU
+    per circle and worker; the study has two circles)."""
+    t = tick_times(duration, sim_options.get("dt", 1e-3))
+    for omega in dict.fromkeys(sc.omega for sc in scenarios):
+        try:
+            path_reference(model, Circle(omega=omega), t)
+        except ValueError:
+            pass        # out of reach: the run itself reports it, with its label
+
+
 def _scenario_key(label: str) -> str:
     # as softarm.io.reports groups runs: AP-L2-3 and PDFL-L2-3 share the figure "L2-3"
     return label.split("-", 1)[1] if "-" in label else label
@@ -278,6 +290,7 @@ def run_study_outputs(scenarios=None, out_dir=None, *, rig="paper-rig", model: A
     if progress:
         progress(first)
     _preload(first)
+    _shared_references(scenarios, model, duration, sim_options)
     # start-up is over: the softarm program's hold of the garbage collector ends here, before
     # the workers fork (see softarm._forking.hold_collector; a no-op in library use)
     release_collector()

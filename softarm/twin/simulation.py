@@ -316,8 +316,8 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
     if not (dt > 0 and substeps >= 1 and int(substeps) == substeps):
         raise ValueError(f"need dt > 0 [s] and an integer substeps >= 1 (got {dt!r}, {substeps!r})")
     substeps = int(substeps)
-    n = int(round(duration / dt))
-    t = np.arange(n) * dt
+    t = tick_times(duration, dt)
+    n = t.size
     rng = np.random.default_rng(seed)
 
     model = controller.model
@@ -392,6 +392,11 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
         t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4),
         components={"ctrl_state": state_columns(controller, logs["cs"].shape[1])})
 
+
+
+def tick_times(duration: float, dt: float = 1e-3) -> np.ndarray:
+    """The times [s] of a `simulate` run's ticks: ``k * dt`` for k < round(duration / dt)."""
+    return np.arange(int(round(duration / dt))) * dt
 
 
 def first_measurement(rig: RigModel, x: np.ndarray) -> np.ndarray:
