@@ -23,12 +23,17 @@ def main(ctx: click.Context) -> None:
     from softarm._forking import release_collector
 
     # the start-up hold of the garbage collector (softarm.cli.run) ends here, after the
-    # command line's imports, unless the command ends it itself once its own start-up is over
-    if ctx.invoked_subcommand not in _RELEASE_THEMSELVES:
+    # command line's imports, unless the command ends it itself once its own start-up is
+    # over (at the latest when it returns or fails)
+    if ctx.invoked_subcommand in _RELEASE_THEMSELVES:
+        ctx.call_on_close(release_collector)
+    else:
         release_collector()
 
 
-#: commands that end the garbage collector's start-up hold themselves (`softarm._forking`)
+#: commands that end the garbage collector's start-up hold themselves (`softarm._forking`):
+#: `paper` once the study has loaded what its workers inherit, before forking them
+#: (`softarm.experiments.study.run_study_outputs`)
 _RELEASE_THEMSELVES = frozenset({"paper"})
 
 
@@ -105,29 +110,21 @@ def paper(out_dir, duration, seed, jobs, rig, log_format, log_precision):
     from softarm.io.reports import orderings
     from softarm.experiments.study import write_paper
 
-    from softarm._forking import release_collector
-
-    try:
-        # the garbage collector's start-up hold lasts until the study has loaded what its
-        # workers inherit (run_study_outputs releases it before forking them)
-        log_precision = log_precision_check(log_format, log_precision)
-        out_dir_option_check(out_dir)
-        with compile_in_parallel():    # a first-ever run compiles on two cores
-            rig_model = _load_rig_option(rig)
-        t0 = time.perf_counter()
-        with _progress() as bar:
-            # each job simulates one scenario and writes its logs and figure
-            task = bar.add_task("simulating, logs and figures", total=12)
-            try:
-                results, written, _ = write_paper(out_dir, duration=duration, seed=seed,
-                                                  jobs=jobs, rig=rig_model,
-                                                  log_format=log_format,
-                                                  log_precision=log_precision,
-                                                  progress=lambda r: bar.advance(task))
-            except ValueError as exc:
-                raise _simulation_error(exc, rig) from None
-    finally:
-        release_collector()
+    log_precision = log_precision_check(log_format, log_precision)
+    out_dir_option_check(out_dir)
+    with compile_in_parallel():    # a first-ever run compiles on two cores
+        rig_model = _load_rig_option(rig)
+    t0 = time.perf_counter()
+    with _progress() as bar:
+        # each job simulates one scenario and writes its logs and figure
+        task = bar.add_task("simulating, logs and figures", total=12)
+        try:
+            results, written, _ = write_paper(out_dir, duration=duration, seed=seed, jobs=jobs,
+                                              rig=rig_model, log_format=log_format,
+                                              log_precision=log_precision,
+                                              progress=lambda r: bar.advance(task))
+        except ValueError as exc:
+            raise _simulation_error(exc, rig) from None
     metrics = [r.metrics() for r in results]
     _print_summary(results, metrics)
     for claim, holds, evidence in orderings(results, metrics):
