@@ -316,6 +316,11 @@ class MSResult(TimeResponse):
         """
         from softarm.io.logs import ExperimentLog
 
+        meta, cols = self._log_columns()
+        return ExperimentLog.from_arrays(self.t, meta=meta, **cols)
+
+    def _log_columns(self) -> tuple[dict, dict]:
+        # (meta, columns) of `to_log`; `save` writes them without a DataFrame
         cols, units = {}, {}
         for name, sig, unit in (("q", "q_meas", "m"), ("q_ref", "q_ref", "m"),
                                 ("q_true", "q", "m"), ("tau", "tau", "N"),
@@ -343,18 +348,20 @@ class MSResult(TimeResponse):
                 f"{self.n_sections} sections)", "seed": self.seed,
                 "sample_rate_hz": 1.0 / self.meta.get("dt", 1e-3), "units": units,
                 "extra": meta_extra}
-        return ExperimentLog.from_arrays(self.t, meta=meta, **cols)
+        return meta, cols
 
     def save(self, directory, log_format: str = "parquet",
              log_precision: str | None = None) -> dict:
         """Write ``<label>.parquet`` (or ``.csv`` + ``.json``) and ``<label>-metrics.json``;
         `log_precision` as `softarm.io.logs.study_log_precision` (None: float32 Parquet)."""
-        from softarm.io.logs import study_log_precision
+        from softarm.io.logs import study_log_precision, write_arrays
 
         precision = study_log_precision(log_format, log_precision)
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        log, side = self.to_log().write(d / self.label, format=log_format, precision=precision)
+        meta, cols = self._log_columns()   # what to_log().write writes, without the DataFrame
+        log, side = write_arrays(d / self.label, self.t, cols, meta=meta, format=log_format,
+                                 precision=precision)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, **self.metrics()}, indent=2))
         out = {"log": log, "metrics": mpath}

@@ -189,7 +189,6 @@ def _preload(first) -> None:
 
     import matplotlib.backends.backend_agg  # noqa: F401
     import mpl_toolkits.mplot3d  # noqa: F401
-    import pandas  # noqa: F401
     import pyarrow.parquet  # noqa: F401
     from matplotlib.figure import Figure
 

@@ -66,6 +66,7 @@ __all__ = [
     "ColumnGroup",
     "ExperimentLog",
     "LogStream",
+    "write_arrays",
 ]
 
 FORMAT = "softarm-log"
@@ -236,6 +237,79 @@ def _suggest_unit(group: ColumnGroup, peak_raw: float, counts_to_m: float) -> li
 # the log object
 
 
+def _validated_columns(t, columns: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The columns of :meth:`ExperimentLog.from_arrays`, checked, in the log's order.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times [s].
+    columns : mapping of str to array_like
+        As ``**columns`` of :meth:`ExperimentLog.from_arrays` (groups ``(N, 3)``, single
+        columns ``(N,)``).
+
+    Returns
+    -------
+    dict of str to numpy.ndarray, each of shape (N,)
+        ``t`` first, then the canonical columns in :data:`CANONICAL_COLUMNS` order, then the
+        extra columns in the order given. Canonical columns are float64 (``counts_*``
+        int64); extra columns keep their dtype. Columns may be views of the caller's arrays.
+
+    Raises
+    ------
+    LogFormatError
+        As :meth:`ExperimentLog.from_arrays` (the same checks, in the same order).
+    """
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size == 0:
+        raise LogFormatError(f"t must have shape (N,) with N >= 1, got {t.shape}")
+    n = t.size
+    frame: dict[str, np.ndarray] = {"t": t}
+    for key, value in columns.items():
+        arr = np.asarray(value)
+        if key in _GROUPS and key != "t":
+            g = _GROUPS[key]
+            if arr.shape != (n, len(g.columns)):
+                raise LogFormatError(
+                    f"{key} must have shape (N, {len(g.columns)}) = ({n}, {len(g.columns)}),"
+                    f" got {arr.shape}")
+            for j, name in enumerate(g.columns):
+                if name in columns:
+                    raise LogFormatError(f"both group '{key}' and column '{name}' given")
+                frame[name] = arr[:, j]
+        else:
+            if key == "t":
+                raise LogFormatError("t is given twice")
+            if arr.shape != (n,):
+                raise LogFormatError(f"column {key} must have shape (N,) = ({n},),"
+                                     f" got {arr.shape}")
+            frame[key] = arr
+    ordered = [c for c in CANONICAL_COLUMNS if c in frame]
+    ordered += [c for c in frame if c not in CANONICAL_COLUMNS]
+    out: dict[str, np.ndarray] = {}
+    for name in ordered:
+        g = CANONICAL_COLUMNS.get(name)
+        if g is None:
+            out[name] = frame[name]
+            continue
+        col = frame[name].astype(float, copy=False)
+        if g.name == "counts":
+            if not np.all(np.isfinite(col) & (col == np.round(col))):
+                raise LogFormatError(f"column {name} must hold integer encoder counts")
+            out[name] = col.astype(np.int64)
+            continue
+        bad = ~np.isfinite(col)
+        if g.blanks:
+            bad &= ~np.isnan(col)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise LogFormatError(f"column {name} has a non-finite value at sample {i}")
+        out[name] = col
+    _check_time(out["t"], "log")
+    _check_tracker_rows(out, "log")
+    return out
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ExperimentLog:
     """One experiment (simulated or recorded): a sample table and its metadata.
@@ -292,55 +366,10 @@ class ExperimentLog:
             If a shape does not match, time is not strictly increasing and finite, a group and
             one of its columns are both given, or ``meta`` is malformed.
         """
-        t = np.asarray(t, dtype=float)
-        if t.ndim != 1 or t.size == 0:
-            raise LogFormatError(f"t must have shape (N,) with N >= 1, got {t.shape}")
-        n = t.size
-        frame: dict[str, np.ndarray] = {"t": t}
-        for key, value in columns.items():
-            arr = np.asarray(value)
-            if key in _GROUPS and key != "t":
-                g = _GROUPS[key]
-                if arr.shape != (n, len(g.columns)):
-                    raise LogFormatError(
-                        f"{key} must have shape (N, {len(g.columns)}) = ({n}, {len(g.columns)}),"
-                        f" got {arr.shape}")
-                for j, name in enumerate(g.columns):
-                    if name in columns:
-                        raise LogFormatError(f"both group '{key}' and column '{name}' given")
-                    frame[name] = arr[:, j]
-            else:
-                if key == "t":
-                    raise LogFormatError("t is given twice")
-                if arr.shape != (n,):
-                    raise LogFormatError(f"column {key} must have shape (N,) = ({n},),"
-                                         f" got {arr.shape}")
-                frame[key] = arr
-        ordered = [c for c in CANONICAL_COLUMNS if c in frame]
-        ordered += [c for c in frame if c not in CANONICAL_COLUMNS]
         import pandas as pd
 
-        data = pd.DataFrame({c: frame[c] for c in ordered})
-        for name in ordered:
-            g = CANONICAL_COLUMNS.get(name)
-            if g is None:
-                continue
-            if g.name == "counts":
-                col = data[name].to_numpy(dtype=float)
-                if not np.all(np.isfinite(col) & (col == np.round(col))):
-                    raise LogFormatError(f"column {name} must hold integer encoder counts")
-                data[name] = col.astype(np.int64)
-            else:
-                data[name] = data[name].astype(float)
-                bad = ~np.isfinite(data[name].to_numpy())
-                if g.blanks:
-                    bad &= ~np.isnan(data[name].to_numpy())
-                if bad.any():
-                    i = int(np.flatnonzero(bad)[0])
-                    raise LogFormatError(f"column {name} has a non-finite value at sample {i}")
-        _check_time(t, "log")
-        _check_tracker_rows(data, "log")
-        return cls(data, _complete_meta(dict(meta or {}), data, "log"))
+        cols = _validated_columns(t, columns)
+        return cls(pd.DataFrame(cols), _complete_meta(dict(meta or {}), cols, "log"))
 
     @classmethod
     def read(cls, path: str | Path, mapping: Mapping[str, str] | None = None,
@@ -440,36 +469,8 @@ class ExperimentLog:
         simulated signal of the rig); an extra column such as an absolute timestamp is not
         one: write such a log as float64.
         """
-        path = Path(path)
-        suffix_format = _SUFFIX_FORMAT.get(path.suffix)
-        if format is None:
-            format = suffix_format or "csv"
-        if format not in LOG_FORMATS:
-            raise ValueError(f"log format must be one of {', '.join(LOG_FORMATS)}, got"
-                             f" {format!r}")
-        if suffix_format is not None and suffix_format != format:
-            raise ValueError(f"{path}: the suffix says {suffix_format}, format= says {format}")
-        if precision not in LOG_PRECISIONS:
-            raise ValueError(f"log precision must be one of {', '.join(LOG_PRECISIONS)}, got"
-                             f" {precision!r}")
-        if format == "csv" and precision != "float64":
-            raise ValueError(f"{path}: a CSV log is always float64 (bit-exact text); float32"
-                             " is for Parquet logs")
-        ext = ".parquet" if format == "parquet" else ".csv"
-        if path.suffix in ("", ".json"):
-            path = path.with_suffix(ext)
-        elif format == "parquet" and suffix_format is None:
-            path = path.with_name(path.name + ext)   # the reader knows Parquet by its suffix
-        path.parent.mkdir(parents=True, exist_ok=True)
-        meta = _complete_meta(dict(self.meta), self.data, str(path))
-        meta["precision"] = precision   # what this file stores, whatever the log was read from
-        if format == "parquet":
-            _write_parquet(self.data, meta, path, precision)
-            return path, None
-        json_path = path.with_suffix(".json")
-        _write_csv(self.data, path)
-        json_path.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
-        return path, json_path
+        return _write_log(_frame_columns(self.data), self.meta, path, format, precision,
+                          frame=self.data)
 
     def to_pandas(self) -> pd.DataFrame:
         """Return a copy of the sample table (N rows, SI units)."""
@@ -639,39 +640,95 @@ def _needs_quotes(name: str) -> bool:
     return any(ch in name for ch in ',"\r\n') or name != name.strip()
 
 
-def _write_csv(data: "pd.DataFrame", path: Path) -> None:
+def _arrow_array(values: np.ndarray, valid: np.ndarray | None = None):
+    """A pyarrow array of a 1-D numpy array; ``valid`` (bool, optional) marks the non-null cells.
+
+    Numeric and boolean arrays are wrapped from their buffers: ``pyarrow.array`` on a numpy
+    array imports pandas (its pandas shim checks every input for a categorical), ~0.3 s of
+    CPU that a log writer does not need. Other dtypes go through ``pyarrow.array``.
+    """
+    import pyarrow as pa
+
+    values = np.asarray(values)
+    if values.dtype.kind not in "fiub" or not values.dtype.isnative:
+        return pa.array(values, mask=None if valid is None else ~valid)
+    values = np.ascontiguousarray(values)
+    data = np.packbits(values, bitorder="little") if values.dtype.kind == "b" else values
+    mask = None
+    if valid is not None and not valid.all():
+        mask = pa.py_buffer(np.packbits(valid, bitorder="little"))
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), values.size,
+                                 [mask, pa.py_buffer(data)])
+
+
+def _arrow_text(text: str):
+    """A pyarrow string scalar (``pyarrow.scalar`` imports pandas, see `_arrow_array`)."""
+    import pyarrow as pa
+
+    raw = text.encode("utf-8")
+    offsets = np.array([0, len(raw)], dtype=np.int32)
+    return pa.Array.from_buffers(pa.string(), 1, [None, pa.py_buffer(offsets),
+                                                  pa.py_buffer(raw)])[0]
+
+
+def _frame_columns(data: "pd.DataFrame") -> dict:
+    """A DataFrame's columns as numpy arrays (what the writers take)."""
+    return {c: data[c].to_numpy() for c in data.columns}
+
+
+def _write_csv(columns: Mapping[Any, np.ndarray], path: Path, *,
+               frame: "pd.DataFrame | None" = None) -> None:
     """The CSV table, formatted by Arrow (C++): shortest round-trip floats, NaN blank.
 
     Floats that print as integers get a ``.0`` (as Python's repr writes them), so that an
     extra float column reads back as floats, not integers; booleans are ``True``/``False``.
     A table with text cells or names that need quoting goes through pandas instead.
+
+    Parameters
+    ----------
+    columns : mapping of column name -> numpy.ndarray, shape (N,)
+        The table, in column order.
+    path : Path
+        The CSV file.
+    frame : pandas.DataFrame, optional
+        The DataFrame ``columns`` come from (`_frame_columns`), if any: its dtypes decide
+        which columns are numeric, and it writes the pandas fallback. Without it the fallback
+        builds one (pandas is imported only then).
     """
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
-    kinds = [data[c].dtype.kind for c in data.columns]
-    if any(k not in "fiub" for k in kinds) or any(_needs_quotes(str(c)) for c in data.columns):
+    names = list(columns)
+    kinds = [(frame[c] if frame is not None else np.asarray(columns[c])).dtype.kind
+             for c in names]
+    if any(k not in "fiub" for k in kinds) or any(_needs_quotes(str(c)) for c in names):
         # text cells need quoting, which Arrow applies to every string cell
-        data.to_csv(path, index=False, na_rep="", lineterminator="\n")
+        if frame is None:
+            import pandas as pd
+
+            frame = pd.DataFrame(dict(columns))
+        frame.to_csv(path, index=False, na_rep="", lineterminator="\n")
         return
-    columns = []
-    for c, kind in zip(data.columns, kinds):
-        values = data[c].to_numpy()
+    arrays = []
+    for c, kind in zip(names, kinds):
+        values = np.asarray(columns[c])
         if kind == "f":
             # NaN -> null -> blank cell; the cast is Arrow's shortest round-trip formatter
-            text = pc.cast(pa.array(values.astype(np.float64, copy=False), from_pandas=True),
-                           pa.string())
+            values = values.astype(np.float64, copy=False)
+            text = pc.cast(_arrow_array(values, valid=~np.isnan(values)), pa.string())
             integral = pc.match_substring_regex(text, r"^-?[0-9]+$")
-            text = pc.if_else(integral, pc.binary_join_element_wise(text, ".0", ""), text)
+            text = pc.if_else(integral, pc.binary_join_element_wise(
+                text, _arrow_text(".0"), _arrow_text("")), text)
         elif kind == "b":
-            text = pa.array(np.where(values, "True", "False"))
+            text = pc.if_else(_arrow_array(values.astype(bool, copy=False)),
+                              _arrow_text("True"), _arrow_text("False"))
         else:
-            text = pa.array(values)
-        columns.append(text)
-    table = pa.table(columns, names=[str(c) for c in data.columns])
+            text = _arrow_array(values)
+        arrays.append(text)
+    table = pa.Table.from_arrays(arrays, names=[str(c) for c in names])
     with open(path, "wb") as fh:
-        fh.write((",".join(map(str, data.columns)) + "\n").encode("utf-8"))
+        fh.write((",".join(map(str, names)) + "\n").encode("utf-8"))
         pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False,
                                                       quoting_style="none"))
 
@@ -683,9 +740,10 @@ def _write_csv(data: "pd.DataFrame", path: Path) -> None:
 _PARQUET_ZSTD_LEVEL = 3
 
 
-def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path,
+def _write_parquet(columns: Mapping[Any, np.ndarray], meta: dict, path: Path,
                    precision: str = "float64") -> None:
-    """The table as Parquet with the metadata (JSON) in the schema metadata.
+    """The table (column name -> numpy array of shape (N,), in column order) as Parquet,
+    with the metadata (JSON) in the schema metadata.
 
     Float columns with few distinct values (quantised pressure readings, flags) are
     dictionary-encoded; the other float columns use byte-stream-split, which lets zstd
@@ -698,9 +756,9 @@ def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path,
     import pyarrow.parquet as pq
 
     arrays, dictionary, encoding = [], [], {}
-    n = len(data)
-    for c in data.columns:
-        values = data[c].to_numpy()
+    n = len(next(iter(columns.values()), ()))
+    for c, values in columns.items():
+        values = np.asarray(values)
         name = str(c)
         kind = values.dtype.kind
         if kind == "O":
@@ -709,14 +767,14 @@ def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path,
             continue
         if kind == "f" and precision == "float32" and name != "t":
             values = values.astype(np.float32)   # round to nearest (IEEE), NaN stays NaN
-        arrays.append(pa.array(values))
+        arrays.append(_arrow_array(values))
         if kind in "iu":
             encoding[name] = "DELTA_BINARY_PACKED"   # counts: 6x smaller than a dictionary
         elif kind in "fb" and np.unique(values).size <= max(n // 4, 1):
             dictionary.append(name)
         elif kind == "f":
             encoding[name] = "BYTE_STREAM_SPLIT"
-    table = pa.table(arrays, names=[str(c) for c in data.columns])
+    table = pa.Table.from_arrays(arrays, names=[str(c) for c in columns])
     table = table.replace_schema_metadata(
         {PARQUET_META_KEY: json.dumps(meta, default=_json_default)})
     tmp = path.with_name(path.name + ".tmp")
@@ -726,6 +784,96 @@ def _write_parquet(data: "pd.DataFrame", meta: dict, path: Path,
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)   # a failed write leaves no half file behind
+
+
+def _write_log(columns: Mapping[Any, np.ndarray], meta: Mapping[str, Any], path, format,
+               precision: str, *, frame: "pd.DataFrame | None" = None) -> tuple[Path, Path | None]:
+    """:meth:`ExperimentLog.write` of a table given as column name -> numpy array (`frame`:
+    the DataFrame the columns come from, if any; see `_write_csv`)."""
+    path = Path(path)
+    suffix_format = _SUFFIX_FORMAT.get(path.suffix)
+    if format is None:
+        format = suffix_format or "csv"
+    if format not in LOG_FORMATS:
+        raise ValueError(f"log format must be one of {', '.join(LOG_FORMATS)}, got"
+                         f" {format!r}")
+    if suffix_format is not None and suffix_format != format:
+        raise ValueError(f"{path}: the suffix says {suffix_format}, format= says {format}")
+    if precision not in LOG_PRECISIONS:
+        raise ValueError(f"log precision must be one of {', '.join(LOG_PRECISIONS)}, got"
+                         f" {precision!r}")
+    if format == "csv" and precision != "float64":
+        raise ValueError(f"{path}: a CSV log is always float64 (bit-exact text); float32"
+                         " is for Parquet logs")
+    ext = ".parquet" if format == "parquet" else ".csv"
+    if path.suffix in ("", ".json"):
+        path = path.with_suffix(ext)
+    elif format == "parquet" and suffix_format is None:
+        path = path.with_name(path.name + ext)   # the reader knows Parquet by its suffix
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = _complete_meta(dict(meta), columns, str(path))
+    meta["precision"] = precision   # what this file stores, whatever the log was read from
+    if format == "parquet":
+        _write_parquet(columns, meta, path, precision)
+        return path, None
+    json_path = path.with_suffix(".json")
+    _write_csv(columns, path, frame=frame)
+    json_path.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+    return path, json_path
+
+
+def write_arrays(path: str | Path, t: np.ndarray, columns: Mapping[str, Any], *,
+                 meta: Mapping[str, Any] | None = None, format: str | None = None,
+                 precision: str = "float64") -> tuple[Path, Path | None]:
+    """Write a log from arrays without building a DataFrame (pandas is not imported).
+
+    The same as ``ExperimentLog.from_arrays(t, meta=meta, **columns).write(path, format,
+    precision=precision)``, file for file (only ``created`` differs, the time of writing),
+    with the same checks and errors: the producers' writer (`TrackingResult.save`). A
+    table with columns that are neither numeric nor boolean, or with names that need
+    quoting in CSV, is written through pandas as before.
+
+    Parameters
+    ----------
+    path : str or Path
+        As :meth:`ExperimentLog.write`.
+    t : array_like, shape (N,)
+        Sample times [s], strictly increasing.
+    columns : mapping of str to array_like
+        As the ``**columns`` of :meth:`ExperimentLog.from_arrays` (a mapping, so that no
+        column name can clash with a keyword here).
+    meta : mapping, optional
+        As in :meth:`ExperimentLog.from_arrays`.
+    format : {"csv", "parquet"}, optional
+        As :meth:`ExperimentLog.write`.
+    precision : {"float64", "float32"}
+        As :meth:`ExperimentLog.write`.
+
+    Returns
+    -------
+    (Path, Path or None)
+        The data file and the sidecar (None for Parquet).
+
+    Raises
+    ------
+    LogFormatError
+        As :meth:`ExperimentLog.from_arrays`.
+    ValueError
+        As :meth:`ExperimentLog.write`.
+    """
+    cols = _validated_columns(t, columns)
+    if not all(_plain_dtype(v.dtype) for v in cols.values()):
+        # pandas may store such a column differently (text, dates): let it
+        return ExperimentLog.from_arrays(t, meta=meta, **columns).write(
+            path, format, precision=precision)
+    meta = _complete_meta(dict(meta or {}), cols, "log")
+    return _write_log(cols, meta, path, format, precision)
+
+
+def _plain_dtype(dtype: np.dtype) -> bool:
+    """Whether a DataFrame stores a column of this dtype as is (numeric or boolean, native
+    byte order, no float16), so that the array writer writes what pandas would have."""
+    return (dtype.kind in "iub" or dtype in (np.float32, np.float64)) and dtype.isnative
 
 
 def _json_default(obj: Any) -> Any:
@@ -745,8 +893,12 @@ def _median_rate(t: np.ndarray) -> float | None:
     return float(f"{1.0 / float(np.median(np.diff(t))):.12g}")
 
 
-def _complete_meta(meta: dict, data: pd.DataFrame, where: str) -> dict:
-    """Fill defaults and check the metadata keys the format defines."""
+def _complete_meta(meta: dict, data: Mapping, where: str) -> dict:
+    """Fill defaults and check the metadata keys the format defines.
+
+    ``data``: the table, a DataFrame or a mapping of column name -> array (its keys in order
+    are the columns; ``t`` sets the default sample rate).
+    """
     out: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "rig": "unknown"}
     out.update(meta)
     out["format"], out["format_version"] = FORMAT, FORMAT_VERSION
@@ -757,13 +909,13 @@ def _complete_meta(meta: dict, data: pd.DataFrame, where: str) -> dict:
         out.setdefault("seed", None)
     out.setdefault("softarm_version", __version__)
     if out.get("sample_rate_hz") is None:
-        out["sample_rate_hz"] = _median_rate(data["t"].to_numpy(dtype=float))
+        out["sample_rate_hz"] = _median_rate(np.asarray(data["t"], dtype=float))
     else:
         _check_rate_value(out["sample_rate_hz"], where)
     out.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     given_units = dict(out.get("units") or {})
     out["units"] = {c: (CANONICAL_COLUMNS[c].unit if c in CANONICAL_COLUMNS
-                        else given_units.get(c, "")) for c in data.columns}
+                        else given_units.get(c, "")) for c in data}
     out.setdefault("extra", {})
     if not isinstance(out["extra"], dict):
         raise LogFormatError(f"{where}: meta 'extra' must be a dict, got"
@@ -807,12 +959,13 @@ def _check_time(t: np.ndarray, where: str, line_of=lambda i: i + 2) -> None:
                              f" increasing: {t[i]!r} after {t[i - 1]!r}")
 
 
-def _check_tracker_rows(data: pd.DataFrame, where: str,
-                        at=lambda i: f"line {i + 2}") -> None:
-    cols = [c for c in _GROUPS["cam"].columns if c in data.columns]
+def _check_tracker_rows(data: Mapping, where: str, at=lambda i: f"line {i + 2}") -> None:
+    """``data``: a DataFrame, or a mapping of column name -> float array (NaN = blank)."""
+    cols = [c for c in _GROUPS["cam"].columns if c in data]
     if not cols:
         return
-    blank = data[cols].isna().to_numpy()
+    blank = np.column_stack([data[c].isna().to_numpy() if hasattr(data[c], "isna")
+                             else np.isnan(data[c]) for c in cols])
     partial = blank.any(axis=1) & ~blank.all(axis=1)
     if partial.any():
         i = int(np.flatnonzero(partial)[0])

@@ -19,6 +19,7 @@ import base64
 import html
 import io
 import json
+import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -29,8 +30,8 @@ from softarm._forking import fresh_fonts_after_fork, on_fork
 from softarm._version import __version__
 from softarm.experiments.metrics import error_series, saturated_text
 
-__all__ = ["tracking_figure", "boxplot_figure", "study_table", "write_study", "orderings",
-           "COLORS", "minmax_indices", "FIGURE_DPI", "PLOT_BINS"]
+__all__ = ["tracking_figure", "boxplot_figure", "study_table", "study_rows", "write_study",
+           "orderings", "COLORS", "minmax_indices", "FIGURE_DPI", "PLOT_BINS"]
 
 COLORS = {"AP": "tab:red", "PDFL": "tab:blue"}
 
@@ -287,10 +288,21 @@ def study_table(results: Sequence, metrics: Sequence | None = None):
     ``paper_mean_task_mm`` is the paper's error [mm] (empty where it is not a number) and
     ``paper_stable`` says ``yes`` / ``no`` (``no``: the paper reports the run "unstable"; empty:
     the run is not one of the paper's). The study's own ``mean_task_mm`` / ``stable`` follow
-    the observed-table format `softarm.experiments.calibration` reads.
+    the observed-table format `softarm.experiments.calibration` reads. The rows are
+    `study_rows`'s; `write_study` writes them without pandas.
     """
     import pandas as pd
 
+    return pd.DataFrame(study_rows(results, metrics), columns=_TABLE_COLUMNS)
+
+
+def study_rows(results: Sequence, metrics: Sequence | None = None) -> list[dict]:
+    """The rows of `study_table` as dicts (keys: its columns, in order), without pandas.
+
+    Values are as the metrics give them (a count the run did not log is None); the
+    DataFrame of `study_table` holds the same rows, with pandas' types (None as NaN in a
+    numeric column).
+    """
     from softarm.experiments.table2 import PAPER_TABLE_II
 
     rows = []
@@ -311,7 +323,72 @@ def study_table(results: Sequence, metrics: Sequence | None = None):
                              else "no" if PAPER_TABLE_II[r.label] is None else "yes"),
             "status": r.message,
         })
-    return pd.DataFrame(rows, columns=_TABLE_COLUMNS)
+    return rows
+
+
+def _cell_type(v) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, (bool, np.bool_)):
+        return "bool"
+    if isinstance(v, (int, np.integer)):
+        return "int"
+    if isinstance(v, (float, np.floating)):
+        return "float"
+    return "other"
+
+
+def _typed_columns(rows: Sequence[Mapping], columns: Sequence[str]) -> dict[str, list]:
+    """Each column's cells with the type ``pandas.DataFrame(rows)`` gives the column: all
+    bool -> bool; all int -> int; ints, floats and None -> float (None as NaN); otherwise
+    the values as given (the column is text or mixed: pandas keeps the objects)."""
+    out = {}
+    for c in columns:
+        values = [row[c] for row in rows]
+        kinds = {_cell_type(v) for v in values}
+        if kinds == {"bool"}:
+            out[c] = [bool(v) for v in values]
+        elif kinds == {"int"}:
+            out[c] = [int(v) for v in values]
+        elif kinds and kinds <= {"int", "float", "none"} and kinds != {"none"}:
+            out[c] = [float("nan") if v is None else float(v) for v in values]
+        else:
+            out[c] = values
+    return out
+
+
+def _table_rows(rows: Sequence[Mapping], columns: Sequence[str]) -> list[dict]:
+    """``rows`` with each column's cells typed as pandas types them (`_typed_columns`)."""
+    cols = _typed_columns(rows, columns)
+    return [{c: cols[c][i] for c in columns} for i in range(len(rows))]
+
+
+def _csv_text(rows: Sequence[Mapping], columns: Sequence[str]) -> str:
+    """The table as ``pandas.DataFrame(rows, columns=columns).to_csv(index=False)`` writes it.
+
+    pandas writes through the standard library's csv writer: a float column's cells are
+    numpy's ``astype(str)`` (the shortest round-trip repr; NaN blank), int and bool cells
+    their ``str``, and the cells of a text or mixed column as they are (None and NaN blank).
+    """
+    import csv
+
+    typed = _typed_columns(rows, columns)
+    cells = []
+    for c in columns:
+        values = typed[c]
+        if values and all(isinstance(v, float) for v in values):
+            text = np.asarray(values, dtype=np.float64).astype(str).astype(object)
+            text[np.isnan(np.asarray(values))] = ""
+            cells.append(list(text))
+        else:
+            cells.append(["" if v is None or (isinstance(v, float) and v != v) else v
+                          for v in values])
+    buf = io.StringIO(newline="")
+    writer = csv.writer(buf, lineterminator=os.linesep, delimiter=",",
+                        quoting=csv.QUOTE_MINIMAL, doublequote=True, quotechar='"')
+    writer.writerow(columns)
+    writer.writerows(zip(*cells))
+    return buf.getvalue()
 
 
 def _paper_text(label: str) -> str:
@@ -331,13 +408,14 @@ def _saturated_cell(v) -> str:
     return saturated_text(None if missing else int(v))
 
 
-def _markdown(df) -> str:
+def _markdown(rows: Sequence[Mapping]) -> str:
+    """table.md's table of `study_rows` typed as in `study_table` (`_table_rows`)."""
     cols = ["label", "mean_task_mm", "paper_mean_task_mm", "std_task_mm", "rms_task_mm",
             "max_task_mm", "mean_actuator_mm", "saturated_ticks", "stable"]
     head = ("| data ID | mean task [mm] | paper Table II [mm] | std [mm] | RMS [mm] | max [mm] | "
             "mean actuator [mm] | saturated ticks | stable |")
     lines = [head, "|" + "---|" * len(cols)]
-    for _, row in df.iterrows():
+    for row in rows:
         ptxt = _paper_text(row["label"])
         vals = [row["label"], f"{row['mean_task_mm']:.2f}", ptxt, f"{row['std_task_mm']:.2f}",
                 f"{row['rms_task_mm']:.2f}", f"{row['max_task_mm']:.2f}",
@@ -593,9 +671,12 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     for key, _, _ in figs:
         written[f"fig-{key}"] = out / f"fig-{key}.png"
     written["boxplot"] = out / "boxplot.png"
-    df = study_table(results, metrics)
-    df.to_csv(out / "table.csv", index=False)
-    md = _markdown(df)
+    # the table as study_table's DataFrame would write it, without importing pandas
+    rows = study_rows(results, metrics)
+    with open(out / "table.csv", "w", encoding="utf-8", newline="") as fh:
+        fh.write(_csv_text(rows, _TABLE_COLUMNS))
+    rows = _table_rows(rows, _TABLE_COLUMNS)
+    md = _markdown(rows)
     (out / "table.md").write_text(
         "# Mean task-space L2 error: simulation vs the paper's Table II\n\n" + md)
     written["table.md"] = out / "table.md"
@@ -606,7 +687,7 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
              "orderings": [{"claim": c, "holds": h, "evidence": e} for c, h, e in checks]}
     (out / "study.json").write_text(json.dumps(study, indent=2, default=str))
     written["study.json"] = out / "study.json"
-    written["report.html"] = _html(results, figs, box, df, checks, settings or {},
+    written["report.html"] = _html(results, figs, box, rows, checks, settings or {},
                                    out / "report.html", viewer_groups)
     return written
 
@@ -910,8 +991,9 @@ budget {fit['meta']['settings'].get('budget')} evaluations, loss {fit['meta']['l
 {_twin_cells(hold['cells'], esc)}"""
 
 
-def _html(results, figs, box, df, checks, settings, path: Path,
+def _html(results, figs, box, table, checks, settings, path: Path,
           viewer_groups: Mapping | None = None) -> Path:
+    # table: the rows of `study_rows`, typed by `_table_rows`
     from softarm.viewer import asset
 
     first = results[0]
@@ -923,7 +1005,7 @@ def _html(results, figs, box, df, checks, settings, path: Path,
             f"{r['std_task_mm']:.2f}", f"{r['rms_task_mm']:.2f}", f"{r['max_task_mm']:.2f}",
             f"{r['mean_actuator_mm']:.2f}", _saturated_cell(r["saturated_ticks"]),
             "yes" if r["stable"] else "NO")) + "</tr>"
-        for _, r in df.iterrows())
+        for r in table)
     check_rows = "".join(
         f"<tr><td>{esc(c)}</td><td class='text {'ok' if h else 'no'}'>{'reproduced' if h else 'not reproduced'}"
         f"</td><td class=text>{esc(e)}</td></tr>" for c, h, e in checks)

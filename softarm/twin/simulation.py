@@ -207,16 +207,22 @@ class TrackingResult(_SimulatedRun):
         """The run as an `ExperimentLog` (the rig's on-disk format, with the truth added)."""
         from softarm.io.logs import ExperimentLog
 
+        meta, columns = self._log_columns()
+        return ExperimentLog.from_arrays(self.t, meta=meta, **columns)
+
+    def _log_columns(self) -> tuple[dict, dict]:
+        # (meta, columns) of the log: to_log builds the ExperimentLog from them, save writes
+        # them directly (softarm.io.logs.write_arrays: no DataFrame, so no pandas import)
         extra = {f"{n}": self.ctrl_state[:, j] for j, n in enumerate(self.ctrl_state_names)}
         meta = {"source": "simulated", "rig": self.meta.get("rig", {}).get("name", "sim"),
                 "seed": self.meta.get("seed"), "softarm_version": __version__,
                 "sample_rate_hz": 1.0 / self.meta.get("dt", 1e-3),
                 "extra": {k: v for k, v in self.meta.items() if k not in ("seed",)}}
-        return ExperimentLog.from_arrays(
-            self.t, meta=meta, p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas,
-            qd=self.qd_meas, counts=self.counts.astype(float), q_ref=self.q_ref, tau=self.tau,
-            q_true=self.q, saturated=self.saturated.astype(float),
-            **self._payload_columns(), **extra)
+        columns = dict(p_cmd=self.p_cmd, p_meas=self.p_meas, q=self.q_meas, qd=self.qd_meas,
+                       counts=self.counts.astype(float), q_ref=self.q_ref, tau=self.tau,
+                       q_true=self.q, saturated=self.saturated.astype(float),
+                       **self._payload_columns(), **extra)
+        return meta, columns
 
     def _payload_columns(self) -> dict:
         # a loose payload's position (for the animation); nothing for none or rigid
@@ -236,12 +242,15 @@ class TrackingResult(_SimulatedRun):
         import json
         from pathlib import Path
 
-        from softarm.io.logs import study_log_precision
+        from softarm.io.logs import study_log_precision, write_arrays
 
         precision = study_log_precision(log_format, log_precision)
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        log, side = self.to_log().write(d / self.label, format=log_format, precision=precision)
+        meta, columns = self._log_columns()
+        # the file to_log().write would write, without the DataFrame
+        log, side = write_arrays(d / self.label, self.t, columns, meta=meta, format=log_format,
+                                 precision=precision)
         mpath = d / f"{self.label}-metrics.json"
         mpath.write_text(json.dumps({"label": self.label, "status": self.message,
                                      **self.metrics()}, indent=2, default=json_default))
