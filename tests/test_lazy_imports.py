@@ -69,3 +69,30 @@ def test_the_rig_entry_point_loads_the_rig_commands_alone():
                           "softarm.cli.rig", "--help"], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0 and "rig" in out.stdout, out.stderr
+
+
+@pytest.mark.parametrize("log_format", ["parquet", "csv"])
+def test_paper_imports_no_pandas_in_any_process(tmp_path, log_format):
+    """`softarm paper` writes its run logs and its table without pandas (issue 12: importing
+    it is ~0.3 s of the command's CPU): neither the parent nor a forked worker imports it."""
+    seen = tmp_path / "pandas-imported-by.txt"
+    out = tmp_path / "out"
+    code = f"""
+import os, sys
+class _Watch:   # the forked workers inherit it: an import of pandas anywhere is recorded
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas":
+            with open({str(seen)!r}, "a") as fh:
+                fh.write(str(os.getpid()) + "\\n")
+        return None
+sys.meta_path.insert(0, _Watch())
+from softarm.cli import main
+try:
+    main(["paper", "--duration", "3.1", "--out", {str(out)!r}, "--log-format", {log_format!r}])
+except SystemExit as exc:
+    assert exc.code in (0, None), exc.code
+"""
+    assert "pandas" not in _modules_after(code)
+    assert not seen.exists(), f"pandas imported by process(es) {seen.read_text().split()}"
+    suffix = ".parquet" if log_format == "parquet" else ".csv"
+    assert (out / "table.csv").is_file() and len(list((out / "runs").glob(f"*{suffix}"))) == 12
