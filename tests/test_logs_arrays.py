@@ -4,7 +4,6 @@ DataFrame-based writers wrote, byte for byte."""
 
 from __future__ import annotations
 
-import io
 import json
 import math
 from pathlib import Path

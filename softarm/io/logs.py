@@ -17,6 +17,8 @@ A log is stored in one of two ways (:data:`LOG_FORMATS`; the file suffix says wh
     ``docs/log-format.md``). ``t`` stays float64 and integer columns stay exact.
 
 CSV stores float64 values bit for bit. The metadata's ``precision`` says which was written.
+:meth:`ExperimentLog.write` writes a log; :func:`write_arrays` writes the same file straight from
+arrays, without pandas (the simulator's writer).
 
 The reader also imports logs recorded by other software: a ``mapping`` renames their columns onto
 canonical ones and ``units`` (or ``name [unit]`` headers, or ``name_unit`` suffixes) declares
@@ -365,6 +367,10 @@ class ExperimentLog:
         LogFormatError
             If a shape does not match, time is not strictly increasing and finite, a group and
             one of its columns are both given, or ``meta`` is malformed.
+
+        See Also
+        --------
+        write_arrays : the same log written to a file without building the DataFrame.
         """
         import pandas as pd
 
