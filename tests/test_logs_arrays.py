@@ -121,6 +121,23 @@ def test_csv_from_arrays_is_the_file_the_dataframe_writer_wrote(run, tmp_path):
         assert a.tobytes() == b.tobytes() if b.dtype.kind == "f" else np.array_equal(a, b), c
 
 
+def test_csv_cells_of_awkward_floats_are_the_old_writers(tmp_path):
+    # whole numbers Arrow prints as digits ("3" -> "3.0"), in exponent form ("1e+16": left
+    # as is), signed zeros, infinities and NaN (blank) in an extra column
+    odd = np.array([0.0, 3.0, -0.0, -42.0, 123456.0, 1e14, 1e15, 1e16, 2.0**53, 1e21, 1.5,
+                    np.nan, np.inf, -np.inf, 5e-324, 1e-7, 1e-5, 0.1 + 0.2])
+    t = np.arange(odd.size) * 1e-3
+    for extra in (odd, odd[::-1].copy(), np.full(odd.size, 0.25), np.zeros(odd.size)):
+        path, _ = write_arrays(tmp_path / "new.csv", t, {"odd": extra, "p_cmd_1": t * 0 + 1})
+        log = ExperimentLog.from_arrays(t, odd=extra, p_cmd_1=t * 0 + 1)
+        _old_write_csv(log.data, tmp_path / "old.csv")
+        assert path.read_bytes() == (tmp_path / "old.csv").read_bytes()
+        if extra is odd:
+            cells = [line.split(",")[2] for line in path.read_text().splitlines()[1:]]
+            assert cells[:5] == ["0.0", "3.0", "-0.0", "-42.0", "123456.0"]
+            assert cells[7] == "1e+16" and cells[11:14] == ["", "inf", "-inf"]
+
+
 def test_save_writes_the_log_to_log_would(run, tmp_path):
     out = run.save(tmp_path, log_format="csv")
     back, ref = ExperimentLog.read(out["log"]), run.to_log()

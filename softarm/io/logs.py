@@ -677,6 +677,13 @@ def _arrow_text(text: str):
                                                   pa.py_buffer(raw)])[0]
 
 
+def _arrow_bools(arr) -> np.ndarray:
+    """A pyarrow boolean array without nulls as a numpy bool array (read from its bitmap:
+    ``to_numpy`` imports pandas, see `_arrow_array`)."""
+    bits = np.unpackbits(np.frombuffer(arr.buffers()[1], dtype=np.uint8), bitorder="little")
+    return bits[arr.offset:arr.offset + len(arr)].astype(bool)
+
+
 def _frame_columns(data: "pd.DataFrame") -> dict:
     """A DataFrame's columns as numpy arrays (what the writers take)."""
     return {c: data[c].to_numpy() for c in data.columns}
@@ -723,9 +730,18 @@ def _write_csv(columns: Mapping[Any, np.ndarray], path: Path, *,
             # NaN -> null -> blank cell; the cast is Arrow's shortest round-trip formatter
             values = values.astype(np.float64, copy=False)
             text = pc.cast(_arrow_array(values, valid=~np.isnan(values)), pa.string())
-            integral = pc.match_substring_regex(text, r"^-?[0-9]+$")
-            text = pc.if_else(integral, pc.binary_join_element_wise(
-                text, _arrow_text(".0"), _arrow_text("")), text)
+            # Arrow writes 3.0 as "3" (and 1e16 as "1e+16"): the cells that are all digits
+            # get their ".0". Only a finite whole number can print so; most columns hold
+            # none, and the pattern is matched on the few that are (it costs as much as the
+            # cast itself on a whole column).
+            whole = np.flatnonzero(np.isfinite(values) & (values == np.floor(values)))
+            if whole.size:
+                digits = pc.match_substring_regex(pc.take(text, _arrow_array(whole)),
+                                                  r"^-?[0-9]+$")
+                integral = np.zeros(values.size, dtype=bool)
+                integral[whole[_arrow_bools(digits)]] = True
+                text = pc.if_else(_arrow_array(integral), pc.binary_join_element_wise(
+                    text, _arrow_text(".0"), _arrow_text("")), text)
         elif kind == "b":
             text = pc.if_else(_arrow_array(values.astype(bool, copy=False)),
                               _arrow_text("True"), _arrow_text("False"))
