@@ -36,6 +36,46 @@ def test_minmax_indices_columns_nan_and_short_traces():
     assert minmax_indices(np.full(10_000, np.nan), 10).size >= 2
 
 
+def _minmax_reference(values, bins):
+    """The straightforward algorithm (np.unique of every bin's argmin/argmax per column)."""
+    v = np.asarray(values, dtype=float)
+    v = v[:, None] if v.ndim == 1 else v
+    n, k = v.shape
+    if n <= 2 * bins * k:
+        return np.arange(n)
+    size = -(-n // bins)
+    out = [0, n - 1]
+    for b in range(bins):
+        part = v[b * size:(b + 1) * size]
+        if not part.size:                          # bins past the end (size rounds up)
+            break
+        for j in range(k):
+            col = part[:, j]
+            if np.isnan(col).all():
+                out.append(b * size)
+            else:
+                out += [b * size + int(np.nanargmin(col)), b * size + int(np.nanargmax(col))]
+    return np.unique(out)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_minmax_indices_equal_the_straightforward_algorithm(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(50, 30_000))
+    k = int(rng.integers(1, 4))
+    bins = int(rng.integers(1, 400))
+    v = np.cumsum(rng.standard_normal((n, k)), axis=0)
+    if seed % 2:                                   # NaN runs, infinities and flat stretches
+        v[rng.integers(0, n, n // 50)] = np.nan
+        v[rng.integers(0, n, 3), 0] = np.inf
+        v[n // 3:n // 3 + 400] = 1.0
+        v[-(n // 7):, -1] = np.nan
+    got = minmax_indices(v if k > 1 else v[:, 0], bins)
+    want = _minmax_reference(v if k > 1 else v[:, 0], bins)
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype.kind == "i"
+
+
 def test_tracking_figure_shows_a_one_sample_peak_of_a_long_run():
     from softarm.control import make_controller
     from softarm.twin.plant import RigModel

@@ -79,12 +79,21 @@ def minmax_indices(values: np.ndarray, bins: int = PLOT_BINS) -> np.ndarray:
     pad = size * bins - n
     stacked = np.concatenate([v, np.full((pad, k), np.nan)]) if pad else v
     blocks = stacked.reshape(bins, size, k)
-    filled = ~np.isnan(blocks).all(axis=1)     # (bins, k)
-    lo = np.where(filled, np.nanargmin(np.where(np.isnan(blocks), np.inf, blocks), axis=1), 0)
-    hi = np.where(filled, np.nanargmax(np.where(np.isnan(blocks), -np.inf, blocks), axis=1), 0)
-    start = (np.arange(bins) * size)[:, None]
-    idx = np.concatenate([(start + lo).ravel(), (start + hi).ravel(), [0, n - 1]])
-    return np.unique(idx[idx < n])
+    nan = np.isnan(blocks)
+    if nan.any():
+        filled = ~nan.all(axis=1)              # (bins, k)
+        lo = np.where(filled, np.where(nan, np.inf, blocks).argmin(axis=1), 0)
+        hi = np.where(filled, np.where(nan, -np.inf, blocks).argmax(axis=1), 0)
+    else:
+        lo, hi = blocks.argmin(axis=1), blocks.argmax(axis=1)
+    # each bin's 2k indices, sorted within the bin: the bins are in time order, so the whole
+    # list is sorted, and repeats are neighbours (no hashing, no global sort)
+    idx = np.sort(np.concatenate([lo, hi], axis=1), axis=1) + (np.arange(bins) * size)[:, None]
+    idx = idx.ravel()
+    idx = idx[np.concatenate([[True], idx[1:] != idx[:-1]]) & (idx < n)]
+    head = [0] if idx[0] != 0 else []
+    tail = [n - 1] if idx[-1] != n - 1 else []
+    return np.concatenate([head, idx, tail]).astype(np.intp)
 
 
 def _color(run) -> str:
