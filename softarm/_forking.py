@@ -8,6 +8,10 @@ happens whenever the parent drew any text before forking -- a notebook that plot
 session. `fresh_fonts_after_fork` makes every forked child forget those objects (matplotlib's
 font, mathtext and text-metric caches, and the figure and renderer caches modules register
 with `on_fork`), so each worker opens its own font files.
+
+The ``softarm`` program also holds the cyclic garbage collector off while it starts up and
+freezes what start-up made before forking (`hold_collector`, `release_collector`): fewer
+full collections in the parent, and none that write to every inherited page in a worker.
 """
 
 from __future__ import annotations
@@ -23,15 +27,21 @@ _HELD = False
 
 
 def hold_collector() -> None:
-    """Turn the cyclic garbage collector off for a command's start-up (the ``softarm`` program
-    calls this first; library code never does).
+    """Turn the cyclic garbage collector off for a command's start-up (`softarm.cli.run`, the
+    ``softarm`` program, calls this first; library code never does).
 
-    Start-up makes a few hundred thousand long-lived objects (numba, matplotlib, the kernels'
-    types) and next to no cyclic garbage, yet each of the collector's full passes walks all of
-    them, ever more as they grow: four passes of ~0.04 s in `softarm paper`'s start-up. And a
-    full pass in a forked worker writes to every inherited object's header, copying the
-    parent's memory page by page. `release_collector` ends the hold. Measured on `softarm
-    paper` (2-core VM, 5 interleaved runs each): 4.68 -> 4.10 s of CPU (median).
+    A warm start-up makes a few hundred thousand long-lived objects (numba, matplotlib, the
+    kernels' types) and next to no cyclic garbage (6 000 unreachable objects out of 200 000 at
+    `softarm paper`'s fork), yet each of the collector's full passes walks all of them, ever
+    more as they grow: four passes of ~0.04 s in `softarm paper`'s start-up. And a full pass
+    in a forked worker writes to every inherited object's header, copying the parent's memory
+    page by page. `release_collector` ends the hold. Measured on `softarm paper` (2-core VM,
+    five interleaved runs of ``python -m softarm.cli paper`` with and without the hold):
+    5.19 -> 4.63 s of CPU, median, parent and workers.
+
+    A command that compiles kernels (an empty numba cache) makes cyclic garbage: it should
+    end the hold before compiling (the group callback of `softarm.cli._main` does, for
+    `paper` on a cold cache).
     """
     global _HELD
     if gc.isenabled():
@@ -39,10 +49,11 @@ def hold_collector() -> None:
         _HELD = True
 
 
-def release_collector() -> None:
-    """End `hold_collector`'s hold: freeze what start-up made (`gc.freeze`: the collector skips
-    those objects from now on, in this process and in workers forked later) and turn the
-    collector on again. Call it once start-up is over, before forking workers.
+def release_collector(*, freeze: bool = True) -> None:
+    """End `hold_collector`'s hold and turn the collector on again; with `freeze` (once
+    start-up is over, before forking workers) first freeze what start-up made (`gc.freeze`:
+    the collector skips those objects from now on, in this process and in workers forked
+    later). ``freeze=False`` for a program that stops before its command ran (``--help``).
 
     A no-op unless `hold_collector` holds the collector: library users' processes are never
     frozen (their garbage cycles would then live for good).
@@ -50,7 +61,8 @@ def release_collector() -> None:
     global _HELD
     if _HELD:
         _HELD = False
-        gc.freeze()
+        if freeze:
+            gc.freeze()
         gc.enable()
 
 

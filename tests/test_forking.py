@@ -13,7 +13,9 @@ from softarm import _forking
 
 @pytest.fixture
 def collector_state():
-    """Leave the collector as the test found it (on, nothing frozen by the test)."""
+    """Leave the collector on or off as the test found it. Objects the test froze are thawed
+    with every other frozen one (gc.unfreeze has no finer grain): harmless, the collector
+    then only walks them again."""
     was = gc.isenabled()
     frozen = gc.get_freeze_count()
     yield
@@ -56,11 +58,38 @@ def test_hold_keeps_a_users_disabled_collector_disabled(collector_state):
     assert not gc.isenabled()
 
 
-def _run_program(code, tmp_path):
+def test_release_without_freezing(collector_state):
+    gc.enable()
+    frozen = gc.get_freeze_count()
+    _forking.hold_collector()
+    _forking.release_collector(freeze=False)
+    assert gc.isenabled() and gc.get_freeze_count() == frozen
+
+
+def test_run_leaves_the_collector_on_when_click_stops_before_the_command(collector_state):
+    """`softarm --version` / `--help` stop before the group's callback: `run` turns the
+    collector on again (nothing frozen) for a caller that goes on."""
+    import softarm.cli
+
+    gc.enable()
+    frozen = gc.get_freeze_count()
+    for argv in (["softarm", "--version"], ["softarm", "--help"]):
+        old = sys.argv
+        sys.argv = argv
+        try:
+            with pytest.raises(SystemExit):
+                softarm.cli.run()
+        finally:
+            sys.argv = old
+        assert gc.isenabled() and gc.get_freeze_count() == frozen
+
+
+def _run_program(code, tmp_path, env=None):
     """Run `code` in a fresh Python that imports this softarm; its last line of output, JSON."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(_forking.__file__)))
-    env = {**os.environ, "PYTHONPATH": root + (os.pathsep + os.environ["PYTHONPATH"]
-                                               if os.environ.get("PYTHONPATH") else "")}
+    env = {**os.environ, **(env or {}),
+           "PYTHONPATH": root + (os.pathsep + os.environ["PYTHONPATH"]
+                                 if os.environ.get("PYTHONPATH") else "")}
     out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True,
                          env=env, cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -70,14 +99,15 @@ def _run_program(code, tmp_path):
 def _program(args) -> str:
     """Code that runs the softarm program (softarm.cli.run) with `args`, then prints the
     collector's state."""
-    return ("import gc, json, sys\n"
+    return ("import gc, json, os, sys\n"
             f"sys.argv = ['softarm'] + {list(args)!r}\n"
             "from softarm.cli import run\n"
             "try:\n"
             "    run()\n"
             "except SystemExit as e:\n"
             "    assert not e.code, e.code\n"
-            "print(json.dumps({'enabled': gc.isenabled(), 'frozen': gc.get_freeze_count()}))\n")
+            "print(json.dumps({'enabled': gc.isenabled(), 'frozen': gc.get_freeze_count(),\n"
+            "                  'pid': os.getpid()}))\n")
 
 
 def test_a_command_runs_with_the_collector_on(tmp_path):
@@ -86,6 +116,7 @@ def test_a_command_runs_with_the_collector_on(tmp_path):
     assert state["enabled"] and state["frozen"] > 0
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="paper forks workers on 2+ cores")
 def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
     """`softarm paper` holds the collector through its start-up and releases it before the
     workers fork: the workers collect, and so does the program after the study."""
@@ -108,7 +139,25 @@ def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
            "study._preload = spy_preload\n")
     state = _run_program(spy + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path)
     assert state["enabled"] and state["frozen"] > 0
-    workers = [json.loads(p.read_text()) for p in tmp_path.glob("gc-*")]
-    assert workers and all(workers)
+    workers = {int(p.name[3:]): json.loads(p.read_text()) for p in tmp_path.glob("gc-*")}
+    assert workers and all(workers.values())
+    assert state["pid"] not in workers                  # the groups ran in forked workers
     assert json.loads((tmp_path / "preload").read_text()) is False   # held during start-up
     assert (tmp_path / "out" / "report.html").is_file()
+
+
+def test_paper_on_an_empty_numba_cache_compiles_with_the_collector_on(tmp_path):
+    """A first-ever run compiles (cyclic garbage): the hold ends before, and nothing of the
+    compile is frozen for good."""
+    spy = ("import json, os, gc\n"
+           "import softarm.experiments.study as study\n"
+           "preload = study._preload\n"
+           "def spy_preload(first):\n"
+           f"    with open(os.path.join({str(tmp_path)!r}, 'preload'), 'w') as fh:\n"
+           "        fh.write(json.dumps(gc.isenabled()))\n"
+           "    return preload(first)\n"
+           "study._preload = spy_preload\n")
+    state = _run_program(spy + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path,
+                         env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
+    assert json.loads((tmp_path / "preload").read_text()) is True
+    assert state["enabled"]

@@ -138,12 +138,44 @@ def test_csv_cells_of_awkward_floats_are_the_old_writers(tmp_path):
             assert cells[7] == "1e+16" and cells[11:14] == ["", "inf", "-inf"]
 
 
-def test_save_writes_the_log_to_log_would(run, tmp_path):
-    out = run.save(tmp_path, log_format="csv")
-    back, ref = ExperimentLog.read(out["log"]), run.to_log()
+@pytest.mark.parametrize("fmt,precision", [("csv", "float64"), ("parquet", "float64"),
+                                            ("parquet", "float32")])
+def test_save_writes_the_log_to_log_would(run, tmp_path, fmt, precision):
+    out = run.save(tmp_path, log_format=fmt, log_precision=precision)
+    ref_path, _ = run.to_log().write(tmp_path / "ref" / run.label, fmt, precision=precision)
+    back, ref = ExperimentLog.read(out["log"]), ExperimentLog.read(ref_path)
     pd.testing.assert_frame_equal(back.data, ref.data, check_exact=True)
     assert {k: v for k, v in back.meta.items() if k != "created"} == \
-        {k: v for k, v in ref.meta.items() if k not in ("created",)} | {"precision": "float64"}
+        {k: v for k, v in ref.meta.items() if k != "created"}
+
+
+@pytest.mark.parametrize("fmt,precision", [("csv", "float64"), ("parquet", "float32")])
+def test_multisection_save_writes_the_log_to_log_would(tmp_path, fmt, precision):
+    from softarm.experiments.multisection_study import MSScenario, run_scenario
+    from softarm.twin.multisection_sim import MultiSectionRig
+
+    rig = MultiSectionRig.preset("two-section")
+    res = run_scenario(MSScenario("ap", "circle", 1.0, 0.0), rig, rig.arm, 0.4, seed=2)
+    log = res.save(tmp_path, log_format=fmt, log_precision=precision)["log"]
+    ref_path, _ = res.to_log().write(tmp_path / "ref" / res.label, fmt, precision=precision)
+    back, ref = ExperimentLog.read(log), ExperimentLog.read(ref_path)
+    pd.testing.assert_frame_equal(back.data, ref.data, check_exact=True)
+    assert {k: v for k, v in back.meta.items() if k != "created"} == \
+        {k: v for k, v in ref.meta.items() if k != "created"}
+
+
+def test_write_arrays_takes_any_text_column_name_and_refuses_others(tmp_path):
+    """A mapping: even a column named like a keyword ("meta", "format") is a column, in the
+    fast path and in the pandas fallback (text cells); a name that is not text is refused."""
+    t = np.arange(3) * 1e-3
+    for name, values in (("meta", np.array([1.0, 2.0, 3.0])), ("format", np.array(["a", "b", "c"]))):
+        path, _ = write_arrays(tmp_path / f"log-{name}.parquet", t, {name: values})
+        back = ExperimentLog.read(path)
+        assert back.data[name].tolist() == values.tolist()
+    with pytest.raises(LogFormatError, match="column names must be text"):
+        write_arrays(tmp_path / "bad", t, {5: np.zeros(3)})
+    with pytest.raises(LogFormatError, match="column names must be text"):
+        logs._validated_columns(t, {("a",): np.zeros(3)})
 
 
 def test_text_columns_and_quoted_names_go_through_pandas_as_before(tmp_path):

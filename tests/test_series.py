@@ -31,3 +31,15 @@ def test_write_tables_reproduces_the_shipped_module(tmp_path):
     with open(shipped_module.__file__, encoding="utf-8") as fh:
         assert (tmp_path / "_series_tables.py").read_text(encoding="utf-8") == fh.read()
     assert path == tmp_path / "_series_tables.py"
+
+
+def test_without_a_readable_tables_module_the_tables_are_derived(monkeypatch):
+    """A missing or broken tables module (a merge conflict) must not stop the generator:
+    `_shipped` then derives the table, the same bits."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "softarm.model._series_tables", None)   # import fails
+    for name in ("DYN", "KIN", "MOM"):
+        table = _series._shipped(name)
+        assert not table.flags.writeable
+        assert table.tobytes() == getattr(_series, name).tobytes()

@@ -15,12 +15,17 @@ def run() -> None:
     """The ``softarm`` program (console script and ``python -m softarm.cli``): the command line
     with the garbage collector held off during start-up (`softarm._forking.hold_collector`;
     the group or the command releases it)."""
-    from softarm._forking import hold_collector
+    from softarm._forking import hold_collector, release_collector
 
     hold_collector()
-    from softarm.cli._main import main
+    try:
+        from softarm.cli._main import main
 
-    main()
+        main()
+    finally:
+        # still held if click stopped before the group ran (--help, --version, a usage
+        # error): on again, nothing frozen, for a caller that goes on
+        release_collector(freeze=False)
 
 
 def __getattr__(name: str):

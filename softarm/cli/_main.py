@@ -25,15 +25,23 @@ def main(ctx: click.Context) -> None:
     # the start-up hold of the garbage collector (softarm.cli.run) ends here, after the
     # command line's imports, unless the command ends it itself once its own start-up is
     # over (at the latest when it returns or fails)
-    if ctx.invoked_subcommand in _RELEASE_THEMSELVES:
+    if ctx.invoked_subcommand in _RELEASE_THEMSELVES and _kernels_cached():
         ctx.call_on_close(release_collector)
     else:
         release_collector()
 
 
+def _kernels_cached() -> bool:
+    """Whether numba's cache holds the closed loop: a command that would compile it (a
+    first-ever run) makes cyclic garbage, so the collector's hold ends before it starts."""
+    from softarm._prewarm import closed_loop_cached
+
+    return closed_loop_cached()
+
+
 #: commands that end the garbage collector's start-up hold themselves (`softarm._forking`):
 #: `paper` once the study has loaded what its workers inherit, before forking them
-#: (`softarm.experiments.study.run_study_outputs`)
+#: (`softarm.experiments.study.run_study_outputs`), if its kernels are cached
 _RELEASE_THEMSELVES = frozenset({"paper"})
 
 

@@ -268,6 +268,8 @@ def _validated_columns(t, columns: Mapping[str, Any]) -> dict[str, np.ndarray]:
     n = t.size
     frame: dict[str, np.ndarray] = {"t": t}
     for key, value in columns.items():
+        if not isinstance(key, str):
+            raise LogFormatError(f"column names must be text, got {key!r}")
         arr = np.asarray(value)
         if key in _GROUPS and key != "t":
             g = _GROUPS[key]
@@ -884,11 +886,13 @@ def write_arrays(path: str | Path, t: np.ndarray, columns: Mapping[str, Any], *,
         As :meth:`ExperimentLog.write`.
     """
     cols = _validated_columns(t, columns)
-    if not all(_plain_dtype(v.dtype) for v in cols.values()):
-        # pandas may store such a column differently (text, dates): let it
-        return ExperimentLog.from_arrays(t, meta=meta, **columns).write(
-            path, format, precision=precision)
     meta = _complete_meta(dict(meta or {}), cols, "log")
+    if not all(_plain_dtype(v.dtype) for v in cols.values()):
+        # pandas may store such a column differently (text, dates): let it (the log that
+        # from_arrays would build, from the columns already checked: any name, even "meta")
+        import pandas as pd
+
+        return ExperimentLog(pd.DataFrame(cols), meta).write(path, format, precision=precision)
     return _write_log(cols, meta, path, format, precision)
 
 

@@ -10,8 +10,13 @@ Every quantity of the one-section model is an entire function of the squared ben
 have, term by term, one power of xi per power of x. Products of them therefore integrate over
 xi in [0, 1] *exactly*, term by term, into power series in x: the inertia and gravity
 integrals below are the exact xi-integrals (not a quadrature), truncated where the terms fall
-under float64 resolution for phi < 2 pi. Coefficients are computed once, in exact rational
-arithmetic, at import.
+under float64 resolution for phi < 2 pi. Coefficients are derived in exact rational
+arithmetic (`_dynamics_table`, `_kinematics_table`, `_moment_table`) and shipped as their
+float64 values in `softarm.model._series_tables` (deriving them cost every process ~0.05 s of
+CPU at import). After changing a derivation: ``python -m softarm.model._series`` rewrites the
+tables (tests/test_series.py fails until then), then clear numba's caches
+(``find softarm -name '*.nb*' -delete``): the kernels embed the tables as constants and their
+caches key on their own files only.
 """
 
 from __future__ import annotations
@@ -126,13 +131,17 @@ def _moment_table():
 def _shipped(name: str) -> np.ndarray:
     """A table as shipped in `softarm.model._series_tables` (read-only float64).
 
-    The exact rational derivation above takes ~0.05 s of CPU, paid by every process at
-    import; the shipped tables are its float64 values, written by `write_tables` and checked
-    bit for bit against a fresh derivation by tests/test_series.py.
+    The shipped tables are the float64 values of the exact derivation above, written by
+    `write_tables` and checked bit for bit against a fresh derivation by tests/test_series.py.
+    Without a readable tables module (a merge conflict in it, say) the table is derived here,
+    so that the generator still runs.
     """
-    from . import _series_tables
-
-    table = np.array(getattr(_series_tables, name), dtype=np.float64)
+    try:
+        from . import _series_tables
+        table = np.array(getattr(_series_tables, name), dtype=np.float64)
+    except (ImportError, SyntaxError, AttributeError, ValueError):
+        table = {"DYN": _dynamics_table, "KIN": _kinematics_table,
+                 "MOM": _moment_table}[name]().copy()
     table.setflags(write=False)
     return table
 
@@ -148,9 +157,10 @@ def derived_tables() -> dict[str, np.ndarray]:
     return {"DYN": _dynamics_table(), "KIN": _kinematics_table(), "MOM": _moment_table()}
 
 
-def write_tables(path=None) -> str:
+def write_tables(path=None):
     """Write `softarm.model._series_tables` from `derived_tables` (after changing a derivation:
-    ``python -m softarm.model._series``). Returns the path written."""
+    ``python -m softarm.model._series``). Returns the path written (str or Path, as given;
+    default: the module's file in this package)."""
     import os
 
     path = path or os.path.join(os.path.dirname(os.path.abspath(__file__)), "_series_tables.py")

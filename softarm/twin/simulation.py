@@ -404,7 +404,19 @@ def simulate(controller: Controller, rig: "RigModel | str" = "paper-rig",
 
 
 def tick_times(duration: float, dt: float = 1e-3) -> np.ndarray:
-    """The times [s] of a `simulate` run's ticks: ``k * dt`` for k < round(duration / dt)."""
+    """The times of a `simulate` run's ticks.
+
+    Parameters
+    ----------
+    duration, dt : float
+        Run length and control period [s], as given to `simulate`.
+
+    Returns
+    -------
+    numpy.ndarray, shape (round(duration / dt),)
+        ``k * dt`` [s], k = 0, 1, ...: the very values `simulate` samples the reference at
+        (`softarm.model.references.path_reference` caches the IK under them).
+    """
     return np.arange(int(round(duration / dt))) * dt
 
 
@@ -557,4 +569,4 @@ def simulate_open_loop(rig: "RigModel | str", t, p_cmd, *, payload: Payload | No
                           t_stop=stop_time(t[:k], status, dt, at_last_tick=status == 4))
 
 
-__all__ += ["simulate_open_loop", "OpenLoopResult"]
+__all__ += ["simulate_open_loop", "OpenLoopResult", "tick_times"]
