@@ -3,6 +3,7 @@
 import json
 
 import pandas as pd
+import pytest
 from click.testing import CliRunner
 
 from softarm.cli import main
@@ -236,3 +237,17 @@ def test_the_circles_ik_is_solved_before_the_workers_fork(monkeypatch):
     # another duration or step is another key: solved, not taken from the cache
     st.run_scenario(scenarios[0], rig, model, 5.0, 0)
     assert len(solved) == 1
+
+
+def test_write_paper_returns_the_metrics_its_outputs_show(tmp_path):
+    """The metrics are computed once (write_paper) and are those of the results and of
+    study.json."""
+    from softarm.experiments.study import write_paper
+
+    results, written, outs = write_paper(tmp_path / "out", duration=3.5, seed=1, jobs=1)
+    assert len(outs.metrics) == len(results) == 12
+    study = json.loads(written["study.json"].read_text())
+    for r, m in zip(results, outs.metrics):
+        assert m == r.metrics()
+        assert study["runs"][r.label]["mean_task_mm"] == pytest.approx(m["mean_task_mm"],
+                                                                       rel=1e-12, nan_ok=True)

@@ -127,13 +127,14 @@ def paper(out_dir, duration, seed, jobs, rig, log_format, log_precision):
         # each job simulates one scenario and writes its logs and figure
         task = bar.add_task("simulating, logs and figures", total=12)
         try:
-            results, written, _ = write_paper(out_dir, duration=duration, seed=seed, jobs=jobs,
-                                              rig=rig_model, log_format=log_format,
-                                              log_precision=log_precision,
-                                              progress=lambda r: bar.advance(task))
+            results, written, outs = write_paper(out_dir, duration=duration, seed=seed,
+                                                 jobs=jobs, rig=rig_model,
+                                                 log_format=log_format,
+                                                 log_precision=log_precision,
+                                                 progress=lambda r: bar.advance(task))
         except ValueError as exc:
             raise _simulation_error(exc, rig) from None
-    metrics = [r.metrics() for r in results]
+    metrics = outs.metrics
     _print_summary(results, metrics)
     for claim, holds, evidence in orderings(results, metrics):
         click.echo(f"  [{'x' if holds else ' '}] {claim}: {evidence}")

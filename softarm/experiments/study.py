@@ -173,12 +173,16 @@ class StudyOutputs:
         Per scenario key: the report's replay data (`softarm.io.reports.viewer_group`).
     simulation_cpu_s : float
         CPU time [s] the simulations themselves took, summed over the processes.
+    metrics : list of dict
+        The results' `TrackingResult.metrics()`, once `write_paper` has computed them (empty
+        before).
     """
 
     results: list
     figures: list
     viewer_groups: dict
     simulation_cpu_s: float
+    metrics: list = field(default_factory=list)
 
 
 def _preload(first) -> None:
@@ -334,7 +338,7 @@ def write_paper(out_dir, *, duration: float = 20.0, seed: int = 0, jobs: int = 2
     written : dict of str to Path
         Files written (paths inside `out_dir`).
     outputs : StudyOutputs
-        Includes ``simulation_cpu_s``.
+        Includes ``simulation_cpu_s`` and the results' ``metrics``.
     """
     from pathlib import Path
 
@@ -347,8 +351,10 @@ def write_paper(out_dir, *, duration: float = 20.0, seed: int = 0, jobs: int = 2
         outs = run_study_outputs(paper_scenarios(), stage, rig=rig_model, duration=duration,
                                  seed=seed, jobs=jobs, progress=progress, log_format=log_format,
                                  log_precision=log_precision)
+        outs.metrics = [r.metrics() for r in outs.results]      # once, for every output
         written = write_study(outs.results, stage, settings=settings, save_runs=False,
-                              figures=outs.figures, viewer_groups=outs.viewer_groups)
+                              figures=outs.figures, viewer_groups=outs.viewer_groups,
+                              metrics=outs.metrics)
     final = Path(out_dir)
     written = {k: final / Path(v).relative_to(stage) for k, v in written.items()}
     return outs.results, written, outs
