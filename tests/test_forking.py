@@ -116,6 +116,21 @@ def test_a_command_runs_with_the_collector_on(tmp_path):
     assert state["enabled"] and state["frozen"] > 0
 
 
+def _spy(tmp_path, name: str, function: str) -> str:
+    """Code that wraps ``softarm.experiments.study.<function>`` to write, before it runs,
+    whether the collector is on to ``tmp_path/<name>`` (``%d``: the process id)."""
+    # a function of the program's top level: the worker pool pickles `_group_job` by name
+    return ("import json, os, gc\n"
+            "import softarm.experiments.study as study\n"
+            f"_real{function} = study.{function}\n"
+            f"def _spy{function}(*a):\n"
+            f"    path = os.path.join({str(tmp_path)!r}, {name!r})\n"
+            f"    with open(path.replace('%d', str(os.getpid())), 'w') as fh:\n"
+            f"        fh.write(json.dumps(gc.isenabled()))\n"
+            f"    return _real{function}(*a)\n"
+            f"study.{function} = _spy{function}\n")
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="paper forks workers on 2+ cores")
 def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
     """`softarm paper` holds the collector through its start-up and releases it before the
@@ -123,21 +138,9 @@ def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
     from softarm.cli._main import _RELEASE_THEMSELVES
 
     assert "paper" in _RELEASE_THEMSELVES
-    spy = ("import json, os, gc\n"
-           "import softarm.experiments.study as study\n"
-           "group_job = study._group_job\n"
-           "def spy(a):\n"
-           f"    with open(os.path.join({str(tmp_path)!r}, 'gc-%d' % os.getpid()), 'w') as fh:\n"
-           "        fh.write(json.dumps(gc.isenabled()))\n"
-           "    return group_job(a)\n"
-           "study._group_job = spy\n"
-           "preload = study._preload\n"
-           "def spy_preload(first):\n"
-           f"    with open(os.path.join({str(tmp_path)!r}, 'preload'), 'w') as fh:\n"
-           "        fh.write(json.dumps(gc.isenabled()))\n"
-           "    return preload(first)\n"
-           "study._preload = spy_preload\n")
-    state = _run_program(spy + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path)
+    spies = _spy(tmp_path, "gc-%d", "_group_job") + _spy(tmp_path, "preload", "_preload")
+    state = _run_program(spies + _program(["paper", "--duration", "4", "--out", "out"]),
+                         tmp_path)
     assert state["enabled"] and state["frozen"] > 0
     workers = {int(p.name[3:]): json.loads(p.read_text()) for p in tmp_path.glob("gc-*")}
     assert workers and all(workers.values())
@@ -149,15 +152,8 @@ def test_paper_releases_the_hold_before_its_workers_fork(tmp_path):
 def test_paper_on_an_empty_numba_cache_compiles_with_the_collector_on(tmp_path):
     """A first-ever run compiles (cyclic garbage): the hold ends before, and nothing of the
     compile is frozen for good."""
-    spy = ("import json, os, gc\n"
-           "import softarm.experiments.study as study\n"
-           "preload = study._preload\n"
-           "def spy_preload(first):\n"
-           f"    with open(os.path.join({str(tmp_path)!r}, 'preload'), 'w') as fh:\n"
-           "        fh.write(json.dumps(gc.isenabled()))\n"
-           "    return preload(first)\n"
-           "study._preload = spy_preload\n")
-    state = _run_program(spy + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path,
+    state = _run_program(_spy(tmp_path, "preload", "_preload")
+                         + _program(["paper", "--duration", "4", "--out", "out"]), tmp_path,
                          env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
     assert json.loads((tmp_path / "preload").read_text()) is True
     assert state["enabled"]
