@@ -1,6 +1,6 @@
-"""The pandas-free writers: `softarm.io.logs.write_arrays` (a run's log from its arrays) and
-`softarm.io.reports.study_rows` / `_csv_text` (the study table) write the files the
-DataFrame-based writers wrote, byte for byte."""
+"""The pandas-free writers: `softarm.io.logs.write_arrays` (a run's log from its arrays) writes
+the files the DataFrame-based writer wrote, byte for byte; `softarm.io.reports.study_rows` /
+`_csv_text` (the study table) write a table.csv that reads back as `study_table`."""
 
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ import pytest
 from softarm.control import make_controller
 from softarm.io import logs
 from softarm.io.logs import ExperimentLog, LogFormatError, write_arrays
-from softarm.io.reports import (_TABLE_COLUMNS, _csv_text, _markdown, _table_rows,
-                                study_rows, study_table)
+from softarm.io.reports import (_TABLE_COLUMNS, _csv_cell, _csv_text, _markdown, study_rows,
+                                study_table)
 from softarm.model.payloads import Payload
 from softarm.model.references import Circle
 from softarm.twin.simulation import simulate
@@ -237,30 +237,31 @@ class _Fake:
 
 
 @pytest.mark.parametrize("sats", [(0, 3, 7), (0, None, 2), (None, None, None)])
-def test_table_csv_is_what_the_dataframe_wrote(sats):
+def test_table_csv_reads_back_as_study_table(sats):
+    """table.csv (written without pandas) is what pandas reads back as `study_table`: every
+    cell, bit for bit for the floats (shortest round-trip text), blank for a missing value;
+    and table.md marks a count the run did not log."""
+    import io
+
     runs = [_Fake("AP-F-1", saturated=sats[0]),
             _Fake("PDFL-L5-3", "unstable: diverged, at t = 1 s", sats[1], mode="loose"),
-            _Fake("AP-X-9", 'a "quoted"\nstatus', sats[2], omega=3.0, mode="rigid")]
+            _Fake("AP-X-9", 'a "quoted"\nstatus, with a comma', sats[2], omega=3.0,
+                  mode="rigid")]
     rows = study_rows(runs)
-    df = study_table(runs)
-    assert _csv_text(rows, _TABLE_COLUMNS) == df.to_csv(index=False)
-    # the typed rows are the DataFrame's rows (its types: None -> NaN in a numeric column)
-    typed = _table_rows(rows, _TABLE_COLUMNS)
-    for mine, theirs in zip(typed, df.to_dict("records")):
-        assert mine.keys() == theirs.keys()
-        for k, v in mine.items():
-            w = theirs[k]
-            assert type(v) is type(w) and ((v == w) or (v != v and w != w)), (k, v, w)
-    assert "n/a (not logged)" in _markdown(typed) or None not in sats
+    text = _csv_text(rows, _TABLE_COLUMNS)
+    back = pd.read_csv(io.StringIO(text), keep_default_na=False, na_values=[""])
+    want = pd.read_csv(io.StringIO(study_table(runs).to_csv(index=False)),
+                       keep_default_na=False, na_values=[""])
+    pd.testing.assert_frame_equal(back, want, check_exact=True, check_dtype=False)
+    assert back["status"].tolist() == [r.message for r in runs]
+    assert back["rms_task_mm"].tolist() == [1e16] * 3 and back["mean_actuator_mm"][0] == 5e-324
+    assert ("n/a (not logged)" in _markdown(rows)) == (None in sats)
 
 
-def test_csv_text_types_cells_as_pandas_does():
-    cols = ["f", "i", "b", "none", "i_none", "b_none", "mixed", "text", "np", "big"]
-    rows = [{"f": 0.1 + 0.2, "i": 3, "b": True, "none": None, "i_none": 1, "b_none": None,
-             "mixed": True, "text": "x, y", "np": np.float64(1e-5), "big": 2.0**70},
-            {"f": -0.0, "i": np.int64(-4), "b": np.bool_(False), "none": None, "i_none": None,
-             "b_none": False, "mixed": 1, "text": None, "np": np.int32(2), "big": 1.7e308},
-            {"f": math.inf, "i": 0, "b": False, "none": None, "i_none": 7, "b_none": True,
-             "mixed": "s", "text": "", "np": math.nan, "big": 123456789.0}]
-    assert _csv_text(rows, cols) == pd.DataFrame(rows, columns=cols).to_csv(index=False)
-    assert _csv_text([], cols) == pd.DataFrame([], columns=cols).to_csv(index=False)
+def test_csv_cells():
+    assert [_csv_cell(v) for v in (None, math.nan, np.float64(math.nan), 0.1 + 0.2, -0.0,
+                                   1e16, np.float32(0.5), math.inf, True, np.bool_(False), 3,
+                                   np.int64(-4), "x, y", "")] == \
+        ["", "", "", "0.30000000000000004", "-0.0", "1e+16", "0.5", "inf", "True", "False",
+         "3", "-4", "x, y", ""]
+    assert _csv_text([], ["a", "b"]) == "a,b\n"

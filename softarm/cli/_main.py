@@ -24,19 +24,14 @@ def main(ctx: click.Context) -> None:
 
     # the start-up hold of the garbage collector (softarm.cli.run) ends here, after the
     # command line's imports, unless the command ends it itself once its own start-up is
-    # over (at the latest when it returns or fails)
-    if ctx.invoked_subcommand in _RELEASE_THEMSELVES and _kernels_cached():
+    # over (at the latest when it returns or fails). A first-ever run compiles, making cyclic
+    # garbage: the hold ends at once then.
+    from softarm._prewarm import closed_loop_cached
+
+    if ctx.invoked_subcommand in _RELEASE_THEMSELVES and closed_loop_cached():
         ctx.call_on_close(release_collector)
     else:
         release_collector()
-
-
-def _kernels_cached() -> bool:
-    """Whether numba's cache holds the closed loop: a command that would compile it (a
-    first-ever run) makes cyclic garbage, so the collector's hold ends before it starts."""
-    from softarm._prewarm import closed_loop_cached
-
-    return closed_loop_cached()
 
 
 #: commands that end the garbage collector's start-up hold themselves (`softarm._forking`):

@@ -823,9 +823,7 @@ def _markdown(df) -> str:
 
 
 def _html(results, metrics, df, checks, settings, keys, out: Path, title: str) -> Path:
-    from softarm.io.reports import _CSS, _table
-
-    from softarm.io.reports import _saturated_cell
+    from softarm.io.reports import _CSS, _saturated_cell, _table
 
     esc = html.escape
     show = ["label", "mean_task_mm", "std_task_mm", "rms_task_mm", "max_task_mm",

@@ -986,12 +986,12 @@ def _check_time(t: np.ndarray, where: str, line_of=lambda i: i + 2) -> None:
 
 
 def _check_tracker_rows(data: Mapping, where: str, at=lambda i: f"line {i + 2}") -> None:
-    """``data``: a DataFrame, or a mapping of column name -> float array (NaN = blank)."""
+    """``data``: a DataFrame or a mapping of column name -> array; the tracker columns are
+    floats (NaN = blank) in both."""
     cols = [c for c in _GROUPS["cam"].columns if c in data]
     if not cols:
         return
-    blank = np.column_stack([data[c].isna().to_numpy() if hasattr(data[c], "isna")
-                             else np.isnan(data[c]) for c in cols])
+    blank = np.column_stack([np.isnan(np.asarray(data[c], dtype=float)) for c in cols])
     partial = blank.any(axis=1) & ~blank.all(axis=1)
     if partial.any():
         i = int(np.flatnonzero(partial)[0])

@@ -19,7 +19,6 @@ import base64
 import html
 import io
 import json
-import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -335,68 +334,25 @@ def study_rows(results: Sequence, metrics: Sequence | None = None) -> list[dict]
     return rows
 
 
-def _cell_type(v) -> str:
-    if v is None:
-        return "none"
-    if isinstance(v, (bool, np.bool_)):
-        return "bool"
-    if isinstance(v, (int, np.integer)):
-        return "int"
+def _csv_cell(v) -> str:
+    """A table.csv cell: blank for a missing value (None, NaN), a float's shortest round-trip
+    repr, anything else its text (True/False, counts, labels)."""
+    if v is None or (isinstance(v, (float, np.floating)) and v != v):
+        return ""
     if isinstance(v, (float, np.floating)):
-        return "float"
-    return "other"
-
-
-def _typed_columns(rows: Sequence[Mapping], columns: Sequence[str]) -> dict[str, list]:
-    """Each column's cells with the type ``pandas.DataFrame(rows)`` gives the column: all
-    bool -> bool; all int -> int; ints, floats and None -> float (None as NaN); otherwise
-    the values as given (the column is text or mixed: pandas keeps the objects)."""
-    out = {}
-    for c in columns:
-        values = [row[c] for row in rows]
-        kinds = {_cell_type(v) for v in values}
-        if kinds == {"bool"}:
-            out[c] = [bool(v) for v in values]
-        elif kinds == {"int"}:
-            out[c] = [int(v) for v in values]
-        elif kinds and kinds <= {"int", "float", "none"} and kinds != {"none"}:
-            out[c] = [float("nan") if v is None else float(v) for v in values]
-        else:
-            out[c] = values
-    return out
-
-
-def _table_rows(rows: Sequence[Mapping], columns: Sequence[str]) -> list[dict]:
-    """``rows`` with each column's cells typed as pandas types them (`_typed_columns`)."""
-    cols = _typed_columns(rows, columns)
-    return [{c: cols[c][i] for c in columns} for i in range(len(rows))]
+        return repr(float(v))
+    return str(v)
 
 
 def _csv_text(rows: Sequence[Mapping], columns: Sequence[str]) -> str:
-    """The table as ``pandas.DataFrame(rows, columns=columns).to_csv(index=False)`` writes it.
-
-    pandas writes through the standard library's csv writer: a float column's cells are
-    numpy's ``astype(str)`` (the shortest round-trip repr; NaN blank), int and bool cells
-    their ``str``, and the cells of a text or mixed column as they are (None and NaN blank).
-    """
+    """The rows as CSV text (a header of `columns`, cells by `_csv_cell`, quoted where the
+    standard csv module needs to): what ``pandas.read_csv`` reads back as `study_table`."""
     import csv
 
-    typed = _typed_columns(rows, columns)
-    cells = []
-    for c in columns:
-        values = typed[c]
-        if values and all(isinstance(v, float) for v in values):
-            text = np.asarray(values, dtype=np.float64).astype(str).astype(object)
-            text[np.isnan(np.asarray(values))] = ""
-            cells.append(list(text))
-        else:
-            cells.append(["" if v is None or (isinstance(v, float) and v != v) else v
-                          for v in values])
     buf = io.StringIO(newline="")
-    writer = csv.writer(buf, lineterminator=os.linesep, delimiter=",",
-                        quoting=csv.QUOTE_MINIMAL, doublequote=True, quotechar='"')
+    writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(columns)
-    writer.writerows(zip(*cells))
+    writer.writerows([_csv_cell(row[c]) for c in columns] for row in rows)
     return buf.getvalue()
 
 
@@ -418,7 +374,7 @@ def _saturated_cell(v) -> str:
 
 
 def _markdown(rows: Sequence[Mapping]) -> str:
-    """table.md's table of `study_rows` typed as in `study_table` (`_table_rows`)."""
+    """table.md's table of `study_rows`."""
     cols = ["label", "mean_task_mm", "paper_mean_task_mm", "std_task_mm", "rms_task_mm",
             "max_task_mm", "mean_actuator_mm", "saturated_ticks", "stable"]
     head = ("| data ID | mean task [mm] | paper Table II [mm] | std [mm] | RMS [mm] | max [mm] | "
@@ -680,11 +636,10 @@ def write_study(results: Sequence, out_dir, *, settings: dict | None = None,
     for key, _, _ in figs:
         written[f"fig-{key}"] = out / f"fig-{key}.png"
     written["boxplot"] = out / "boxplot.png"
-    # the table as study_table's DataFrame would write it, without importing pandas
+    # the rows of study_table, written without importing pandas
     rows = study_rows(results, metrics)
     with open(out / "table.csv", "w", encoding="utf-8", newline="") as fh:
         fh.write(_csv_text(rows, _TABLE_COLUMNS))
-    rows = _table_rows(rows, _TABLE_COLUMNS)
     md = _markdown(rows)
     (out / "table.md").write_text(
         "# Mean task-space L2 error: simulation vs the paper's Table II\n\n" + md)
@@ -1002,7 +957,7 @@ budget {fit['meta']['settings'].get('budget')} evaluations, loss {fit['meta']['l
 
 def _html(results, figs, box, table, checks, settings, path: Path,
           viewer_groups: Mapping | None = None) -> Path:
-    # table: the rows of `study_rows`, typed by `_table_rows`
+    # table: the rows of `study_rows`
     from softarm.viewer import asset
 
     first = results[0]
